@@ -1,0 +1,35 @@
+//! `tensor` — dense f32 tensors and the kernels that compute on them.
+//!
+//! A [`Tensor`] is a shape plus a contiguous row-major `Vec<f32>`; there are
+//! no strides and no views that outlive a call. This crate knows nothing
+//! about gradients: the `autodiff` crate records ops on a tape and calls the
+//! kernels here for both the forward and the backward passes.
+//!
+//! Layout of the crate (one file per kernel family, API + kernel + tests):
+//! - [`tensor`]: the type, constructors and materialising shape ops
+//!   (reshape, permute, narrow, concat, index_select).
+//! - [`matmul`]: GEMM through faer on row-major slices (no copies).
+//! - [`elementwise`]: SIMD (`wide::f32x8`) maps and zips.
+//! - [`reduce`]: deterministic sums / means / maxima, softmax families.
+//! - [`conv`]: 2-d convolution forward, input-gradient and weight-gradient.
+//! - [`norm`]: batch normalisation and FiLM kernels.
+//! - [`rnn`]: fused LSTM / GRU cell kernels.
+//! - [`pool`]: a size-keyed buffer pool so hot loops reuse memory.
+//! - [`par`]: the thresholds and helpers that decide when to use rayon.
+//!
+//! To add a kernel: put it in its family file with `#[track_caller]` shape
+//! asserts and a unit test at the bottom of that file.
+
+pub mod conv;
+pub mod elementwise;
+pub mod matmul;
+pub mod norm;
+pub mod par;
+pub mod pool;
+pub mod reduce;
+pub mod rnn;
+#[allow(clippy::module_inception)]
+pub mod tensor;
+
+pub use pool::Pool;
+pub use tensor::Tensor;

@@ -1,0 +1,192 @@
+//! GEMM on row-major slices through faer, without copying into `faer::Mat`.
+//!
+//! `gemm` computes `C (+)= alpha · op(A) · op(B)` where `op` is an optional
+//! transpose. A row-major `[r, c]` slice is a faer matrix with row stride `c`;
+//! its transpose is the same memory read column-major, so every transpose
+//! combination is a zero-copy view.
+
+use faer::mat::{MatMut, MatRef};
+use faer::Accum;
+
+/// Whether the destination is overwritten or accumulated into.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Acc {
+    Replace,
+    Add,
+}
+
+/// Row-major view of `a` as the logical `[rows, cols]` matrix `op(A)`.
+/// `trans = false`: memory is `[rows, cols]`; `true`: memory is `[cols, rows]`.
+fn view(a: &[f32], rows: usize, cols: usize, trans: bool) -> MatRef<'_, f32> {
+    if trans {
+        MatRef::from_column_major_slice(a, rows, cols)
+    } else {
+        MatRef::from_row_major_slice(a, rows, cols)
+    }
+}
+
+/// `dst[m, n] (+)= alpha · op(a)[m, k] · op(b)[k, n]`, all row-major.
+///
+/// `ta`: `a` is stored as `[k, m]` (use its transpose); `tb`: `b` is stored
+/// as `[n, k]`. `par` is faer's parallelism (see [`crate::par::faer_par`]).
+///
+/// # Panics
+/// If a slice length does not match its matrix shape.
+#[allow(clippy::too_many_arguments)]
+#[track_caller]
+pub fn gemm(
+    dst: &mut [f32],
+    acc: Acc,
+    a: &[f32],
+    ta: bool,
+    b: &[f32],
+    tb: bool,
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    par: faer::Par,
+) {
+    assert_eq!(
+        dst.len(),
+        m * n,
+        "gemm: destination has {} elements, [{m}, {n}] expected",
+        dst.len()
+    );
+    assert_eq!(
+        a.len(),
+        m * k,
+        "gemm: lhs has {} elements, [{m}, {k}] expected",
+        a.len()
+    );
+    assert_eq!(
+        b.len(),
+        k * n,
+        "gemm: rhs has {} elements, [{k}, {n}] expected",
+        b.len()
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    let mut c = MatMut::from_row_major_slice_mut(dst, m, n);
+    if k == 0 {
+        if acc == Acc::Replace {
+            c.fill(0.0);
+        }
+        return;
+    }
+    let accum = match acc {
+        Acc::Replace => Accum::Replace,
+        Acc::Add => Accum::Add,
+    };
+    faer::linalg::matmul::matmul(c, accum, view(a, m, k, ta), view(b, k, n, tb), alpha, par);
+}
+
+/// Plain `a[m,k] · b[k,n]` into a new vector, parallelism chosen by size.
+pub fn matmul(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Vec<f32> {
+    let mut out = vec![0.0; m * n];
+    gemm(
+        &mut out,
+        Acc::Replace,
+        a,
+        false,
+        b,
+        false,
+        m,
+        k,
+        n,
+        1.0,
+        crate::par::faer_par(m * k * n),
+    );
+    out
+}
+
+/// Reference triple loop (f64 accumulation), for tests.
+pub fn matmul_naive(
+    a: &[f32],
+    ta: bool,
+    b: &[f32],
+    tb: bool,
+    m: usize,
+    k: usize,
+    n: usize,
+) -> Vec<f32> {
+    let mut out = vec![0.0; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            let mut s = 0.0f64;
+            for p in 0..k {
+                let av = if ta { a[p * m + i] } else { a[i * k + p] };
+                let bv = if tb { b[j * k + p] } else { b[p * n + j] };
+                s += av as f64 * bv as f64;
+            }
+            out[i * n + j] = s as f32;
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn every_transpose_combination_matches_naive() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let (m, k, n) = (5, 7, 3);
+        let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        for ta in [false, true] {
+            for tb in [false, true] {
+                let want = matmul_naive(&a, ta, &b, tb, m, k, n);
+                let mut got = vec![1.0; m * n];
+                gemm(
+                    &mut got,
+                    Acc::Replace,
+                    &a,
+                    ta,
+                    &b,
+                    tb,
+                    m,
+                    k,
+                    n,
+                    1.0,
+                    faer::Par::Seq,
+                );
+                for (g, w) in got.iter().zip(&want) {
+                    assert!((g - w).abs() < 1e-5, "ta={ta} tb={tb}: {g} vs {w}");
+                }
+                gemm(
+                    &mut got,
+                    Acc::Add,
+                    &a,
+                    ta,
+                    &b,
+                    tb,
+                    m,
+                    k,
+                    n,
+                    0.5,
+                    faer::Par::Seq,
+                );
+                for (g, w) in got.iter().zip(&want) {
+                    assert!((g - 1.5 * w).abs() < 1e-5);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn large_parallel_matmul_matches_naive() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let (m, k, n) = (67, 129, 65);
+        let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let got = matmul(&a, &b, m, k, n);
+        let want = matmul_naive(&a, false, &b, false, m, k, n);
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-4);
+        }
+    }
+}

@@ -1,0 +1,79 @@
+//! A buffer pool keyed by length.
+//!
+//! Writing fresh pages costs ~75 ms per 256 MiB on our machines, so hot loops
+//! must not allocate a new `Vec` per op per step. The autodiff tape returns the
+//! buffers of its nodes here on `clear()` and takes them back for new nodes.
+
+use std::collections::HashMap;
+
+/// Free `Vec<f32>` buffers grouped by exact length.
+#[derive(Default, Debug)]
+pub struct Pool {
+    free: HashMap<usize, Vec<Vec<f32>>>,
+    held: usize,
+}
+
+impl Pool {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// A buffer of `len` elements whose contents are unspecified (old data).
+    /// Use only when the caller overwrites every element.
+    pub fn take_uninit(&mut self, len: usize) -> Vec<f32> {
+        match self.free.get_mut(&len).and_then(|v| v.pop()) {
+            Some(b) => {
+                self.held -= len;
+                b
+            }
+            None => vec![0.0; len],
+        }
+    }
+
+    /// A buffer of `len` zeros.
+    pub fn take_zeroed(&mut self, len: usize) -> Vec<f32> {
+        let mut b = self.take_uninit(len);
+        b.fill(0.0);
+        b
+    }
+
+    /// Give a buffer back for reuse.
+    pub fn put(&mut self, buf: Vec<f32>) {
+        let len = buf.len();
+        if len == 0 {
+            return;
+        }
+        self.held += len;
+        self.free.entry(len).or_default().push(buf);
+    }
+
+    /// Number of f32 elements currently held.
+    pub fn held_elements(&self) -> usize {
+        self.held
+    }
+
+    /// Drop every held buffer.
+    pub fn clear(&mut self) {
+        self.free.clear();
+        self.held = 0;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reuses_buffers_of_the_same_length() {
+        let mut p = Pool::new();
+        let mut b = p.take_uninit(10);
+        b[3] = 7.0;
+        let ptr = b.as_ptr();
+        p.put(b);
+        assert_eq!(p.held_elements(), 10);
+        let c = p.take_zeroed(10);
+        assert_eq!(c.as_ptr(), ptr);
+        assert!(c.iter().all(|&x| x == 0.0));
+        assert_eq!(p.held_elements(), 0);
+    }
+}
