@@ -60,9 +60,15 @@ impl CheckReport {
         self.max_rel_err < self.tol
     }
 
-    /// Panic with the report unless it passed.
+    /// Print `GRADCHECK <what> <max rel err>` to stderr (collected for the
+    /// per-op error table with `cargo test -- --nocapture | grep GRADCHECK`),
+    /// then panic with the report unless it passed.
     #[track_caller]
     pub fn assert_ok(&self, what: &str) {
+        eprintln!(
+            "GRADCHECK {what} {:.3e} ({} comparisons)",
+            self.max_rel_err, self.comparisons
+        );
         assert!(
             self.passed(),
             "gradcheck `{what}` failed: max rel err {:.3e} >= {:.1e} at {}; per tensor {:?}",
