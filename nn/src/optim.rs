@@ -1,0 +1,241 @@
+//! Optimisers and gradient utilities: [`Adam`] and [`clip_grad_norm`].
+//!
+//! Both follow PyTorch's definitions (spec §4.5), because the reference
+//! hyperparameters (Adam eps 1e-12 / 1e-16, clip 0.5 / 10) were tuned there.
+//! To add an optimiser: a `XConfig` (serde) + `X` with
+//! `step(&mut self, &mut Params, &Gradients)` that skips buffers and
+//! parameters without a gradient, and whose state can be checkpointed (see
+//! `checkpoint.rs`, which reads and writes [`Adam`]'s state by name).
+
+use autodiff::{Gradients, ParamId, ParamKind, Params};
+use serde::{Deserialize, Serialize};
+
+/// Hyperparameters of [`Adam`] (no weight decay).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdamConfig {
+    /// Learning rate.
+    pub lr: f32,
+    /// Decay of the first-moment estimate (β₁).
+    #[serde(default = "default_beta1")]
+    pub beta1: f32,
+    /// Decay of the second-moment estimate (β₂).
+    #[serde(default = "default_beta2")]
+    pub beta2: f32,
+    /// Added to √v̂ (after the square root, as PyTorch does); 1e-12 and 1e-16
+    /// are the reference values, so it must not be absorbed into v.
+    #[serde(default = "default_eps")]
+    pub eps: f32,
+}
+
+fn default_beta1() -> f32 {
+    0.9
+}
+fn default_beta2() -> f32 {
+    0.999
+}
+fn default_eps() -> f32 {
+    1e-8
+}
+
+impl AdamConfig {
+    /// `lr` with PyTorch's defaults β = (0.9, 0.999), eps = 1e-8.
+    pub fn new(lr: f32) -> Self {
+        Self {
+            lr,
+            beta1: default_beta1(),
+            beta2: default_beta2(),
+            eps: default_eps(),
+        }
+    }
+
+    /// The same config with another eps.
+    pub fn with_eps(self, eps: f32) -> Self {
+        Self { eps, ..self }
+    }
+}
+
+/// Per-parameter Adam state: moments and the number of steps this parameter
+/// has taken (per parameter, as in PyTorch, so a parameter that misses some
+/// updates keeps its own bias correction).
+#[derive(Clone, Debug, PartialEq)]
+pub struct AdamState {
+    /// First moment m, same length as the parameter.
+    pub m: Vec<f32>,
+    /// Second moment v, same length as the parameter.
+    pub v: Vec<f32>,
+    /// Steps taken so far (t in the bias corrections).
+    pub step: u64,
+}
+
+impl AdamState {
+    /// Zero moments for a parameter of `n` elements, before its first step.
+    pub fn zeros(n: usize) -> Self {
+        Self {
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+            step: 0,
+        }
+    }
+}
+
+/// Adam (Kingma & Ba 2015) in PyTorch's form:
+/// m ← β₁m + (1−β₁)g, v ← β₂v + (1−β₂)g², θ ← θ − (lr/(1−β₁ᵗ)) · m / (√v/√(1−β₂ᵗ) + eps).
+///
+/// State is created lazily the first time a parameter receives a gradient and
+/// is indexed by [`ParamId`], so one `Adam` belongs to one [`Params`].
+#[derive(Clone, Debug)]
+pub struct Adam {
+    config: AdamConfig,
+    state: Vec<Option<AdamState>>,
+}
+
+impl Adam {
+    pub fn new(config: AdamConfig) -> Self {
+        Self {
+            config,
+            state: Vec::new(),
+        }
+    }
+
+    pub fn config(&self) -> &AdamConfig {
+        &self.config
+    }
+
+    /// Change the learning rate (schedules); the moments are kept.
+    pub fn set_lr(&mut self, lr: f32) {
+        self.config.lr = lr;
+    }
+
+    /// State of parameter `id`, if it has taken a step (or was loaded).
+    pub fn state(&self, id: ParamId) -> Option<&AdamState> {
+        self.state.get(id.0).and_then(|s| s.as_ref())
+    }
+
+    /// Replace the state of `id` (checkpoint loading).
+    pub fn set_state(&mut self, id: ParamId, state: AdamState) {
+        if self.state.len() <= id.0 {
+            self.state.resize(id.0 + 1, None);
+        }
+        self.state[id.0] = Some(state);
+    }
+
+    /// One update of every trainable parameter that has a gradient in `grads`.
+    /// Buffers and parameters without a gradient are left untouched.
+    ///
+    /// # Panics
+    /// If a gradient's shape differs from its parameter's, or a gradient is
+    /// given for a buffer (both are programming errors upstream).
+    #[track_caller]
+    pub fn step(&mut self, params: &mut Params, grads: &Gradients) {
+        let c = self.config;
+        for (&id, g) in &grads.params {
+            assert_eq!(
+                params.kind(id),
+                ParamKind::Trainable,
+                "Adam::step: gradient given for buffer `{}`",
+                params.name(id)
+            );
+            assert_eq!(
+                params.get(id).shape(),
+                g.shape(),
+                "Adam::step: gradient of `{}` has shape {:?}, parameter {:?}",
+                params.name(id),
+                g.shape(),
+                params.get(id).shape()
+            );
+            if self.state.len() <= id.0 {
+                self.state.resize(id.0 + 1, None);
+            }
+            let st = self.state[id.0].get_or_insert_with(|| AdamState::zeros(g.numel()));
+            st.step += 1;
+            // Bias corrections in f64: 1 − β₂ᵗ is ~1e-3 at t = 1 and loses
+            // digits in f32 exactly when it matters most.
+            let t = st.step as i32;
+            let bc1 = 1.0 - (c.beta1 as f64).powi(t);
+            let bc2_sqrt = (1.0 - (c.beta2 as f64).powi(t)).sqrt();
+            let step_size = (c.lr as f64 / bc1) as f32;
+            let inv_bc2_sqrt = (1.0 / bc2_sqrt) as f32;
+            let (b1, b2, eps) = (c.beta1, c.beta2, c.eps);
+            let theta = params.get_mut(id).data_mut();
+            for (((p, &gi), m), v) in theta
+                .iter_mut()
+                .zip(g.data())
+                .zip(st.m.iter_mut())
+                .zip(st.v.iter_mut())
+            {
+                *m = b1 * *m + (1.0 - b1) * gi;
+                *v = b2 * *v + (1.0 - b2) * gi * gi;
+                let denom = v.sqrt() * inv_bc2_sqrt + eps;
+                *p -= step_size * *m / denom;
+            }
+        }
+    }
+}
+
+/// Scale all parameter gradients so their global L2 norm is at most
+/// `max_norm`; returns the norm *before* clipping.
+///
+/// The norm is accumulated in f64 in [`ParamId`] order, so it is the same on
+/// every run. As in PyTorch, the scale is `max_norm / (norm + 1e-6)`, applied
+/// when it is below 1 (i.e. the norm exceeds the bound). A non-finite norm is
+/// returned as is and the gradients are left unscaled, so the caller can see
+/// and report the divergence.
+pub fn clip_grad_norm(grads: &mut Gradients, max_norm: f32) -> f32 {
+    let norm = grad_norm(grads);
+    let coef = max_norm as f64 / (norm + 1e-6);
+    if norm.is_finite() && coef < 1.0 {
+        let coef = coef as f32;
+        for g in grads.params.values_mut() {
+            for x in g.data_mut() {
+                *x *= coef;
+            }
+        }
+    }
+    norm as f32
+}
+
+/// Global L2 norm of the parameter gradients, accumulated in f64 in id order.
+pub fn grad_norm(grads: &Gradients) -> f64 {
+    grads
+        .params
+        .values()
+        .map(|g| {
+            g.data()
+                .iter()
+                .map(|&x| (x as f64) * (x as f64))
+                .sum::<f64>()
+        })
+        .sum::<f64>()
+        .sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use autodiff::Tensor;
+
+    #[test]
+    fn config_defaults_from_toml_like_json() {
+        let c: AdamConfig = serde_json::from_str(r#"{"lr": 0.001, "eps": 1e-16}"#).unwrap();
+        assert_eq!(c, AdamConfig::new(1e-3).with_eps(1e-16));
+    }
+
+    #[test]
+    fn first_step_moves_by_lr_times_sign() {
+        // At t = 1, m̂ = g and √v̂ = |g|, so every coordinate moves by lr·sign(g)
+        // (up to eps) whatever the gradient's scale.
+        let mut p = Params::new();
+        let w = p.add("w", Tensor::from_vec(&[3], vec![1.0, 2.0, 3.0]));
+        let mut g = Gradients::default();
+        g.params
+            .insert(w, Tensor::from_vec(&[3], vec![1e-6, -50.0, 0.0]));
+        let mut opt = Adam::new(AdamConfig::new(0.1).with_eps(1e-16));
+        opt.step(&mut p, &g);
+        let d = p.get(w).data();
+        assert!((d[0] - 0.9).abs() < 1e-6, "{d:?}");
+        assert!((d[1] - 2.1).abs() < 1e-6, "{d:?}");
+        assert_eq!(d[2], 3.0, "zero gradient with zero moments must not move");
+        assert_eq!(opt.state(w).unwrap().step, 1);
+    }
+}
