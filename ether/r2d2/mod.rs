@@ -1,0 +1,10 @@
+//! R2D2 (Kapturowski et al. 2019) as the ETHER paper uses it (spec §3.1, §5.1,
+//! §6, §7.1): recurrent replay of fixed-length sequences with stored states,
+//! burn-in, double-Q mixed n-step targets and sequence priorities.
+//!
+//! Files: `sum_tree.rs` (priorities), `loss.rs` (targets, masks, loss and its
+//! gradient on plain arrays), `epsilon.rs` (per-actor exploration).
+
+pub mod epsilon;
+pub mod loss;
+pub mod sum_tree;
