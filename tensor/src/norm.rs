@@ -1,1 +1,614 @@
-//! Batch normalisation (1-d and 2-d, train and eval) and FiLM kernels, forward and backward, in as few passes over memory as possible.
+//! Batch normalisation (1-d and 2-d, train and eval) and FiLM kernels,
+//! forward and backward, in as few passes over memory as possible.
+//!
+//! Every kernel sees its input as `[n, c, s]`: `s = h·w` for 2-d batch norm
+//! and FiLM, `s = 1` for 1-d batch norm (`[n, c]`). Batch norm statistics are
+//! per channel over `n·s` values.
+//!
+//! Passes: forward = [`bn_stats`] (one read) + [`bn_apply`] (read, write);
+//! backward = [`bn_grad_sums`] (read dy and x) + [`bn_input_grad`] (read,
+//! write dx). The affine form `y = x·scale + shift` and
+//! `dx = A·dy + B·(x − μ) + D` fold every per-channel constant out of the
+//! element loop. Optional ReLU fusion: `relu(y)` forward, and in backward the
+//! output is the mask (`y > 0`).
+//!
+//! Accuracy: per-channel sums are accumulated in f64 over short f32x8 runs of
+//! at most [`RUN`] elements, and the variance is taken around a shift (the
+//! channel's first value), so E[x²] − E[x]² does not cancel. Parallel loops
+//! split over channels (reductions: one task per channel, so the order never
+//! depends on the thread count) or over images (elementwise passes).
+//!
+//! To add a kernel: same `[n, c, s]` view, destination first, a unit test
+//! against a plain loop at the bottom.
+
+use crate::par::ELEMENTWISE_MIN;
+use rayon::prelude::*;
+use wide::{f32x8, CmpGt};
+
+/// Longest run summed in f32 before it is folded into an f64 accumulator.
+const RUN: usize = 512;
+
+#[track_caller]
+fn check_len(what: &str, len: usize, want: usize) {
+    assert_eq!(len, want, "{what}: {len} elements, {want} expected");
+}
+
+/// Σ (x − k) and Σ (x − k)² over a contiguous run, f32x8 inner loop in runs of
+/// [`RUN`], folded into f64.
+fn shifted_sums(x: &[f32], k: f32) -> (f64, f64) {
+    let (mut s1, mut s2) = (0f64, 0f64);
+    let kv = f32x8::splat(k);
+    for run in x.chunks(RUN) {
+        let (mut a1, mut a2) = (f32x8::ZERO, f32x8::ZERO);
+        let mut it = run.chunks_exact(8);
+        for c in &mut it {
+            let d = f32x8::from(<[f32; 8]>::try_from(c).expect("8 lanes")) - kv;
+            a1 += d;
+            a2 = d.mul_add(d, a2);
+        }
+        let (mut t1, mut t2) = (0f32, 0f32);
+        for &v in it.remainder() {
+            let d = v - k;
+            t1 += d;
+            t2 += d * d;
+        }
+        s1 += a1.to_array().iter().map(|&v| v as f64).sum::<f64>() + t1 as f64;
+        s2 += a2.to_array().iter().map(|&v| v as f64).sum::<f64>() + t2 as f64;
+    }
+    (s1, s2)
+}
+
+/// Σ dy' and Σ dy'·(x − m) over a run, where dy' = dy masked by `y > 0` when
+/// `mask` is given.
+fn grad_sums(dy: &[f32], x: &[f32], mask: Option<&[f32]>, m: f32) -> (f64, f64) {
+    let (mut s1, mut s2) = (0f64, 0f64);
+    let mv = f32x8::splat(m);
+    let lanes = |s: &[f32]| f32x8::from(<[f32; 8]>::try_from(s).expect("8 lanes"));
+    for (r, (dyr, xr)) in dy.chunks(RUN).zip(x.chunks(RUN)).enumerate() {
+        let yr = mask.map(|y| &y[r * RUN..r * RUN + dyr.len()]);
+        let (mut a1, mut a2) = (f32x8::ZERO, f32x8::ZERO);
+        let body = dyr.len() / 8 * 8;
+        for i in (0..body).step_by(8) {
+            let mut g = lanes(&dyr[i..i + 8]);
+            if let Some(y) = yr {
+                g = lanes(&y[i..i + 8]).cmp_gt(f32x8::ZERO) & g;
+            }
+            a1 += g;
+            a2 = g.mul_add(lanes(&xr[i..i + 8]) - mv, a2);
+        }
+        let (mut t1, mut t2) = (0f32, 0f32);
+        for i in body..dyr.len() {
+            let g = match yr {
+                Some(y) if y[i] <= 0.0 => 0.0,
+                _ => dyr[i],
+            };
+            t1 += g;
+            t2 += g * (xr[i] - m);
+        }
+        s1 += a1.to_array().iter().map(|&v| v as f64).sum::<f64>() + t1 as f64;
+        s2 += a2.to_array().iter().map(|&v| v as f64).sum::<f64>() + t2 as f64;
+    }
+    (s1, s2)
+}
+
+/// Per-channel batch mean and *biased* variance (divide by `n·s`) of
+/// x `[n, c, s]`.
+///
+/// # Panics
+/// If the lengths disagree or `n·s == 0`.
+#[track_caller]
+pub fn bn_stats(mean: &mut [f32], var: &mut [f32], x: &[f32], n: usize, c: usize, s: usize) {
+    check_len("bn_stats: x", x.len(), n * c * s);
+    check_len("bn_stats: mean", mean.len(), c);
+    check_len("bn_stats: var", var.len(), c);
+    assert!(
+        n * s > 0,
+        "bn_stats: no values per channel (n = {n}, s = {s})"
+    );
+    let cnt = (n * s) as f64;
+    let finish = |s1: f64, s2: f64, k: f32| {
+        let m1 = s1 / cnt;
+        ((k as f64 + m1) as f32, (s2 / cnt - m1 * m1).max(0.0) as f32)
+    };
+    if s == 1 {
+        // 1-d: rows of c values; accumulate every channel per row.
+        let k: Vec<f32> = x[..c].to_vec();
+        let mut acc = vec![(0f64, 0f64); c];
+        for row in x.chunks_exact(c) {
+            for ((a1, a2), (&v, &kc)) in acc.iter_mut().zip(row.iter().zip(&k)) {
+                let d = (v - kc) as f64;
+                *a1 += d;
+                *a2 += d * d;
+            }
+        }
+        for (ch, &(s1, s2)) in acc.iter().enumerate() {
+            (mean[ch], var[ch]) = finish(s1, s2, k[ch]);
+        }
+        return;
+    }
+    let channel = |ch: usize| {
+        let k = x[ch * s];
+        let (mut s1, mut s2) = (0f64, 0f64);
+        for img in x.chunks_exact(c * s) {
+            let (a, b) = shifted_sums(&img[ch * s..(ch + 1) * s], k);
+            s1 += a;
+            s2 += b;
+        }
+        finish(s1, s2, k)
+    };
+    let run = |(ch, (m, v)): (usize, (&mut f32, &mut f32))| (*m, *v) = channel(ch);
+    if x.len() >= ELEMENTWISE_MIN {
+        mean.par_iter_mut()
+            .zip(var.par_iter_mut())
+            .enumerate()
+            .for_each(run);
+    } else {
+        mean.iter_mut()
+            .zip(var.iter_mut())
+            .enumerate()
+            .for_each(run);
+    }
+}
+
+/// `out = x·scale[c] + shift[c]`, then ReLU if `relu` (x, out `[n, c, s]`).
+///
+/// # Panics
+/// If the lengths disagree.
+#[allow(clippy::too_many_arguments)]
+#[track_caller]
+pub fn bn_apply(
+    out: &mut [f32],
+    x: &[f32],
+    scale: &[f32],
+    shift: &[f32],
+    n: usize,
+    c: usize,
+    s: usize,
+    relu: bool,
+) {
+    check_len("bn_apply: x", x.len(), n * c * s);
+    check_len("bn_apply: out", out.len(), n * c * s);
+    check_len("bn_apply: scale", scale.len(), c);
+    check_len("bn_apply: shift", shift.len(), c);
+    let image = |(o, xi): (&mut [f32], &[f32])| {
+        if s == 1 {
+            for ((o, &v), (&a, &b)) in o.iter_mut().zip(xi).zip(scale.iter().zip(shift)) {
+                let y = v.mul_add(a, b);
+                *o = if relu { y.max(0.0) } else { y };
+            }
+            return;
+        }
+        for (ch, (o, xc)) in o.chunks_exact_mut(s).zip(xi.chunks_exact(s)).enumerate() {
+            affine_run(o, xc, scale[ch], shift[ch], relu);
+        }
+    };
+    if x.len() >= ELEMENTWISE_MIN && n > 1 {
+        out.par_chunks_mut(c * s)
+            .zip(x.par_chunks(c * s))
+            .for_each(image);
+    } else {
+        out.chunks_mut(c * s).zip(x.chunks(c * s)).for_each(image);
+    }
+}
+
+/// `o = x·a + b` (ReLU'd if `relu`) over a contiguous run.
+fn affine_run(o: &mut [f32], x: &[f32], a: f32, b: f32, relu: bool) {
+    let (av, bv) = (f32x8::splat(a), f32x8::splat(b));
+    let mut oc = o.chunks_exact_mut(8);
+    let mut xc = x.chunks_exact(8);
+    for (od, xd) in (&mut oc).zip(&mut xc) {
+        let v = f32x8::from(<[f32; 8]>::try_from(xd).expect("8 lanes"));
+        let mut y = v.mul_add(av, bv);
+        if relu {
+            y = y.max(f32x8::ZERO);
+        }
+        od.copy_from_slice(&y.to_array());
+    }
+    for (od, &xd) in oc.into_remainder().iter_mut().zip(xc.remainder()) {
+        let y = xd.mul_add(a, b);
+        *od = if relu { y.max(0.0) } else { y };
+    }
+}
+
+/// Per-channel `Σ dy'` and `Σ dy'·(x − center[c])` over `[n, c, s]`, where
+/// `dy' = dy · [y > 0]` when the ReLU output `y` is given as `mask`.
+///
+/// # Panics
+/// If the lengths disagree.
+#[allow(clippy::too_many_arguments)]
+#[track_caller]
+pub fn bn_grad_sums(
+    sum_dy: &mut [f32],
+    sum_dy_xc: &mut [f32],
+    dy: &[f32],
+    x: &[f32],
+    mask: Option<&[f32]>,
+    center: &[f32],
+    n: usize,
+    c: usize,
+    s: usize,
+) {
+    let len = n * c * s;
+    check_len("bn_grad_sums: dy", dy.len(), len);
+    check_len("bn_grad_sums: x", x.len(), len);
+    if let Some(m) = mask {
+        check_len("bn_grad_sums: mask", m.len(), len);
+    }
+    check_len("bn_grad_sums: sum_dy", sum_dy.len(), c);
+    check_len("bn_grad_sums: sum_dy_xc", sum_dy_xc.len(), c);
+    check_len("bn_grad_sums: center", center.len(), c);
+    if s == 1 {
+        let mut acc = vec![(0f64, 0f64); c];
+        for (r, (g, xr)) in dy.chunks_exact(c).zip(x.chunks_exact(c)).enumerate() {
+            for (ch, (a1, a2)) in acc.iter_mut().enumerate() {
+                if mask.is_some_and(|m| m[r * c + ch] <= 0.0) {
+                    continue;
+                }
+                *a1 += g[ch] as f64;
+                *a2 += g[ch] as f64 * (xr[ch] - center[ch]) as f64;
+            }
+        }
+        for (ch, &(a1, a2)) in acc.iter().enumerate() {
+            (sum_dy[ch], sum_dy_xc[ch]) = (a1 as f32, a2 as f32);
+        }
+        return;
+    }
+    let channel = |ch: usize| {
+        let (mut s1, mut s2) = (0f64, 0f64);
+        for i in 0..n {
+            let r = (i * c + ch) * s..(i * c + ch + 1) * s;
+            let m = mask.map(|m| &m[r.clone()]);
+            let (a, b) = grad_sums(&dy[r.clone()], &x[r], m, center[ch]);
+            s1 += a;
+            s2 += b;
+        }
+        (s1 as f32, s2 as f32)
+    };
+    let run = |(ch, (a, b)): (usize, (&mut f32, &mut f32))| (*a, *b) = channel(ch);
+    if len >= ELEMENTWISE_MIN {
+        sum_dy
+            .par_iter_mut()
+            .zip(sum_dy_xc.par_iter_mut())
+            .enumerate()
+            .for_each(run);
+    } else {
+        sum_dy
+            .iter_mut()
+            .zip(sum_dy_xc.iter_mut())
+            .enumerate()
+            .for_each(run);
+    }
+}
+
+/// Per-channel coefficients of the input gradient `dx = a·dy' + b·(x − center) + d`.
+#[derive(Clone, Copy, Debug)]
+pub struct BnGradCoef<'a> {
+    pub a: &'a [f32],
+    pub b: &'a [f32],
+    pub d: &'a [f32],
+    pub center: &'a [f32],
+}
+
+/// `dx += a[c]·dy' + b[c]·(x − center[c]) + d[c]` over `[n, c, s]`, with
+/// `dy'` masked by the ReLU output `mask > 0` when given.
+///
+/// # Panics
+/// If the lengths disagree.
+#[allow(clippy::too_many_arguments)]
+#[track_caller]
+pub fn bn_input_grad(
+    dx: &mut [f32],
+    dy: &[f32],
+    x: &[f32],
+    mask: Option<&[f32]>,
+    k: BnGradCoef<'_>,
+    n: usize,
+    c: usize,
+    s: usize,
+) {
+    let len = n * c * s;
+    check_len("bn_input_grad: dx", dx.len(), len);
+    check_len("bn_input_grad: dy", dy.len(), len);
+    check_len("bn_input_grad: x", x.len(), len);
+    if let Some(m) = mask {
+        check_len("bn_input_grad: mask", m.len(), len);
+    }
+    for v in [k.a, k.b, k.d, k.center] {
+        check_len("bn_input_grad: coefficients", v.len(), c);
+    }
+    let img = c * s;
+    let image = |(i, dxi): (usize, &mut [f32])| {
+        let r = i * img..(i + 1) * img;
+        let (dyi, xi) = (&dy[r.clone()], &x[r.clone()]);
+        let mi = mask.map(|m| &m[r]);
+        if s == 1 {
+            for ch in 0..c {
+                let g = if mi.is_some_and(|m| m[ch] <= 0.0) {
+                    0.0
+                } else {
+                    dyi[ch]
+                };
+                dxi[ch] += k.a[ch] * g + k.b[ch] * (xi[ch] - k.center[ch]) + k.d[ch];
+            }
+            return;
+        }
+        for ch in 0..c {
+            let r = ch * s..(ch + 1) * s;
+            let m = mi.map(|m| &m[r.clone()]);
+            let coef = [k.a[ch], k.b[ch], k.d[ch], k.center[ch]];
+            input_grad_run(&mut dxi[r.clone()], &dyi[r.clone()], &xi[r], m, coef);
+        }
+    };
+    if len >= ELEMENTWISE_MIN && n > 1 {
+        dx.par_chunks_mut(img).enumerate().for_each(image);
+    } else {
+        dx.chunks_mut(img).enumerate().for_each(image);
+    }
+}
+
+fn input_grad_run(dx: &mut [f32], dy: &[f32], x: &[f32], mask: Option<&[f32]>, k: [f32; 4]) {
+    let [a, b, d, m] = k;
+    let (av, bv, dv, mv) = (
+        f32x8::splat(a),
+        f32x8::splat(b),
+        f32x8::splat(d),
+        f32x8::splat(m),
+    );
+    let lanes = |s: &[f32]| f32x8::from(<[f32; 8]>::try_from(s).expect("8 lanes"));
+    let body = dx.len() / 8 * 8;
+    for i in (0..body).step_by(8) {
+        let mut g = lanes(&dy[i..i + 8]);
+        if let Some(y) = mask {
+            g = lanes(&y[i..i + 8]).cmp_gt(f32x8::ZERO) & g;
+        }
+        let v = lanes(&dx[i..i + 8]) + g.mul_add(av, bv.mul_add(lanes(&x[i..i + 8]) - mv, dv));
+        dx[i..i + 8].copy_from_slice(&v.to_array());
+    }
+    for i in body..dx.len() {
+        let g = match mask {
+            Some(y) if y[i] <= 0.0 => 0.0,
+            _ => dy[i],
+        };
+        dx[i] += g.mul_add(a, b.mul_add(x[i] - m, d));
+    }
+}
+
+/// FiLM forward: `out[n, c, :] = gamma[n, c]·x[n, c, :] + beta[n, c]`.
+///
+/// # Panics
+/// If the lengths disagree.
+#[track_caller]
+pub fn film_forward(out: &mut [f32], x: &[f32], gamma: &[f32], beta: &[f32], nc: usize, s: usize) {
+    check_len("film: x", x.len(), nc * s);
+    check_len("film: out", out.len(), nc * s);
+    check_len("film: gamma", gamma.len(), nc);
+    check_len("film: beta", beta.len(), nc);
+    if s == 0 {
+        return;
+    }
+    let block =
+        |(i, (o, xb)): (usize, (&mut [f32], &[f32]))| affine_run(o, xb, gamma[i], beta[i], false);
+    if x.len() >= ELEMENTWISE_MIN {
+        out.par_chunks_mut(s)
+            .zip(x.par_chunks(s))
+            .enumerate()
+            .for_each(block);
+    } else {
+        out.chunks_mut(s)
+            .zip(x.chunks(s))
+            .enumerate()
+            .for_each(block);
+    }
+}
+
+/// FiLM backward, accumulated: `dx += gamma·dy`, `dgamma[n, c] += Σ dy·x`,
+/// `dbeta[n, c] += Σ dy` (each optional), in one pass over dy and x.
+///
+/// # Panics
+/// If the lengths disagree.
+#[allow(clippy::too_many_arguments)]
+#[track_caller]
+pub fn film_backward(
+    dx: Option<&mut [f32]>,
+    dgamma: Option<&mut [f32]>,
+    dbeta: Option<&mut [f32]>,
+    dy: &[f32],
+    x: &[f32],
+    gamma: &[f32],
+    nc: usize,
+    s: usize,
+) {
+    check_len("film backward: dy", dy.len(), nc * s);
+    check_len("film backward: x", x.len(), nc * s);
+    check_len("film backward: gamma", gamma.len(), nc);
+    if let Some(d) = &dx {
+        check_len("film backward: dx", d.len(), nc * s);
+    }
+    for d in [&dgamma, &dbeta].into_iter().flatten() {
+        check_len("film backward: dgamma/dbeta", d.len(), nc);
+    }
+    if s == 0 {
+        return;
+    }
+    if let Some(dx) = dx {
+        let block = |(i, (d, g)): (usize, (&mut [f32], &[f32]))| {
+            for (a, b) in d.iter_mut().zip(g) {
+                *a = b.mul_add(gamma[i], *a);
+            }
+        };
+        if dy.len() >= ELEMENTWISE_MIN {
+            dx.par_chunks_mut(s)
+                .zip(dy.par_chunks(s))
+                .enumerate()
+                .for_each(block);
+        } else {
+            dx.chunks_mut(s)
+                .zip(dy.chunks(s))
+                .enumerate()
+                .for_each(block);
+        }
+    }
+    if dgamma.is_none() && dbeta.is_none() {
+        return;
+    }
+    // Per-block sums; each (n, c) block is summed by one task, so the result
+    // does not depend on the split.
+    let sums = |(g, xb): (&[f32], &[f32])| grad_sums(g, xb, None, 0.0);
+    let mut dgamma = dgamma;
+    let mut dbeta = dbeta;
+    for (i, (g, xb)) in dy.chunks(s).zip(x.chunks(s)).enumerate() {
+        let (sdy, sdyx) = sums((g, xb));
+        if let Some(d) = dgamma.as_deref_mut() {
+            d[i] += sdyx as f32;
+        }
+        if let Some(d) = dbeta.as_deref_mut() {
+            d[i] += sdy as f32;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn rnd(len: usize, seed: u64, lo: f32, hi: f32) -> Vec<f32> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..len).map(|_| rng.random_range(lo..hi)).collect()
+    }
+
+    fn naive_stats(x: &[f32], n: usize, c: usize, s: usize) -> (Vec<f64>, Vec<f64>) {
+        let mut mean = vec![0f64; c];
+        let mut var = vec![0f64; c];
+        for ch in 0..c {
+            let vals: Vec<f64> = (0..n)
+                .flat_map(|i| (0..s).map(move |j| (i, j)))
+                .map(|(i, j)| x[(i * c + ch) * s + j] as f64)
+                .collect();
+            let m = vals.iter().sum::<f64>() / vals.len() as f64;
+            mean[ch] = m;
+            var[ch] = vals.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / vals.len() as f64;
+        }
+        (mean, var)
+    }
+
+    #[test]
+    fn stats_match_two_pass_f64_even_with_a_large_offset() {
+        for (n, c, s) in [(5, 3, 1), (3, 4, 37), (2, 3, 1100), (40, 5, 1)] {
+            // Offset 1000 with spread 1: a naive E[x²] − E[x]² in f32 loses everything.
+            let x = rnd(n * c * s, 1, 999.0, 1001.0);
+            let (mut m, mut v) = (vec![0.0; c], vec![0.0; c]);
+            bn_stats(&mut m, &mut v, &x, n, c, s);
+            let (wm, wv) = naive_stats(&x, n, c, s);
+            for ch in 0..c {
+                assert!(
+                    (m[ch] as f64 - wm[ch]).abs() < 1e-4,
+                    "mean {} vs {}",
+                    m[ch],
+                    wm[ch]
+                );
+                assert!(
+                    (v[ch] as f64 - wv[ch]).abs() < 1e-4 * wv[ch],
+                    "var {} vs {}",
+                    v[ch],
+                    wv[ch]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn apply_and_input_grad_match_plain_loops() {
+        for (n, c, s) in [(3, 2, 1), (2, 3, 19)] {
+            let len = n * c * s;
+            let x = rnd(len, 2, -1.0, 1.0);
+            let dy = rnd(len, 3, -1.0, 1.0);
+            let [a, b, d, m] = [4u64, 5, 6, 7].map(|k| rnd(c, k, -1.0, 1.0));
+            for relu in [false, true] {
+                let mut y = vec![0.0; len];
+                bn_apply(&mut y, &x, &a, &b, n, c, s, relu);
+                let mut dx = vec![0.5; len];
+                let k = BnGradCoef {
+                    a: &a,
+                    b: &b,
+                    d: &d,
+                    center: &m,
+                };
+                let mask = relu.then_some(&y[..]);
+                bn_input_grad(&mut dx, &dy, &x, mask, k, n, c, s);
+                let (mut s1, mut s2) = (vec![0.0; c], vec![0.0; c]);
+                bn_grad_sums(&mut s1, &mut s2, &dy, &x, mask, &m, n, c, s);
+                let (mut w1, mut w2) = (vec![0f64; c], vec![0f64; c]);
+                for i in 0..len {
+                    let ch = i / s % c;
+                    let z = x[i] * a[ch] + b[ch];
+                    let want = if relu { z.max(0.0) } else { z };
+                    assert!((y[i] - want).abs() < 1e-6);
+                    let g = if relu && want <= 0.0 { 0.0 } else { dy[i] };
+                    let want = 0.5 + a[ch] * g + b[ch] * (x[i] - m[ch]) + d[ch];
+                    assert!((dx[i] - want).abs() < 1e-5, "{} vs {want}", dx[i]);
+                    w1[ch] += g as f64;
+                    w2[ch] += (g * (x[i] - m[ch])) as f64;
+                }
+                for ch in 0..c {
+                    assert!((s1[ch] as f64 - w1[ch]).abs() < 1e-5);
+                    assert!((s2[ch] as f64 - w2[ch]).abs() < 1e-5);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn film_matches_plain_loops() {
+        let (nc, s) = (6, 13);
+        let x = rnd(nc * s, 8, -1.0, 1.0);
+        let dy = rnd(nc * s, 9, -1.0, 1.0);
+        let g = rnd(nc, 10, -1.0, 1.0);
+        let b = rnd(nc, 11, -1.0, 1.0);
+        let mut y = vec![0.0; nc * s];
+        film_forward(&mut y, &x, &g, &b, nc, s);
+        let (mut dx, mut dg, mut db) = (vec![1.0; nc * s], vec![1.0; nc], vec![1.0; nc]);
+        film_backward(
+            Some(&mut dx),
+            Some(&mut dg),
+            Some(&mut db),
+            &dy,
+            &x,
+            &g,
+            nc,
+            s,
+        );
+        for i in 0..nc {
+            let (mut sg, mut sb) = (1f32, 1f32);
+            for j in 0..s {
+                let k = i * s + j;
+                assert!((y[k] - (g[i] * x[k] + b[i])).abs() < 1e-6);
+                assert!((dx[k] - (1.0 + g[i] * dy[k])).abs() < 1e-6);
+                sg += dy[k] * x[k];
+                sb += dy[k];
+            }
+            assert!((dg[i] - sg).abs() < 1e-5 && (db[i] - sb).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn parallel_paths_are_bit_identical_across_thread_counts() {
+        let (n, c, s) = (4, 8, 3000);
+        let x = rnd(n * c * s, 12, -1.0, 1.0);
+        let dy = rnd(n * c * s, 13, -1.0, 1.0);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("a local thread pool");
+            pool.install(|| {
+                let (mut m, mut v) = (vec![0.0; c], vec![0.0; c]);
+                bn_stats(&mut m, &mut v, &x, n, c, s);
+                let (mut s1, mut s2) = (vec![0.0; c], vec![0.0; c]);
+                bn_grad_sums(&mut s1, &mut s2, &dy, &x, None, &m, n, c, s);
+                (m, v, s1, s2)
+            })
+        };
+        assert_eq!(run(1), run(2));
+    }
+}

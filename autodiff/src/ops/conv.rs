@@ -1,13 +1,136 @@
-//! conv2d (any kernel, stride, padding; optional bias).
+//! conv2d: any kernel size, stride and zero padding, optional bias (NCHW,
+//! weight `[out, in, kh, kw]`, cross-correlation as in PyTorch).
+//!
+//! Derivatives (per image, with `col` the im2col matrix of the input):
+//! `dW = Σ_n dY[n] · col(X[n])ᵀ`, `dX[n] = col2im(Wᵀ · dY[n])`,
+//! `db = Σ_{n,y,x} dY`. The kernels live in `tensor::conv`; scratch comes from
+//! the tape's pool. The input gradient is skipped when the input needs none
+//! (e.g. the encoder's first convolution on images).
+//!
+//! To add an op (e.g. a fused conv + BN): a variant in [`ConvOp`], a `Tape`
+//! method below, a `backward_<op>` and a check in `tests/gradcheck_conv.rs`.
 
 use crate::backward::BackwardCtx;
-use crate::tape::Var;
+use crate::tape::{Op, Tape, Var};
+use tensor::conv::{conv2d_backward, conv2d_bias_grad, conv2d_forward, Conv2dGeom};
 use tensor::Tensor;
 
 /// Recorded ops of this family.
 #[derive(Debug, Clone)]
-pub enum ConvOp {}
+pub enum ConvOp {
+    /// out = conv2d(x, w) (+ bias); the geometry is recomputed from the shapes.
+    Conv2d {
+        x: Var,
+        w: Var,
+        bias: Option<Var>,
+        stride: usize,
+        padding: usize,
+    },
+}
 
-pub(crate) fn backward(_ctx: &mut BackwardCtx, _out: Var, op: &ConvOp, _g: &Tensor) {
-    match *op {}
+impl Tape {
+    /// 2-d convolution: x `[N, C, H, W]`, w `[O, C, kh, kw]`, bias `[O]` →
+    /// `[N, O, Ho, Wo]` with `Ho = (H + 2·padding − kh) / stride + 1`.
+    ///
+    /// Derivative: `dx = col2im(Wᵀ·dy)`, `dw = Σ dy·col(x)ᵀ`, `db = Σ dy`.
+    ///
+    /// # Panics
+    /// On rank or channel mismatch, a zero stride, a kernel larger than the
+    /// padded input, or a bias that is not `[O]`.
+    #[track_caller]
+    pub fn conv2d(
+        &mut self,
+        x: Var,
+        w: Var,
+        bias: Option<Var>,
+        stride: usize,
+        padding: usize,
+    ) -> Var {
+        let g = Conv2dGeom::new(self.shape(x), self.shape(w), stride, padding);
+        if let Some(b) = bias {
+            assert_eq!(
+                self.shape(b),
+                &[g.o],
+                "conv2d: bias {:?} for weight {:?}",
+                self.shape(b),
+                self.shape(w)
+            );
+        }
+        let mut out = self.alloc(&g.out_shape());
+        let mut scratch = self.pool.take_uninit(g.scratch_len());
+        conv2d_forward(
+            out.data_mut(),
+            self.value(x).data(),
+            self.value(w).data(),
+            bias.map(|b| self.value(b).data()),
+            &g,
+            &mut scratch,
+        );
+        self.pool.put(scratch);
+        let op = ConvOp::Conv2d {
+            x,
+            w,
+            bias,
+            stride,
+            padding,
+        };
+        let mut parents = vec![x, w];
+        parents.extend(bias);
+        self.push(out, Op::Conv(op), &parents)
+    }
+}
+
+pub(crate) fn backward(ctx: &mut BackwardCtx, _out: Var, op: &ConvOp, g: &Tensor) {
+    match *op {
+        ConvOp::Conv2d {
+            x,
+            w,
+            bias,
+            stride,
+            padding,
+        } => backward_conv2d(ctx, g, x, w, bias, stride, padding),
+    }
+}
+
+fn backward_conv2d(
+    ctx: &mut BackwardCtx,
+    dy: &Tensor,
+    x: Var,
+    w: Var,
+    bias: Option<Var>,
+    stride: usize,
+    padding: usize,
+) {
+    let (xv, wv) = (ctx.value(x), ctx.value(w));
+    let g = Conv2dGeom::new(xv.shape(), wv.shape(), stride, padding);
+    if let Some(b) = bias {
+        if let Some(db) = ctx.grad_mut(b) {
+            conv2d_bias_grad(db, dy.data(), &g);
+        }
+    }
+    let (need_x, need_w) = (ctx.needs(x), ctx.needs(w));
+    if !need_x && !need_w {
+        return;
+    }
+    // dw is computed into its own pooled tensor (tiny) so that dx can borrow
+    // its gradient slot at the same time; it is then moved or added in.
+    let mut dw = need_w.then(|| ctx.alloc_zeroed(wv.shape()));
+    let mut scratch = ctx.alloc(&[g.scratch_len()]);
+    let mut partials = ctx.alloc(&[if need_w { g.partials_len() } else { 0 }]);
+    let dx = if need_x { ctx.grad_mut(x) } else { None };
+    conv2d_backward(
+        dx,
+        dw.as_mut().map(|t| t.data_mut()),
+        dy.data(),
+        xv.data(),
+        wv.data(),
+        &g,
+        scratch.data_mut(),
+        partials.data_mut(),
+    );
+    ctx.recycle(scratch);
+    ctx.recycle(partials);
+    if let Some(dw) = dw {
+        ctx.accumulate(w, dw);
+    }
 }

@@ -1,0 +1,118 @@
+//! Gradient checks of the conv family: conv2d at every kernel/stride/padding
+//! combination the agents use, with and without bias, and the path that skips
+//! the input gradient.
+
+use autodiff::gradcheck::{check, CheckOptions};
+use autodiff::{Params, Tape, Tensor, Var};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+fn rnd(shape: &[usize], seed: u64) -> Tensor {
+    Tensor::uniform(shape, -1.0, 1.0, &mut ChaCha8Rng::seed_from_u64(seed))
+}
+
+/// Check conv2d over the input (as a checked input) and weight / bias (as parameters).
+fn check_conv(name: &str, x: [usize; 4], w: [usize; 4], stride: usize, pad: usize, bias: bool) {
+    let mut p = Params::new();
+    let wid = p.add("conv.w", rnd(&w, 1));
+    let bid = bias.then(|| p.add("conv.b", rnd(&[w[0]], 2)));
+    let f = move |t: &mut Tape, p: &Params, v: &[Var]| {
+        let wv = t.param(p, wid);
+        let bv = bid.map(|b| t.param(p, b));
+        t.conv2d(v[0], wv, bv, stride, pad)
+    };
+    let rep = check(&p, &[rnd(&x, 3)], f, &CheckOptions::default());
+    assert_eq!(
+        rep.per_tensor.len(),
+        2 + bias as usize,
+        "every input checked"
+    );
+    rep.assert_ok(name);
+}
+
+#[test]
+fn conv2d_3x3_stride2_pad1_no_bias() {
+    check_conv("conv2d 3x3/2 pad1", [2, 3, 7, 8], [4, 3, 3, 3], 2, 1, false);
+}
+
+#[test]
+fn conv2d_3x3_stride1_pad1() {
+    check_conv("conv2d 3x3/1 pad1", [2, 3, 5, 5], [2, 3, 3, 3], 1, 1, false);
+    check_conv(
+        "conv2d 3x3/1 pad1 bias",
+        [2, 3, 5, 5],
+        [2, 3, 3, 3],
+        1,
+        1,
+        true,
+    );
+}
+
+#[test]
+fn conv2d_1x1() {
+    check_conv("conv2d 1x1", [2, 4, 3, 3], [3, 4, 1, 1], 1, 0, false);
+    check_conv("conv2d 1x1 bias", [2, 4, 3, 3], [3, 4, 1, 1], 1, 0, true);
+}
+
+#[test]
+fn conv2d_7x7_stride2() {
+    check_conv(
+        "conv2d 7x7/2 pad1",
+        [2, 2, 11, 10],
+        [3, 2, 7, 7],
+        2,
+        1,
+        true,
+    );
+}
+
+#[test]
+fn conv2d_4x4_stride2_with_bias() {
+    check_conv(
+        "conv2d 4x4/2 pad1 bias",
+        [2, 3, 8, 9],
+        [2, 3, 4, 4],
+        2,
+        1,
+        true,
+    );
+}
+
+/// With a constant input (images), backward skips the input gradient and the
+/// weight gradient is unchanged.
+#[test]
+fn conv2d_constant_input_gets_no_gradient() {
+    let x = rnd(&[3, 2, 6, 6], 4);
+    let mut p = Params::new();
+    let wid = p.add("conv.w", rnd(&[3, 2, 3, 3], 5));
+    let f = {
+        let x = x.clone();
+        move |t: &mut Tape, p: &Params, _: &[Var]| {
+            let xv = t.input(x.clone());
+            let wv = t.param(p, wid);
+            t.conv2d(xv, wv, None, 2, 1)
+        }
+    };
+    check(&p, &[], f, &CheckOptions::default()).assert_ok("conv2d const-input");
+
+    let grads = |with_x: bool| {
+        let mut t = Tape::new();
+        let xv = if with_x {
+            t.input_with_grad(x.clone())
+        } else {
+            t.input(x.clone())
+        };
+        let wv = t.param(&p, wid);
+        let y = t.conv2d(xv, wv, None, 2, 1);
+        let seed = rnd(t.shape(y), 6);
+        let g = t.backward_with(y, seed);
+        (
+            g.leaf(xv).is_some(),
+            g.param(wid).expect("weight grad").clone(),
+        )
+    };
+    let (has_dx, dw_skip) = grads(false);
+    let (has_dx_full, dw_full) = grads(true);
+    assert!(!has_dx && has_dx_full);
+    assert_eq!(dw_skip, dw_full, "skipping dx must not change dw");
+}
