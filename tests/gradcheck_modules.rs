@@ -1,0 +1,99 @@
+//! Module-level gradient checks by a directional derivative
+//! (`autodiff::gradcheck::check_directional`): whole networks built directly
+//! from tape ops, with parameters registered here.
+
+use autodiff::gradcheck::{check_directional, CheckOptions};
+use autodiff::{BnMode, ParamId, Params, Tape, Tensor, Var};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// The shared encoder E (spec §4.1): 3 × {conv 3×3 stride 2 pad 1, no bias →
+/// BN2d (train) → ReLU}, channels 12 → 32 → 32 → 64.
+struct Encoder {
+    layers: Vec<[ParamId; 5]>,
+}
+
+impl Encoder {
+    fn new(params: &mut Params, rng: &mut ChaCha8Rng) -> Self {
+        let mut layers = Vec::new();
+        for (i, (cin, cout)) in [(12, 32), (32, 32), (32, 64)].into_iter().enumerate() {
+            // Kaiming-normal scale keeps the activations of order 1.
+            let std = (2.0 / (cin * 9) as f32).sqrt();
+            let w = params.add(
+                &format!("enc.{i}.conv.w"),
+                Tensor::normal(&[cout, cin, 3, 3], 0.0, std, rng),
+            );
+            // γ, β away from their init so the check covers the general case.
+            let g = params.add(
+                &format!("enc.{i}.bn.gamma"),
+                Tensor::uniform(&[cout], 0.5, 1.5, rng),
+            );
+            let b = params.add(
+                &format!("enc.{i}.bn.beta"),
+                Tensor::uniform(&[cout], -0.5, 0.5, rng),
+            );
+            let rm = params.add_buffer(&format!("enc.{i}.bn.running_mean"), Tensor::zeros(&[cout]));
+            let rv = params.add_buffer(&format!("enc.{i}.bn.running_var"), Tensor::ones(&[cout]));
+            layers.push([w, g, b, rm, rv]);
+        }
+        Self { layers }
+    }
+
+    /// `relu = false` drops the ReLUs (conv → BN only), a smooth network.
+    fn forward(&self, t: &mut Tape, p: &Params, mut h: Var, relu: bool) -> Var {
+        for &[w, g, b, rm, rv] in &self.layers {
+            let (wv, gv, bv) = (t.param(p, w), t.param(p, g), t.param(p, b));
+            h = t.conv2d(h, wv, None, 2, 1);
+            let mode = BnMode::Train {
+                running_mean: rm,
+                running_var: rv,
+            };
+            h = if relu {
+                t.batch_norm_relu(h, gv, bv, mode, 1e-5)
+            } else {
+                t.batch_norm(h, gv, bv, mode, 1e-5)
+            };
+        }
+        h
+    }
+}
+
+fn encoder_check(relu: bool, eps: f32) -> autodiff::gradcheck::CheckReport {
+    let mut rng = ChaCha8Rng::seed_from_u64(42);
+    let mut params = Params::new();
+    let enc = Encoder::new(&mut params, &mut rng);
+    // Images are constants (no input gradient), as in the agents.
+    let images = Tensor::uniform(&[2, 12, 56, 56], 0.0, 1.0, &mut rng);
+    let f = move |t: &mut Tape, p: &Params, _: &[Var]| {
+        let x = t.input(images.clone());
+        let y = enc.forward(t, p, x, relu);
+        assert_eq!(t.shape(y), &[2, 64, 7, 7]);
+        y
+    };
+    let opts = CheckOptions {
+        eps,
+        ..CheckOptions::default()
+    };
+    let rep = check_directional(&params, &[], f, &opts);
+    eprintln!("encoder relu={relu} eps={eps}: {}", rep.worst);
+    rep
+}
+
+/// The encoder as the agents run it, on [2, 12, 56, 56].
+///
+/// Step 1e-4, not the default 1e-3: the direction is U(−1, 1) on conv
+/// weights of scale ~0.1, so a 1e-3 step moves the pre-activations by ~1 %
+/// and a few hundred of the 56 000 ReLU inputs cross zero, each adding up to
+/// its whole slope to the central difference (measured: 6.6 % at 1e-3, 1.7 %
+/// at 3e-4, 0.3 % at 1e-4 — shrinking with the step, as kinks do, while the
+/// same network without ReLU passes at 1e-3, below).
+#[test]
+fn shared_encoder_directional_derivative() {
+    encoder_check(true, 1e-4).assert_ok("encoder directional");
+}
+
+/// The same conv → BN chain without the ReLUs, at the default step.
+#[test]
+fn shared_encoder_without_relu_directional_derivative() {
+    encoder_check(false, 1e-3).assert_ok("encoder-no-relu directional");
+}
