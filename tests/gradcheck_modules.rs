@@ -97,3 +97,40 @@ fn shared_encoder_directional_derivative() {
 fn shared_encoder_without_relu_directional_derivative() {
     encoder_check(false, 1e-3).assert_ok("encoder-no-relu directional");
 }
+
+/// Forward and every parameter gradient of the encoder are bit-identical on
+/// local rayon pools of 1 and 2 threads (fixed chunking everywhere).
+#[test]
+fn encoder_is_bit_identical_across_thread_counts() {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let mut params = Params::new();
+    let enc = Encoder::new(&mut params, &mut rng);
+    let images = Tensor::uniform(&[3, 12, 56, 56], 0.0, 1.0, &mut rng);
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("a local thread pool");
+        pool.install(|| {
+            let mut t = Tape::new();
+            let x = t.input(images.clone());
+            let y = enc.forward(&mut t, &params, x, true);
+            let seed = Tensor::uniform(t.shape(y), -1.0, 1.0, &mut ChaCha8Rng::seed_from_u64(8));
+            let out = t.value(y).clone();
+            let grads = t.backward_with(y, seed);
+            let stats: Vec<Vec<f32>> = t
+                .bn_updates
+                .iter()
+                .flat_map(|u| [u.batch_mean.clone(), u.batch_var_unbiased.clone()])
+                .collect();
+            (out, grads.params, stats)
+        })
+    };
+    let (one, two) = (run(1), run(2));
+    assert_eq!(
+        one.1.len(),
+        9,
+        "every conv weight, gamma and beta has a gradient"
+    );
+    assert!(one == two, "encoder results depend on the thread count");
+}

@@ -134,3 +134,40 @@ fn backward_conv2d(
         ctx.accumulate(w, dw);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use crate::{BnMode, Params, Tape, Tensor};
+
+    /// After one step a reused tape serves conv/BN outputs, scratch and
+    /// gradient slots from its pool: the pool stops growing.
+    #[test]
+    fn reused_tape_stops_allocating() {
+        let mut p = Params::new();
+        let w = p.add("w", Tensor::full(&[4, 3, 3, 3], 0.1));
+        let g = p.add("g", Tensor::ones(&[4]));
+        let b = p.add("b", Tensor::zeros(&[4]));
+        let rm = p.add_buffer("rm", Tensor::zeros(&[4]));
+        let rv = p.add_buffer("rv", Tensor::ones(&[4]));
+        let x = Tensor::from_vec(&[3, 3, 8, 8], (0..576).map(|i| (i % 7) as f32).collect());
+        let mut t = Tape::new();
+        let mut held = Vec::new();
+        for _ in 0..3 {
+            let xv = t.input_with_grad(x.clone());
+            let (wv, gv, bv) = (t.param(&p, w), t.param(&p, g), t.param(&p, b));
+            let h = t.conv2d(xv, wv, None, 2, 1);
+            let mode = BnMode::Train {
+                running_mean: rm,
+                running_var: rv,
+            };
+            let y = t.batch_norm_relu(h, gv, bv, mode, 1e-5);
+            // The seed comes from the pool too (it returns there after use).
+            let mut seed = t.alloc(&[3, 4, 4, 4]);
+            seed.data_mut().fill(1.0);
+            drop(t.backward_with(y, seed));
+            t.clear();
+            held.push(t.pool.held_elements());
+        }
+        assert_eq!(held[1], held[2], "pool grew on the third step: {held:?}");
+    }
+}
