@@ -13,6 +13,7 @@
 //! - [`reduce`]: deterministic sums / means / maxima, softmax families.
 //! - [`conv`]: 2-d convolution forward, input-gradient and weight-gradient.
 //! - [`norm`]: batch normalisation and FiLM kernels.
+//! - [`loss`]: cross-entropy, MSE, hinge, cosine / L2-normalise kernels.
 //! - [`rnn`]: fused LSTM / GRU cell kernels.
 //! - [`pool`]: a size-keyed buffer pool so hot loops reuse memory.
 //! - [`par`]: the thresholds and helpers that decide when to use rayon.
@@ -22,6 +23,7 @@
 
 pub mod conv;
 pub mod elementwise;
+pub mod loss;
 pub mod matmul;
 pub mod norm;
 pub mod par;

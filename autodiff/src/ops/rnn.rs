@@ -1,13 +1,244 @@
-//! Fused recurrent cells: LSTM cell, GRU cell.
+//! Fused recurrent cells: LSTM and GRU gates (PyTorch conventions, spec §4.5).
+//!
+//! A cell is its projections (`linear` from the matmul family: `gi = x W_ihᵀ + b_ih`,
+//! `gh = h W_hhᵀ + b_hh`) followed by one fused gate op that applies every
+//! nonlinearity and the state update in a single pass (`tensor::rnn`). The
+//! gate op takes `gi` and `gh` separately and sums them on the fly, so the
+//! cell never materialises `gi + gh`; a sequence unroll can compute `gi` for
+//! all time steps as one GEMM and call the gate op per step.
+//!
+//! Two outputs (LSTM): the forward kernel writes `c'` and `h'` together; the
+//! tape records them as two nodes, `c' = LstmC(pre, c)` then
+//! `h' = LstmH(pre, c')`, each with its own local derivative. Backward runs
+//! `h'` first (it is later on the tape), which adds into `∂L/∂c'` before the
+//! `c'` node is reached. No gate activations are saved: backward recomputes
+//! them from the pre-activations, which the tape holds anyway.
+//!
+//! To add a cell variant: kernels in `tensor/src/rnn.rs`, a variant here, a
+//! `Tape` method, an arm in [`backward`], a 3-step unroll gradcheck in
+//! `tests/gradcheck_rnn.rs` and a composed reference in `tests/fused_vs_composed.rs`.
 
 use crate::backward::BackwardCtx;
-use crate::tape::Var;
+use crate::tape::{Op, Tape, Var};
+use tensor::rnn as k;
 use tensor::Tensor;
 
 /// Recorded ops of this family.
 #[derive(Debug, Clone)]
-pub enum RnnOp {}
+pub enum RnnOp {
+    /// `c' = σ(f) ⊙ c + σ(i) ⊙ tanh(g)` with `pre = gi (+ gh)` `[B, 4H]`.
+    LstmC { gi: Var, gh: Option<Var>, c: Var },
+    /// `h' = σ(o) ⊙ tanh(c')`, the companion node of an `LstmC`.
+    LstmH {
+        gi: Var,
+        gh: Option<Var>,
+        c_new: Var,
+    },
+    /// `h' = (1 − z) ⊙ n + z ⊙ h`, `n = tanh(gi_n + r ⊙ gh_n)` (`[B, 3H]` pre-activations).
+    Gru { gi: Var, gh: Var, h: Var },
+}
 
-pub(crate) fn backward(_ctx: &mut BackwardCtx, _out: Var, op: &RnnOp, _g: &Tensor) {
-    match *op {}
+impl Tape {
+    /// LSTM gates on precomputed pre-activations `pre = x W_ihᵀ + b_ih + h W_hhᵀ + b_hh`
+    /// `[B, 4H]` (blocks i, f, g, o) and cell state `c` `[B, H]` → `(h', c')`.
+    ///
+    /// Derivative: `∂c'/∂c = σ(f)`; `∂h'/∂c' = σ(o)(1 − tanh²c')`; gate
+    /// derivatives `σ' = σ(1−σ)`, `tanh' = 1 − tanh²`.
+    ///
+    /// # Panics
+    /// If `pre` is not `[B, 4H]` for `c` `[B, H]`.
+    #[track_caller]
+    pub fn lstm_gates(&mut self, pre: Var, c: Var) -> (Var, Var) {
+        self.lstm_impl("lstm_gates", pre, None, c)
+    }
+
+    /// [`Tape::lstm_gates`] with the pre-activation given as two terms
+    /// `gi + gh` (each `[B, 4H]`), summed inside the fused pass.
+    #[track_caller]
+    pub fn lstm_gates_split(&mut self, gi: Var, gh: Var, c: Var) -> (Var, Var) {
+        self.lstm_impl("lstm_gates_split", gi, Some(gh), c)
+    }
+
+    /// One LSTM step (PyTorch `LSTMCell`): x `[B, I]`, h, c `[B, H]`,
+    /// w_ih `[4H, I]`, w_hh `[4H, H]`, b_ih, b_hh `[4H]` → `(h', c')`.
+    ///
+    /// # Panics
+    /// On any shape mismatch (the message lists every shape).
+    #[allow(clippy::too_many_arguments)]
+    #[track_caller]
+    pub fn lstm_cell(
+        &mut self,
+        x: Var,
+        h: Var,
+        c: Var,
+        w_ih: Var,
+        w_hh: Var,
+        b_ih: Var,
+        b_hh: Var,
+    ) -> (Var, Var) {
+        self.check_cell("lstm_cell", 4, [x, h, w_ih, w_hh, b_ih, b_hh], Some(c));
+        let gi = self.linear(x, w_ih, Some(b_ih));
+        let gh = self.linear(h, w_hh, Some(b_hh));
+        self.lstm_impl("lstm_cell", gi, Some(gh), c)
+    }
+
+    /// GRU gates on precomputed `gi = x W_ihᵀ + b_ih`, `gh = h W_hhᵀ + b_hh`
+    /// (`[B, 3H]`, blocks r, z, n) and state `h` `[B, H]` → `h'` `[B, H]`.
+    /// The reset gate multiplies `gh_n` after its matmul and bias (spec §4.5).
+    ///
+    /// Derivative: `∂h'/∂h = z` (direct term); `∂h'/∂z = h − n`,
+    /// `∂h'/∂n = 1 − z`, `∂n_pre/∂r = gh_n`, `∂n_pre/∂gh_n = r`.
+    ///
+    /// # Panics
+    /// If `gi`, `gh` are not `[B, 3H]` for `h` `[B, H]`.
+    #[track_caller]
+    pub fn gru_gates(&mut self, gi: Var, gh: Var, h: Var) -> Var {
+        let (b, hs) = state_dims("gru_gates", self.shape(h));
+        for (name, v) in [("gi", gi), ("gh", gh)] {
+            assert_eq!(
+                self.shape(v),
+                &[b, 3 * hs],
+                "gru_gates: {name} {:?} does not fit h {:?} (need [B, 3H])",
+                self.shape(v),
+                self.shape(h)
+            );
+        }
+        let mut out = self.alloc(&[b, hs]);
+        let (giv, ghv, hv) = (self.value(gi), self.value(gh), self.value(h));
+        k::gru_fwd(out.data_mut(), giv.data(), ghv.data(), hv.data(), b, hs);
+        self.push(out, Op::Rnn(RnnOp::Gru { gi, gh, h }), &[gi, gh, h])
+    }
+
+    /// One GRU step (PyTorch `GRUCell`): x `[B, I]`, h `[B, H]`, w_ih `[3H, I]`,
+    /// w_hh `[3H, H]`, b_ih, b_hh `[3H]` → `h'`.
+    ///
+    /// # Panics
+    /// On any shape mismatch (the message lists every shape).
+    #[allow(clippy::too_many_arguments)]
+    #[track_caller]
+    pub fn gru_cell(&mut self, x: Var, h: Var, w_ih: Var, w_hh: Var, b_ih: Var, b_hh: Var) -> Var {
+        self.check_cell("gru_cell", 3, [x, h, w_ih, w_hh, b_ih, b_hh], None);
+        let gi = self.linear(x, w_ih, Some(b_ih));
+        let gh = self.linear(h, w_hh, Some(b_hh));
+        self.gru_gates(gi, gh, h)
+    }
+
+    #[track_caller]
+    fn lstm_impl(&mut self, op: &str, gi: Var, gh: Option<Var>, c: Var) -> (Var, Var) {
+        let (b, hs) = state_dims(op, self.shape(c));
+        for v in std::iter::once(gi).chain(gh) {
+            assert_eq!(
+                self.shape(v),
+                &[b, 4 * hs],
+                "{op}: pre-activation {:?} does not fit c {:?} (need [B, 4H])",
+                self.shape(v),
+                self.shape(c)
+            );
+        }
+        let (mut c_new, mut h_new) = (self.alloc(&[b, hs]), self.alloc(&[b, hs]));
+        {
+            let ghv = gh.map(|v| self.value(v).data());
+            let (giv, cv) = (self.value(gi).data(), self.value(c).data());
+            k::lstm_fwd(c_new.data_mut(), h_new.data_mut(), giv, ghv, cv, b, hs);
+        }
+        let mut parents = vec![gi];
+        parents.extend(gh);
+        parents.push(c);
+        let cv = self.push(c_new, Op::Rnn(RnnOp::LstmC { gi, gh, c }), &parents);
+        *parents.last_mut().expect("c is a parent") = cv;
+        let op = RnnOp::LstmH { gi, gh, c_new: cv };
+        let hv = self.push(h_new, Op::Rnn(op), &parents);
+        (hv, cv)
+    }
+
+    /// Shape check of a whole cell up front, so a mismatch names the cell and
+    /// every operand rather than failing inside one of its `linear`s.
+    #[track_caller]
+    fn check_cell(&self, op: &str, gates: usize, v: [Var; 6], c: Option<Var>) {
+        let s: Vec<&[usize]> = v.iter().map(|&x| self.shape(x)).collect();
+        let (x, h, w_ih, w_hh, b_ih, b_hh) = (s[0], s[1], s[2], s[3], s[4], s[5]);
+        let ok = x.len() == 2 && h.len() == 2 && x[0] == h[0] && {
+            let (i, hs) = (x[1], h[1]);
+            w_ih == [gates * hs, i]
+                && w_hh == [gates * hs, hs]
+                && b_ih == [gates * hs]
+                && b_hh == [gates * hs]
+                && c.is_none_or(|c| self.shape(c) == h)
+        };
+        assert!(
+            ok,
+            "{op}: shapes do not fit: x {x:?}, h {h:?}{}, w_ih {w_ih:?}, w_hh {w_hh:?}, \
+             b_ih {b_ih:?}, b_hh {b_hh:?} (need x [B, I], h [B, H], w_ih [{gates}H, I], \
+             w_hh [{gates}H, H], biases [{gates}H])",
+            c.map(|c| format!(", c {:?}", self.shape(c)))
+                .unwrap_or_default()
+        );
+    }
+}
+
+#[track_caller]
+fn state_dims(op: &str, shape: &[usize]) -> (usize, usize) {
+    assert_eq!(shape.len(), 2, "{op}: state must be [B, H], got {shape:?}");
+    (shape[0], shape[1])
+}
+
+pub(crate) fn backward(ctx: &mut BackwardCtx, _out: Var, op: &RnnOp, g: &Tensor) {
+    match *op {
+        RnnOp::LstmC { gi, gh, c } => backward_lstm_c(ctx, g, gi, gh, c),
+        RnnOp::LstmH { gi, gh, c_new } => backward_lstm_h(ctx, g, gi, gh, c_new),
+        RnnOp::Gru { gi, gh, h } => backward_gru(ctx, g, gi, gh, h),
+    }
+}
+
+/// Add a gradient of some gate blocks (`[B, w]`) into columns `off..off+w`
+/// of every pre-activation parent.
+fn scatter_pre(ctx: &mut BackwardCtx, src: Tensor, pre: [Option<Var>; 2], off: usize) {
+    let w = src.shape()[1];
+    for p in pre.into_iter().flatten() {
+        let cols = ctx.value(p).shape()[1];
+        if let Some(d) = ctx.grad_mut(p) {
+            k::add_cols(d, cols, off, src.data(), w);
+        }
+    }
+    ctx.recycle(src);
+}
+
+fn backward_lstm_c(ctx: &mut BackwardCtx, g: &Tensor, gi: Var, gh: Option<Var>, c: Var) {
+    let (b, hs) = (g.shape()[0], g.shape()[1]);
+    let (giv, cv) = (ctx.value(gi).data(), ctx.value(c).data());
+    let ghv = gh.map(|v| ctx.value(v).data());
+    let mut d_ifg = ctx.alloc(&[b, 3 * hs]);
+    let dc = ctx.grad_mut(c);
+    k::lstm_bwd_c(d_ifg.data_mut(), dc, g.data(), giv, ghv, cv, b, hs);
+    scatter_pre(ctx, d_ifg, [Some(gi), gh], 0);
+}
+
+fn backward_lstm_h(ctx: &mut BackwardCtx, g: &Tensor, gi: Var, gh: Option<Var>, c_new: Var) {
+    let (b, hs) = (g.shape()[0], g.shape()[1]);
+    let (giv, cn) = (ctx.value(gi).data(), ctx.value(c_new).data());
+    let ghv = gh.map(|v| ctx.value(v).data());
+    let mut d_o = ctx.alloc(&[b, hs]);
+    let dcn = ctx.grad_mut(c_new);
+    k::lstm_bwd_h(d_o.data_mut(), dcn, g.data(), giv, ghv, cn, b, hs);
+    scatter_pre(ctx, d_o, [Some(gi), gh], 3 * hs);
+}
+
+fn backward_gru(ctx: &mut BackwardCtx, g: &Tensor, gi: Var, gh: Var, h: Var) {
+    let (b, hs) = (g.shape()[0], g.shape()[1]);
+    let (giv, ghv, hv) = (ctx.value(gi), ctx.value(gh), ctx.value(h));
+    let (mut dgi, mut dgh) = (ctx.alloc(giv.shape()), ctx.alloc(ghv.shape()));
+    let dh = ctx.grad_mut(h);
+    k::gru_bwd(
+        dgi.data_mut(),
+        dgh.data_mut(),
+        dh,
+        g.data(),
+        giv.data(),
+        ghv.data(),
+        hv.data(),
+        b,
+        hs,
+    );
+    ctx.accumulate(gi, dgi);
+    ctx.accumulate(gh, dgh);
 }
