@@ -1,0 +1,485 @@
+//! Run configuration: one serde struct with a doc line per field (cleanrl's
+//! `Args`), defaults equal to the paper's R2D2 setup (spec §3.1–3.2), loaded
+//! from a TOML preset and overridden by `--set a.b=value`, written back into
+//! the run folder.
+//!
+//! Loading merges the file and the overrides into the TOML tree of the
+//! defaults and deserialises it with unknown fields denied, so a misspelt key
+//! is an error naming it; [`Config::validate`] then checks ranges and the
+//! relations between fields (burn-in < unroll, n-step < training window, ...).
+//!
+//! To add a field: add it with a doc comment and a default here, check its
+//! range in `validate`, and mention it in the preset files under `configs/`.
+
+use anyhow::{anyhow, bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Everything a training run reads.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// Master seed; every RNG stream is derived from it by name.
+    pub seed: u64,
+    /// Observation budget summed over actors (the paper: 200 000).
+    pub budget_obs: u64,
+    pub env: EnvConfig,
+    pub r2d2: R2d2Config,
+    pub net: NetConfig,
+    pub feedback: FeedbackConfig,
+    pub log: LogConfig,
+}
+
+/// Environment and wrappers (spec §1).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvConfig {
+    /// Number of synchronous actors / envs.
+    pub num_actors: usize,
+    /// Episode step limit, treated as terminal.
+    pub max_steps: u32,
+    /// Observation side in pixels: 56 (the code) or 64 (the paper's text, bilinear resize).
+    pub obs_size: usize,
+    /// Bug-compat: overwrite the goal's last word with EoS, as the original runs did.
+    pub truncate_last_goal_word: bool,
+}
+
+/// How the target network follows the online one.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum TargetUpdate {
+    /// θ̄ ← (1 − τ)θ̄ + τθ after every update (the original code).
+    Polyak,
+    /// Hard copy every `hard_update_interval` updates (the paper's text).
+    Hard,
+}
+
+/// Importance-sampling weight formula.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum IsWeights {
+    /// `(N · p_i)^(−β)` with the stored priority p_i (the original code).
+    Original,
+    /// Textbook PER: `(N · P(i))^(−β) / max_j w_j`.
+    Normalised,
+}
+
+/// R2D2 hyper-parameters (spec §3.1).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct R2d2Config {
+    /// Sequence length stored in replay.
+    pub unroll: usize,
+    /// Overlap between consecutive sequences of one actor.
+    pub overlap: usize,
+    /// Steps run without gradient to warm the recurrent state (0 = no burn-in ablation).
+    pub burn_in: usize,
+    /// n of the n-step target.
+    pub n_step: usize,
+    pub discount: f64,
+    /// Replay capacity in observations (sequences = capacity / (unroll − overlap)).
+    pub replay_capacity_obs: usize,
+    /// Learning starts once this many transitions were handled and stored.
+    pub min_replay_obs: usize,
+    /// Sequences per learner update.
+    pub batch_size: usize,
+    /// Learner updates per cycle.
+    pub updates_per_cycle: usize,
+    /// Finished episodes (all actors) per cycle.
+    pub episodes_per_cycle: usize,
+    pub learning_rate: f64,
+    pub adam_eps: f64,
+    pub adam_beta1: f64,
+    pub adam_beta2: f64,
+    /// Global gradient-norm clip.
+    pub grad_clip_norm: f64,
+    pub target_update: TargetUpdate,
+    /// τ of the Polyak update.
+    pub polyak_tau: f64,
+    /// Updates between hard copies (`target_update = "hard"`).
+    pub hard_update_interval: usize,
+    /// α.
+    pub priority_exponent: f64,
+    /// β (constant).
+    pub is_exponent: f64,
+    /// η: mix of max and mean |δ|.
+    pub priority_eta: f64,
+    pub is_weights: IsWeights,
+    /// Decay constant (env steps) of the per-actor ε schedule.
+    pub epsilon_decay_steps: f64,
+}
+
+/// Network sizes (spec §4.2).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct NetConfig {
+    /// Goal token embedding width.
+    pub goal_embed: usize,
+    /// Goal GRU hidden size.
+    pub goal_hidden: usize,
+    /// Width of the goal encoding fed to FiLM.
+    pub goal_out: usize,
+    /// Encoder channels of the three stride-2 convs.
+    pub encoder_channels: [usize; 3],
+    /// Channels inside the FiLM blocks.
+    pub film_channels: usize,
+    /// Number of FiLM blocks.
+    pub film_blocks: usize,
+    /// Widths of the MLP after FiLM.
+    pub mlp: Vec<usize>,
+    /// Previous-action embedding width.
+    pub action_embed: usize,
+    /// LSTM core hidden size.
+    pub lstm_hidden: usize,
+}
+
+/// Rewards stored for learning (spec §3.2).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct FeedbackConfig {
+    /// Feedback on every non-success step.
+    pub failure: f32,
+    /// Feedback on the success step (before shaping).
+    pub success: f32,
+    /// Multiply the success feedback by (1 − t/max_steps).
+    pub length_shaping: bool,
+}
+
+/// Logging, evaluation and checkpoints.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct LogConfig {
+    /// Finished training episodes per success-ratio block (the paper's metric).
+    pub block_episodes: usize,
+    /// Observations between greedy evaluations (0 = only at the end).
+    pub eval_every_obs: u64,
+    /// Fresh episodes per greedy evaluation.
+    pub eval_episodes: usize,
+    /// Observations between checkpoints (0 = only at the end).
+    pub checkpoint_every_obs: u64,
+    /// Write a TensorBoard event file.
+    pub tensorboard: bool,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            seed: 10,
+            budget_obs: 200_000,
+            env: EnvConfig::default(),
+            r2d2: R2d2Config::default(),
+            net: NetConfig::default(),
+            feedback: FeedbackConfig::default(),
+            log: LogConfig::default(),
+        }
+    }
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        Self {
+            num_actors: 32,
+            max_steps: 40,
+            obs_size: 56,
+            truncate_last_goal_word: false,
+        }
+    }
+}
+
+impl Default for R2d2Config {
+    fn default() -> Self {
+        Self {
+            unroll: 20,
+            overlap: 10,
+            burn_in: 10,
+            n_step: 3,
+            discount: 0.98,
+            replay_capacity_obs: 10_000,
+            min_replay_obs: 5_000,
+            batch_size: 64,
+            updates_per_cycle: 40,
+            episodes_per_cycle: 16,
+            learning_rate: 6.25e-5,
+            adam_eps: 1e-12,
+            adam_beta1: 0.9,
+            adam_beta2: 0.999,
+            grad_clip_norm: 0.5,
+            target_update: TargetUpdate::Polyak,
+            polyak_tau: 4e-4,
+            hard_update_interval: 2_500,
+            priority_exponent: 0.9,
+            is_exponent: 0.6,
+            priority_eta: 0.9,
+            is_weights: IsWeights::Original,
+            epsilon_decay_steps: 10_000.0,
+        }
+    }
+}
+
+impl Default for NetConfig {
+    fn default() -> Self {
+        Self {
+            goal_embed: 256,
+            goal_hidden: 1024,
+            goal_out: 256,
+            encoder_channels: [32, 32, 64],
+            film_channels: 64,
+            film_blocks: 2,
+            mlp: vec![256, 128, 64],
+            action_embed: 256,
+            lstm_hidden: 1024,
+        }
+    }
+}
+
+impl Default for FeedbackConfig {
+    fn default() -> Self {
+        Self {
+            failure: -1.0,
+            success: 1.0,
+            length_shaping: true,
+        }
+    }
+}
+
+impl Default for LogConfig {
+    fn default() -> Self {
+        Self {
+            block_episodes: 256,
+            eval_every_obs: 50_000,
+            eval_episodes: 256,
+            checkpoint_every_obs: 50_000,
+            tensorboard: true,
+        }
+    }
+}
+
+/// Parse the right-hand side of `--set key=value`: a TOML value if it parses
+/// as one (`3`, `1e-4`, `true`, `"x"`, `[1, 2]`), else a bare string.
+fn parse_value(raw: &str) -> toml::Value {
+    let doc = format!("v = {raw}");
+    match doc.parse::<toml::Table>() {
+        Ok(mut t) => t
+            .remove("v")
+            .unwrap_or_else(|| toml::Value::String(raw.into())),
+        Err(_) => toml::Value::String(raw.to_string()),
+    }
+}
+
+/// Merge `src` into `dst`; keys absent from `dst` are errors naming the dotted path.
+fn merge(dst: &mut toml::Table, src: &toml::Table, prefix: &str, origin: &str) -> Result<()> {
+    for (k, v) in src {
+        let path = if prefix.is_empty() {
+            k.clone()
+        } else {
+            format!("{prefix}.{k}")
+        };
+        match (dst.get_mut(k), v) {
+            (None, _) => bail!("{origin}: unknown config key `{path}`"),
+            (Some(toml::Value::Table(d)), toml::Value::Table(s)) => merge(d, s, &path, origin)?,
+            (Some(toml::Value::Table(_)), _) => {
+                bail!("{origin}: `{path}` is a section, not a value")
+            }
+            (Some(slot), v) => *slot = v.clone(),
+        }
+    }
+    Ok(())
+}
+
+impl Config {
+    /// Defaults, then the file (if any), then each `key=value` override; then
+    /// [`Config::validate`].
+    ///
+    /// # Errors
+    /// A missing or malformed file, an unknown key, a value of the wrong type
+    /// or out of range — each message names the file or key.
+    pub fn load(file: Option<&Path>, sets: &[String]) -> Result<Self> {
+        let mut tree = toml::Table::try_from(Config::default()).context("serialising defaults")?;
+        if let Some(path) = file {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read config file {}", path.display()))?;
+            let t: toml::Table = text
+                .parse()
+                .with_context(|| format!("config file {} is not valid TOML", path.display()))?;
+            merge(&mut tree, &t, "", &path.display().to_string())?;
+        }
+        for s in sets {
+            let (key, raw) = s
+                .split_once('=')
+                .ok_or_else(|| anyhow!("--set `{s}`: expected key=value"))?;
+            // Build the nested table {a: {b: value}} for key a.b.
+            let parts: Vec<&str> = key.trim().split('.').collect();
+            let mut v = parse_value(raw.trim());
+            for p in parts[1..].iter().rev() {
+                let mut inner = toml::Table::new();
+                inner.insert(p.to_string(), v);
+                v = toml::Value::Table(inner);
+            }
+            let mut t = toml::Table::new();
+            t.insert(parts[0].to_string(), v);
+            merge(&mut tree, &t, "", &format!("--set {s}"))?;
+        }
+        let cfg: Config = toml::Value::Table(tree)
+            .try_into()
+            .map_err(|e: toml::de::Error| anyhow!("invalid config: {}", e.message()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Check ranges and relations between fields.
+    ///
+    /// # Errors
+    /// The first violated rule, naming the key(s).
+    pub fn validate(&self) -> Result<()> {
+        let r = &self.r2d2;
+        let checks: Vec<(bool, String)> = vec![
+            (self.budget_obs > 0, "budget_obs must be > 0".into()),
+            (self.env.num_actors > 0, "env.num_actors must be > 0".into()),
+            (self.env.max_steps > 0, "env.max_steps must be > 0".into()),
+            (
+                self.env.obs_size == 56 || self.env.obs_size == 64,
+                format!("env.obs_size must be 56 or 64, got {}", self.env.obs_size),
+            ),
+            (r.batch_size > 0, "r2d2.batch_size must be > 0".into()),
+            (r.unroll > 0, "r2d2.unroll must be > 0".into()),
+            (
+                r.overlap < r.unroll,
+                format!(
+                    "r2d2.overlap ({}) must be < r2d2.unroll ({})",
+                    r.overlap, r.unroll
+                ),
+            ),
+            (
+                r.burn_in < r.unroll,
+                format!(
+                    "r2d2.burn_in ({}) must be < r2d2.unroll ({})",
+                    r.burn_in, r.unroll
+                ),
+            ),
+            (
+                r.n_step >= 1 && r.n_step < r.unroll - r.burn_in.min(r.unroll),
+                format!(
+                    "r2d2.n_step ({}) must be >= 1 and < the training window unroll - burn_in ({})",
+                    r.n_step,
+                    r.unroll.saturating_sub(r.burn_in)
+                ),
+            ),
+            (
+                (0.0..=1.0).contains(&r.discount),
+                format!("r2d2.discount must be in [0, 1], got {}", r.discount),
+            ),
+            (
+                r.replay_capacity_obs >= r.unroll - r.overlap,
+                "r2d2.replay_capacity_obs must hold at least one sequence".into(),
+            ),
+            (
+                r.episodes_per_cycle > 0,
+                "r2d2.episodes_per_cycle must be > 0".into(),
+            ),
+            (
+                r.learning_rate > 0.0 && r.learning_rate.is_finite(),
+                format!("r2d2.learning_rate must be > 0, got {}", r.learning_rate),
+            ),
+            (r.adam_eps > 0.0, "r2d2.adam_eps must be > 0".into()),
+            (
+                (0.0..1.0).contains(&r.adam_beta1) && (0.0..1.0).contains(&r.adam_beta2),
+                "r2d2.adam_beta1 and adam_beta2 must be in [0, 1)".into(),
+            ),
+            (
+                r.grad_clip_norm > 0.0,
+                "r2d2.grad_clip_norm must be > 0".into(),
+            ),
+            (
+                r.polyak_tau > 0.0 && r.polyak_tau <= 1.0,
+                format!("r2d2.polyak_tau must be in (0, 1], got {}", r.polyak_tau),
+            ),
+            (
+                r.hard_update_interval > 0,
+                "r2d2.hard_update_interval must be > 0".into(),
+            ),
+            (
+                (0.0..=1.0).contains(&r.priority_eta),
+                "r2d2.priority_eta must be in [0, 1]".into(),
+            ),
+            (
+                r.priority_exponent >= 0.0,
+                "r2d2.priority_exponent must be >= 0".into(),
+            ),
+            (r.is_exponent >= 0.0, "r2d2.is_exponent must be >= 0".into()),
+            (
+                r.epsilon_decay_steps > 0.0,
+                "r2d2.epsilon_decay_steps must be > 0".into(),
+            ),
+            (
+                self.net.mlp.iter().all(|&w| w > 0) && !self.net.mlp.is_empty(),
+                "net.mlp widths must be > 0".into(),
+            ),
+            (
+                self.log.block_episodes > 0,
+                "log.block_episodes must be > 0".into(),
+            ),
+            (
+                self.log.eval_episodes > 0,
+                "log.eval_episodes must be > 0".into(),
+            ),
+        ];
+        for (ok, msg) in checks {
+            if !ok {
+                bail!("invalid config: {msg}");
+            }
+        }
+        Ok(())
+    }
+
+    /// The config as TOML text (written into the run folder).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("a Config always serialises")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sets(v: &[&str]) -> Vec<String> {
+        v.iter().map(|s| s.to_string()).collect()
+    }
+
+    #[test]
+    fn defaults_are_the_paper_values_and_valid() {
+        let c = Config::load(None, &[]).unwrap();
+        assert_eq!(c, Config::default());
+        assert_eq!(c.r2d2.batch_size, 64);
+        assert_eq!(c.r2d2.learning_rate, 6.25e-5);
+        assert_eq!(c.budget_obs, 200_000);
+    }
+
+    #[test]
+    fn overrides_apply_and_round_trip() {
+        let c = Config::load(
+            None,
+            &sets(&["r2d2.batch_size=8", "seed=3", "r2d2.target_update=hard"]),
+        )
+        .unwrap();
+        assert_eq!(c.r2d2.batch_size, 8);
+        assert_eq!(c.seed, 3);
+        assert_eq!(c.r2d2.target_update, TargetUpdate::Hard);
+        let back: Config = toml::from_str(&c.to_toml()).unwrap();
+        assert_eq!(back, c);
+    }
+
+    #[test]
+    fn bad_input_names_the_problem() {
+        let err = |s: &[&str]| Config::load(None, &sets(s)).unwrap_err().to_string();
+        assert!(err(&["r2d2.batchsize=8"]).contains("unknown config key `r2d2.batchsize`"));
+        assert!(err(&["r2d2.batch_size=0"]).contains("r2d2.batch_size must be > 0"));
+        assert!(err(&["budget_obs=0"]).contains("budget_obs"));
+        assert!(err(&["r2d2.burn_in=20"]).contains("burn_in"));
+        assert!(err(&["r2d2.n_step=10"]).contains("n_step"));
+        assert!(err(&["r2d2.batch_size=x"]).contains("invalid config"));
+        assert!(err(&["r2d2=3"]).contains("is a section"));
+        assert!(err(&["seed"]).contains("expected key=value"));
+        let missing = Config::load(Some(Path::new("/nonexistent/x.toml")), &[]).unwrap_err();
+        assert!(format!("{missing:#}").contains("/nonexistent/x.toml"));
+    }
+}
