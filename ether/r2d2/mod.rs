@@ -6,5 +6,7 @@
 //! gradient on plain arrays), `epsilon.rs` (per-actor exploration).
 
 pub mod epsilon;
+pub mod feedback;
 pub mod loss;
+pub mod replay;
 pub mod sum_tree;
