@@ -23,30 +23,30 @@ fn positive(shape: &[usize], seed: u64) -> Tensor {
     Tensor::uniform(shape, 0.5, 2.0, &mut ChaCha8Rng::seed_from_u64(seed))
 }
 
-fn gradcheck<F>(what: &str, inputs: &[Tensor], f: F)
+fn gradcheck<F>(what: &str, inputs: impl Into<Vec<Tensor>>, f: F)
 where
     F: Fn(&mut Tape, &Params, &[Var]) -> Var,
 {
-    check(&Params::new(), inputs, f, &CheckOptions::default()).assert_ok(what);
+    check(&Params::new(), &inputs.into(), f, &CheckOptions::default()).assert_ok(what);
 }
 
 #[test]
 fn same_shape_binary_ops() {
     let a = rnd(&[3, 5], 1);
     let b = away_from_zero(&[3, 5], 2);
-    gradcheck("add", &[a.clone(), b.clone()], |t, _, v| t.add(v[0], v[1]));
-    gradcheck("sub", &[a.clone(), b.clone()], |t, _, v| t.sub(v[0], v[1]));
-    gradcheck("mul", &[a.clone(), b.clone()], |t, _, v| t.mul(v[0], v[1]));
-    gradcheck("div", &[a.clone(), b.clone()], |t, _, v| t.div(v[0], v[1]));
+    gradcheck("add", [a.clone(), b.clone()], |t, _, v| t.add(v[0], v[1]));
+    gradcheck("sub", [a.clone(), b.clone()], |t, _, v| t.sub(v[0], v[1]));
+    gradcheck("mul", [a.clone(), b.clone()], |t, _, v| t.mul(v[0], v[1]));
+    gradcheck("div", [a.clone(), b.clone()], |t, _, v| t.div(v[0], v[1]));
     // One Var on both sides: both contributions land in one slot.
-    gradcheck("mul same-var", &[a.clone()], |t, _, v| t.mul(v[0], v[0]));
-    gradcheck("div same-var-chain", &[b.clone()], |t, _, v| {
+    gradcheck("mul same-var", [a.clone()], |t, _, v| t.mul(v[0], v[0]));
+    gradcheck("div same-var-chain", [b.clone()], |t, _, v| {
         let s = t.add(v[0], v[0]);
         t.div(s, v[0])
     });
     // A constant operand gets no gradient but must not break the other side.
     let c = b.clone();
-    gradcheck("mul const-rhs", &[a], move |t, _, v| {
+    gradcheck("mul const-rhs", [a], move |t, _, v| {
         let k = t.input(c.clone());
         t.mul(v[0], k)
     });
@@ -68,16 +68,16 @@ fn broadcast_binary_ops_over_every_broadcast_pattern() {
         let b = away_from_zero(sb, 20 + i as u64);
         let ins = [a, b];
         let case = format!("{sa:?}+{sb:?}");
-        gradcheck(&format!("broadcast_add {case}"), &ins, |t, _, v| {
+        gradcheck(&format!("broadcast_add {case}"), ins.clone(), |t, _, v| {
             t.broadcast_add(v[0], v[1])
         });
-        gradcheck(&format!("broadcast_sub {case}"), &ins, |t, _, v| {
+        gradcheck(&format!("broadcast_sub {case}"), ins.clone(), |t, _, v| {
             t.broadcast_sub(v[0], v[1])
         });
-        gradcheck(&format!("broadcast_mul {case}"), &ins, |t, _, v| {
+        gradcheck(&format!("broadcast_mul {case}"), ins.clone(), |t, _, v| {
             t.broadcast_mul(v[0], v[1])
         });
-        gradcheck(&format!("broadcast_div {case}"), &ins, |t, _, v| {
+        gradcheck(&format!("broadcast_div {case}"), ins.clone(), |t, _, v| {
             t.broadcast_div(v[0], v[1])
         });
     }
@@ -100,25 +100,23 @@ fn unary_ops() {
     let x = rnd(&[3, 7], 40);
     let k = away_from_zero(&[3, 7], 41);
     let p = positive(&[3, 7], 42);
-    gradcheck("neg", &[x.clone()], |t, _, v| t.neg(v[0]));
-    gradcheck("scale", &[x.clone()], |t, _, v| t.scale(v[0], -2.5));
-    gradcheck("add_scalar", &[x.clone()], |t, _, v| {
-        t.add_scalar(v[0], 0.7)
-    });
-    gradcheck("relu", &[k], |t, _, v| t.relu(v[0]));
-    gradcheck("sigmoid", &[x.clone()], |t, _, v| t.sigmoid(v[0]));
-    gradcheck("tanh", &[x.clone()], |t, _, v| t.tanh(v[0]));
-    gradcheck("exp", &[x.clone()], |t, _, v| t.exp(v[0]));
-    gradcheck("log", &[p.clone()], |t, _, v| t.log(v[0]));
-    gradcheck("softplus", &[x.clone()], |t, _, v| t.softplus(v[0]));
-    gradcheck("square", &[x.clone()], |t, _, v| t.square(v[0]));
-    gradcheck("sqrt", &[p], |t, _, v| t.sqrt(v[0]));
+    gradcheck("neg", [x.clone()], |t, _, v| t.neg(v[0]));
+    gradcheck("scale", [x.clone()], |t, _, v| t.scale(v[0], -2.5));
+    gradcheck("add_scalar", [x.clone()], |t, _, v| t.add_scalar(v[0], 0.7));
+    gradcheck("relu", [k], |t, _, v| t.relu(v[0]));
+    gradcheck("sigmoid", [x.clone()], |t, _, v| t.sigmoid(v[0]));
+    gradcheck("tanh", [x.clone()], |t, _, v| t.tanh(v[0]));
+    gradcheck("exp", [x.clone()], |t, _, v| t.exp(v[0]));
+    gradcheck("log", [p.clone()], |t, _, v| t.log(v[0]));
+    gradcheck("softplus", [x.clone()], |t, _, v| t.softplus(v[0]));
+    gradcheck("square", [x.clone()], |t, _, v| t.square(v[0]));
+    gradcheck("sqrt", [p], |t, _, v| t.sqrt(v[0]));
     // Large-magnitude inputs for the saturating functions (stability).
     let big = Tensor::from_vec(&[6], vec![-30.0, -12.0, -3.0, 3.0, 12.0, 30.0]);
-    gradcheck("softplus saturated", &[big.clone()], |t, _, v| {
+    gradcheck("softplus saturated", [big.clone()], |t, _, v| {
         t.softplus(v[0])
     });
-    gradcheck("sigmoid saturated", &[big], |t, _, v| t.sigmoid(v[0]));
+    gradcheck("sigmoid saturated", [big], |t, _, v| t.sigmoid(v[0]));
 }
 
 #[test]

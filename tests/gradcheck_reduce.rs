@@ -19,20 +19,20 @@ fn distinct(shape: &[usize], seed: u64) -> Tensor {
     Tensor::from_vec(shape, v)
 }
 
-fn gradcheck<F>(what: &str, inputs: &[Tensor], f: F)
+fn gradcheck<F>(what: &str, inputs: impl Into<Vec<Tensor>>, f: F)
 where
     F: Fn(&mut Tape, &Params, &[Var]) -> Var,
 {
-    check(&Params::new(), inputs, f, &CheckOptions::default()).assert_ok(what);
+    check(&Params::new(), &inputs.into(), f, &CheckOptions::default()).assert_ok(what);
 }
 
 #[test]
 fn sum_and_mean_over_everything() {
     let x = rnd(&[3, 4, 2], 1);
-    gradcheck("sum_all", &[x.clone()], |t, _, v| t.sum_all(v[0]));
-    gradcheck("mean_all", &[x.clone()], |t, _, v| t.mean_all(v[0]));
+    gradcheck("sum_all", [x.clone()], |t, _, v| t.sum_all(v[0]));
+    gradcheck("mean_all", [x.clone()], |t, _, v| t.mean_all(v[0]));
     // A scalar output feeding further ops (shape []).
-    gradcheck("mean_all chained", &[x], |t, _, v| {
+    gradcheck("mean_all chained", [x], |t, _, v| {
         let m = t.mean_all(v[0]);
         t.square(m)
     });
@@ -45,13 +45,13 @@ fn sum_mean_max_over_each_axis() {
     for axis in 0..3 {
         for keepdim in [false, true] {
             let case = format!("axis={axis} keepdim={keepdim}");
-            gradcheck(&format!("sum_dim {case}"), &[x.clone()], |t, _, v| {
+            gradcheck(&format!("sum_dim {case}"), [x.clone()], |t, _, v| {
                 t.sum_dim(v[0], axis, keepdim)
             });
-            gradcheck(&format!("mean_dim {case}"), &[x.clone()], |t, _, v| {
+            gradcheck(&format!("mean_dim {case}"), [x.clone()], |t, _, v| {
                 t.mean_dim(v[0], axis, keepdim)
             });
-            gradcheck(&format!("max_dim {case}"), &[d.clone()], |t, _, v| {
+            gradcheck(&format!("max_dim {case}"), [d.clone()], |t, _, v| {
                 t.max_dim(v[0], axis, keepdim)
             });
         }
@@ -86,22 +86,22 @@ fn max_dim_sends_gradient_to_the_first_argmax() {
 fn softmax_family_over_each_axis() {
     let x = rnd(&[2, 3, 4], 5);
     for axis in 0..3 {
-        gradcheck(&format!("softmax axis={axis}"), &[x.clone()], |t, _, v| {
+        gradcheck(&format!("softmax axis={axis}"), [x.clone()], |t, _, v| {
             t.softmax(v[0], axis)
         });
         gradcheck(
             &format!("log_softmax axis={axis}"),
-            &[x.clone()],
+            [x.clone()],
             |t, _, v| t.log_softmax(v[0], axis),
         );
     }
     // A last axis long enough for the SIMD body plus a tail, with large logits.
     let mut y = rnd(&[2, 13], 6);
     y.data_mut()[3] += 40.0;
-    gradcheck("softmax long-row", &[y.clone()], |t, _, v| {
+    gradcheck("softmax long-row", [y.clone()], |t, _, v| {
         t.softmax(v[0], 1)
     });
-    gradcheck("log_softmax long-row", &[y], |t, _, v| {
+    gradcheck("log_softmax long-row", [y], |t, _, v| {
         t.log_softmax(v[0], 1)
     });
 }

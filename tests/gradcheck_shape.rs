@@ -12,22 +12,22 @@ fn rnd(shape: &[usize], seed: u64) -> Tensor {
     Tensor::uniform(shape, -1.0, 1.0, &mut ChaCha8Rng::seed_from_u64(seed))
 }
 
-fn gradcheck<F>(what: &str, inputs: &[Tensor], f: F)
+fn gradcheck<F>(what: &str, inputs: impl Into<Vec<Tensor>>, f: F)
 where
     F: Fn(&mut Tape, &Params, &[Var]) -> Var,
 {
-    check(&Params::new(), inputs, f, &CheckOptions::default()).assert_ok(what);
+    check(&Params::new(), &inputs.into(), f, &CheckOptions::default()).assert_ok(what);
 }
 
 #[test]
 fn reshape_and_permute() {
     let x = rnd(&[2, 3, 4], 1);
-    gradcheck("reshape", &[x.clone()], |t, _, v| t.reshape(v[0], &[4, 6]));
-    gradcheck("reshape to-scalar-like", &[rnd(&[1, 1], 2)], |t, _, v| {
+    gradcheck("reshape", [x.clone()], |t, _, v| t.reshape(v[0], &[4, 6]));
+    gradcheck("reshape to-scalar-like", [rnd(&[1, 1], 2)], |t, _, v| {
         t.reshape(v[0], &[])
     });
     for axes in [[2, 0, 1], [1, 0, 2], [0, 2, 1], [2, 1, 0]] {
-        gradcheck(&format!("permute {axes:?}"), &[x.clone()], |t, _, v| {
+        gradcheck(&format!("permute {axes:?}"), [x.clone()], |t, _, v| {
             t.permute(v[0], &axes)
         });
     }
@@ -36,20 +36,20 @@ fn reshape_and_permute() {
 #[test]
 fn concat_and_narrow() {
     let parts = [rnd(&[2, 1, 3], 3), rnd(&[2, 4, 3], 4), rnd(&[2, 2, 3], 5)];
-    gradcheck("concat axis=1", &parts, |t, _, v| t.concat(v, 1));
+    gradcheck("concat axis=1", parts.clone(), |t, _, v| t.concat(v, 1));
     let parts0 = [rnd(&[1, 3], 6), rnd(&[2, 3], 7)];
-    gradcheck("concat axis=0", &parts0, |t, _, v| t.concat(v, 0));
+    gradcheck("concat axis=0", parts0.clone(), |t, _, v| t.concat(v, 0));
     let parts2 = [rnd(&[2, 3], 8), rnd(&[2, 2], 9)];
-    gradcheck("concat axis=last", &parts2, |t, _, v| t.concat(v, 1));
+    gradcheck("concat axis=last", parts2.clone(), |t, _, v| t.concat(v, 1));
     // The same Var twice: both slices accumulate into one gradient.
-    gradcheck("concat same-var", &[rnd(&[2, 3], 10)], |t, _, v| {
+    gradcheck("concat same-var", [rnd(&[2, 3], 10)], |t, _, v| {
         t.concat(&[v[0], v[0]], 0)
     });
     let x = rnd(&[3, 5, 2], 11);
     for (axis, start, len) in [(0, 1, 2), (1, 2, 3), (2, 1, 1), (1, 0, 5)] {
         gradcheck(
             &format!("narrow axis={axis} {start}+{len}"),
-            &[x.clone()],
+            [x.clone()],
             move |t, _, v| t.narrow(v[0], axis, start, len),
         );
     }
@@ -58,24 +58,24 @@ fn concat_and_narrow() {
 #[test]
 fn index_select_and_gather_with_repeats() {
     let x = rnd(&[4, 3], 12);
-    gradcheck("index_select axis=0", &[x.clone()], |t, _, v| {
+    gradcheck("index_select axis=0", [x.clone()], |t, _, v| {
         t.index_select(v[0], 0, &[3, 0, 3, 3, 1])
     });
-    gradcheck("index_select axis=1", &[x.clone()], |t, _, v| {
+    gradcheck("index_select axis=1", [x.clone()], |t, _, v| {
         t.index_select(v[0], 1, &[2, 2, 0])
     });
     // Q-value style: one action per row, out [4, 1].
-    gradcheck("gather axis=1", &[x.clone()], |t, _, v| {
+    gradcheck("gather axis=1", [x.clone()], |t, _, v| {
         t.gather(v[0], 1, &[2, 0, 1, 1])
     });
-    gradcheck("gather axis=1 repeats", &[x.clone()], |t, _, v| {
+    gradcheck("gather axis=1 repeats", [x.clone()], |t, _, v| {
         t.gather(v[0], 1, &[2, 2, 0, 1, 1, 1, 0, 0])
     });
-    gradcheck("gather axis=0", &[x], |t, _, v| {
+    gradcheck("gather axis=0", [x], |t, _, v| {
         t.gather(v[0], 0, &[3, 0, 3, 1, 1, 2])
     });
     let y = rnd(&[2, 3, 4], 13);
-    gradcheck("gather axis=1 3d", &[y], |t, _, v| {
+    gradcheck("gather axis=1 3d", [y], |t, _, v| {
         t.gather(v[0], 1, &[0, 1, 2, 0, 2, 2, 1, 0])
     });
 }
@@ -84,10 +84,10 @@ fn index_select_and_gather_with_repeats() {
 fn embedding_with_and_without_padding() {
     let table = rnd(&[5, 3], 14);
     let ids = [4, 0, 2, 4, 1, 0];
-    gradcheck("embedding", &[table.clone()], |t, _, v| {
+    gradcheck("embedding", [table.clone()], |t, _, v| {
         t.embedding(v[0], &ids, None)
     });
-    gradcheck("embedding padding", &[table.clone()], |t, _, v| {
+    gradcheck("embedding padding", [table.clone()], |t, _, v| {
         t.embedding(v[0], &ids, Some(0))
     });
     let mut t = Tape::new();
@@ -114,11 +114,9 @@ fn broadcast_to_every_pattern() {
     .enumerate()
     {
         let x = rnd(&from, 20 + i as u64);
-        gradcheck(
-            &format!("broadcast_to {from:?}->{to:?}"),
-            &[x],
-            |t, _, v| t.broadcast_to(v[0], &to),
-        );
+        gradcheck(&format!("broadcast_to {from:?}->{to:?}"), [x], |t, _, v| {
+            t.broadcast_to(v[0], &to)
+        });
     }
 }
 

@@ -483,11 +483,7 @@ impl Broadcast {
 
     /// Number of runs.
     pub fn runs(&self) -> usize {
-        if self.run == 0 {
-            0
-        } else {
-            self.a_len / self.run
-        }
+        self.a_len.checked_div(self.run).unwrap_or(0)
     }
 
     /// Offset in `b` of the start of run `r`.
@@ -654,7 +650,15 @@ mod tests {
     fn unary_kernels_match_f64_reference() {
         let sig = |x: f64| 1.0 / (1.0 + (-x).exp());
         let sp = |x: f64| x.max(0.0) + (-x.abs()).exp().ln_1p();
-        let cases: [(&str, fn(&mut [f32], &[f32]), fn(f64) -> f64, f32, f32, f64); 11] = [
+        type Case = (
+            &'static str,
+            fn(&mut [f32], &[f32]),
+            fn(f64) -> f64,
+            f32,
+            f32,
+            f64,
+        );
+        let cases: [Case; 11] = [
             ("exp", exp, f64::exp, -80.0, 80.0, 3e-7),
             ("exp small", exp, f64::exp, -1.0, 1.0, 3e-7),
             ("log", log, f64::ln, 1e-3, 1e3, 3e-7),
@@ -715,8 +719,8 @@ mod tests {
             let b = rnd(n, 0.5, 2.0, 2);
             let g = rnd(n, -1.0, 1.0, 3);
             let mut d = vec![0.0; n];
-            type Fwd = fn(&mut [f32], &[f32], &[f32]);
-            let fwd: [(Fwd, fn(f32, f32) -> f32); 4] = [
+            type Fwd = (fn(&mut [f32], &[f32], &[f32]), fn(f32, f32) -> f32);
+            let fwd: [Fwd; 4] = [
                 (add, |x, y| x + y),
                 (sub, |x, y| x - y),
                 (mul, |x, y| x * y),
@@ -728,7 +732,7 @@ mod tests {
                     assert_eq!(d[i], f(a[i], b[i]));
                 }
             }
-            let acc: [(Fwd, fn(f32, f32) -> f32); 8] = [
+            let acc: [Fwd; 8] = [
                 (mul_acc, |x, y| x * y),
                 (div_acc, |x, y| x / y),
                 (relu_backward_acc, |g, x| if x > 0.0 { g } else { 0.0 }),

@@ -506,7 +506,7 @@ pub fn gather_shape(shape: &[usize], axis: usize, idx_len: usize) -> Vec<usize> 
     let (outer, _, inner) = split_at_axis(shape, axis);
     let rest = outer * inner;
     assert!(
-        rest > 0 && idx_len % rest == 0,
+        rest > 0 && idx_len.is_multiple_of(rest),
         "gather: {idx_len} indices do not fill the output of {shape:?} resized on axis {axis}"
     );
     let mut s = shape.to_vec();
@@ -566,7 +566,7 @@ pub fn embedding_into(
     ids: &[usize],
     padding: Option<usize>,
 ) {
-    let v = if d == 0 { 0 } else { table.len() / d };
+    let v = table.len().checked_div(d).unwrap_or(0);
     assert!(
         table.len() == v * d && dst.len() == ids.len() * d,
         "embedding: table of {} elements, row size {d}, {} ids, output of {}",
@@ -601,7 +601,7 @@ pub fn embedding_backward_acc(
         ids.len() * d,
         "embedding_backward: gradient length"
     );
-    let v = if d == 0 { 0 } else { dtable.len() / d };
+    let v = dtable.len().checked_div(d).unwrap_or(0);
     for (row, &id) in g.chunks_exact(d.max(1)).zip(ids) {
         assert!(
             id < v,
