@@ -1,6 +1,8 @@
 //! `ether` — the research system on top of the numerical core: the BabyAI
 //! PickupDist environment (`env`), and (as they land) the R2D2 agent, the
 //! referential game, hindsight relabelling and the ETHER agents.
+
 pub mod config;
+pub mod env;
 pub mod logging;
 pub mod r2d2;

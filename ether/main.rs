@@ -1,3 +1,46 @@
-fn main() {
-    println!("ether: under construction");
+//! The `ether` command line. Each area owns its subcommand enum and handler
+//! (`ether::env::cli` for `ether env ...`); this file only routes. To add a
+//! subcommand (`train`, `rg`, `cooccurrence`), add a [`Command`] variant and
+//! a line in `main`'s match, and drop it from [`NOT_YET`].
+
+use anyhow::Result;
+use clap::{CommandFactory, Parser, Subcommand};
+use ether::env::cli::EnvCmd;
+
+/// ETHER (Emergent Textual Hindsight Experience Replay), from scratch in Rust.
+#[derive(Debug, Parser)]
+#[command(name = "ether", version)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+/// Top-level subcommands.
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// The BabyAI PickupDist environment: fixture replay, episode pictures, speed.
+    #[command(subcommand)]
+    Env(EnvCmd),
+}
+
+/// Subcommands the paper needs that have not landed yet (shown honestly).
+const NOT_YET: &[&str] = &[
+    "train (R2D2 / HIGhER / ETHER agents)",
+    "rg (referential game)",
+    "cooccurrence",
+];
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Some(Command::Env(cmd)) => ether::env::cli::run(cmd),
+        None => {
+            Cli::command().print_help()?;
+            println!(
+                "\nstatus: only `env` is implemented; not implemented yet: {}.",
+                NOT_YET.join(", ")
+            );
+            Ok(())
+        }
+    }
 }
