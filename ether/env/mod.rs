@@ -8,18 +8,31 @@
 //! - [`level`]: [`PickupDist`] — step counter, verifier, reward, layouts.
 //! - [`view`]: egocentric 7 x 7 view with occlusion, symbolic encodings.
 //! - [`render`]: tiles, the tile atlas, RGB views and full frames.
+//! - [`generate`]: seeded random level generation (spec §4).
+//! - [`tokenizer`]: the 64-id goal vocabulary (ether-algorithms §2).
+//! - [`wrappers`]: the paper's wrappers ([`PaperEnv`]): 40-step limit,
+//!   one pickup, outcomes, frame stack, goal ids.
+//! - [`vec_env`]: [`VecEnv`], N wrapped envs in parallel with auto-reset.
+//! - [`expert`]: the privileged BFS expert (spec §10.2).
 //! - [`fixtures`]: the golden-fixture format and the replay checker.
 //! - [`cli`]: the `ether env ...` subcommands.
 pub mod cli;
+pub mod expert;
 pub mod fixtures;
+pub mod generate;
 pub mod level;
 pub mod mission;
 pub mod render;
+pub mod tokenizer;
+pub mod vec_env;
 pub mod view;
 pub mod world;
+pub mod wrappers;
 
 pub use level::{Layout, PickupDist, StepResult, MAX_STEPS};
 pub use mission::{Description, Mission, SelectBy};
 pub use render::TileAtlas;
+pub use vec_env::{VecEnv, VecStep};
 pub use view::View;
 pub use world::{Action, Color, Kind, Obj, Pos, World};
+pub use wrappers::{Outcome, PaperConfig, PaperEnv, Transition};
