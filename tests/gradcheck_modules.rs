@@ -9,6 +9,17 @@ use rand_chacha::ChaCha8Rng;
 
 /// The shared encoder E (spec §4.1): 3 × {conv 3×3 stride 2 pad 1, no bias →
 /// BN2d (train) → ReLU}, channels 12 → 32 → 32 → 64.
+/// How each block ends after its batch norm.
+#[derive(Clone, Copy, Debug)]
+enum Act {
+    /// `batch_norm_relu` (what the agents use).
+    FusedRelu,
+    /// `batch_norm` then `relu`.
+    Relu,
+    /// No ReLU: a smooth network.
+    Identity,
+}
+
 struct Encoder {
     layers: Vec<[ParamId; 5]>,
 }
@@ -39,8 +50,7 @@ impl Encoder {
         Self { layers }
     }
 
-    /// `relu = false` drops the ReLUs (conv → BN only), a smooth network.
-    fn forward(&self, t: &mut Tape, p: &Params, mut h: Var, relu: bool) -> Var {
+    fn forward(&self, t: &mut Tape, p: &Params, mut h: Var, act: Act) -> Var {
         for &[w, g, b, rm, rv] in &self.layers {
             let (wv, gv, bv) = (t.param(p, w), t.param(p, g), t.param(p, b));
             h = t.conv2d(h, wv, None, 2, 1);
@@ -48,17 +58,20 @@ impl Encoder {
                 running_mean: rm,
                 running_var: rv,
             };
-            h = if relu {
-                t.batch_norm_relu(h, gv, bv, mode, 1e-5)
-            } else {
-                t.batch_norm(h, gv, bv, mode, 1e-5)
+            h = match act {
+                Act::FusedRelu => t.batch_norm_relu(h, gv, bv, mode, 1e-5),
+                Act::Relu => {
+                    let z = t.batch_norm(h, gv, bv, mode, 1e-5);
+                    t.relu(z)
+                }
+                Act::Identity => t.batch_norm(h, gv, bv, mode, 1e-5),
             };
         }
         h
     }
 }
 
-fn encoder_check(relu: bool, eps: f32) -> autodiff::gradcheck::CheckReport {
+fn encoder_check(act: Act, eps: f32) -> autodiff::gradcheck::CheckReport {
     let mut rng = ChaCha8Rng::seed_from_u64(42);
     let mut params = Params::new();
     let enc = Encoder::new(&mut params, &mut rng);
@@ -66,7 +79,7 @@ fn encoder_check(relu: bool, eps: f32) -> autodiff::gradcheck::CheckReport {
     let images = Tensor::uniform(&[2, 12, 56, 56], 0.0, 1.0, &mut rng);
     let f = move |t: &mut Tape, p: &Params, _: &[Var]| {
         let x = t.input(images.clone());
-        let y = enc.forward(t, p, x, relu);
+        let y = enc.forward(t, p, x, act);
         assert_eq!(t.shape(y), &[2, 64, 7, 7]);
         y
     };
@@ -75,7 +88,7 @@ fn encoder_check(relu: bool, eps: f32) -> autodiff::gradcheck::CheckReport {
         ..CheckOptions::default()
     };
     let rep = check_directional(&params, &[], f, &opts);
-    eprintln!("encoder relu={relu} eps={eps}: {}", rep.worst);
+    eprintln!("encoder {act:?} eps={eps}: {}", rep.worst);
     rep
 }
 
@@ -89,13 +102,14 @@ fn encoder_check(relu: bool, eps: f32) -> autodiff::gradcheck::CheckReport {
 /// same network without ReLU passes at 1e-3, below).
 #[test]
 fn shared_encoder_directional_derivative() {
-    encoder_check(true, 1e-4).assert_ok("encoder directional");
+    encoder_check(Act::FusedRelu, 1e-4).assert_ok("encoder directional");
+    encoder_check(Act::Relu, 1e-4).assert_ok("encoder-composed directional");
 }
 
 /// The same conv → BN chain without the ReLUs, at the default step.
 #[test]
 fn shared_encoder_without_relu_directional_derivative() {
-    encoder_check(false, 1e-3).assert_ok("encoder-no-relu directional");
+    encoder_check(Act::Identity, 1e-3).assert_ok("encoder-no-relu directional");
 }
 
 /// Forward and every parameter gradient of the encoder are bit-identical on
@@ -114,7 +128,7 @@ fn encoder_is_bit_identical_across_thread_counts() {
         pool.install(|| {
             let mut t = Tape::new();
             let x = t.input(images.clone());
-            let y = enc.forward(&mut t, &params, x, true);
+            let y = enc.forward(&mut t, &params, x, Act::FusedRelu);
             let seed = Tensor::uniform(t.shape(y), -1.0, 1.0, &mut ChaCha8Rng::seed_from_u64(8));
             let out = t.value(y).clone();
             let grads = t.backward_with(y, seed);
@@ -133,4 +147,34 @@ fn encoder_is_bit_identical_across_thread_counts() {
         "every conv weight, gamma and beta has a gradient"
     );
     assert!(one == two, "encoder results depend on the thread count");
+}
+
+/// The encoder with `batch_norm_relu` against `batch_norm` + `relu`:
+/// forward and every parameter gradient agree to 1e-5 relative.
+#[test]
+fn encoder_fused_matches_composed() {
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let mut params = Params::new();
+    let enc = Encoder::new(&mut params, &mut rng);
+    let images = Tensor::uniform(&[2, 12, 56, 56], 0.0, 1.0, &mut rng);
+    let run = |act: Act| {
+        let mut t = Tape::new();
+        let x = t.input(images.clone());
+        let y = enc.forward(&mut t, &params, x, act);
+        let seed = Tensor::uniform(t.shape(y), -1.0, 1.0, &mut ChaCha8Rng::seed_from_u64(10));
+        let out = t.value(y).clone();
+        (out, t.backward_with(y, seed).params)
+    };
+    let (fused, composed) = (run(Act::FusedRelu), run(Act::Relu));
+    let close = |a: &Tensor, b: &Tensor, what: &str| {
+        for (u, v) in a.data().iter().zip(b.data()) {
+            let rel = (u - v).abs() / 1f32.max(u.abs()).max(v.abs());
+            assert!(rel < 1e-5, "encoder fused vs composed, {what}: {u} vs {v}");
+        }
+    };
+    close(&fused.0, &composed.0, "forward");
+    assert_eq!(fused.1.len(), composed.1.len());
+    for ((id, a), (_, b)) in fused.1.iter().zip(&composed.1) {
+        close(a, b, params.name(*id));
+    }
 }

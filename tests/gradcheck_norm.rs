@@ -92,8 +92,8 @@ fn batch_norm_relu_gradcheck() {
     );
 }
 
-/// Fused ReLU(BN(x)) against BN followed by ReLU applied by the chain rule
-/// (forward relu, backward seed masked by the output), in train and eval mode.
+/// Fused ReLU(BN(x)) against `batch_norm` followed by `relu`, forward and
+/// backward, in train and eval mode.
 #[test]
 fn batch_norm_relu_matches_composed() {
     let x = rnd(&[4, 3, 3, 3], 10, -1.0, 1.0);
@@ -116,24 +116,14 @@ fn batch_norm_relu_matches_composed() {
                 }
             };
             let seed = rnd(&[4, 3, 3, 3], 13, -1.0, 1.0);
-            let (y, grads) = if fused {
-                let y = t.batch_norm_relu(xv, gv, bv, mode, 1e-5);
-                let grads = t.backward_with(y, seed);
-                (t.value(y).clone(), grads)
+            let y = if fused {
+                t.batch_norm_relu(xv, gv, bv, mode, 1e-5)
             } else {
                 let z = t.batch_norm(xv, gv, bv, mode, 1e-5);
-                let zv = t.value(z).clone();
-                let y =
-                    Tensor::from_vec(zv.shape(), zv.data().iter().map(|v| v.max(0.0)).collect());
-                let masked = seed
-                    .data()
-                    .iter()
-                    .zip(zv.data())
-                    .map(|(&s, &z)| if z > 0.0 { s } else { 0.0 })
-                    .collect();
-                let grads = t.backward_with(z, Tensor::from_vec(zv.shape(), masked));
-                (y, grads)
+                t.relu(z)
             };
+            let grads = t.backward_with(y, seed);
+            let y = t.value(y).clone();
             let dx = grads.leaf(xv).expect("dx").clone();
             (y, dx, grads.param(g).cloned(), grads.param(b).cloned())
         };
