@@ -1,0 +1,334 @@
+//! Every fused op of the loss / rnn / random families against the same
+//! computation composed from primitive ops (linear, narrow, sigmoid, tanh,
+//! mul, add, log_softmax, gather, softmax, ...): forward values and the
+//! gradients of every input and parameter agree to 1e-5 relative
+//! (`|a − b| / max(1, |a|, |b|)`, the gradient checker's measure).
+//!
+//! Gradients are taken of a fixed random projection `Σ w ⊙ y` of the outputs,
+//! so every output element contributes.
+
+use autodiff::ops::random::gumbel_noise;
+use autodiff::{Gradients, ParamId, Params, Tape, Tensor, Var};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+const TOL: f64 = 1e-5;
+
+fn rnd(shape: &[usize], lo: f32, hi: f32, seed: u64) -> Tensor {
+    Tensor::uniform(shape, lo, hi, &mut ChaCha8Rng::seed_from_u64(seed))
+}
+
+/// Worst `|a − b| / max(1, |a|, |b|)` over two tensors of one shape.
+fn rel(a: &Tensor, b: &Tensor) -> f64 {
+    assert_eq!(a.shape(), b.shape());
+    a.data()
+        .iter()
+        .zip(b.data())
+        .map(|(&x, &y)| {
+            let (x, y) = (x as f64, y as f64);
+            (x - y).abs() / 1f64.max(x.abs()).max(y.abs())
+        })
+        .fold(0.0, f64::max)
+}
+
+/// Assert agreement and return the error, printed for the report.
+#[track_caller]
+fn agree(what: &str, a: &Tensor, b: &Tensor) -> f64 {
+    let e = rel(a, b);
+    eprintln!("FUSED {what} {e:.3e}");
+    assert!(e <= TOL, "{what}: fused and composed differ by {e:.3e} (rel)");
+    e
+}
+
+/// `Σ_k sum(w_k ⊙ y_k)` with fixed projections, as a scalar on the tape.
+fn project(t: &mut Tape, ys: &[Var], seed: u64) -> Var {
+    let mut total: Option<Var> = None;
+    for (k, &y) in ys.iter().enumerate() {
+        let w = t.input(rnd(t.shape(y), -1.0, 1.0, seed + k as u64));
+        let p = t.mul(y, w);
+        let s = t.sum_all(p);
+        total = Some(match total {
+            Some(acc) => t.add(acc, s),
+            None => s,
+        });
+    }
+    total.expect("at least one output")
+}
+
+/// Run `f` on a fresh tape with every input and parameter tracked; returns
+/// the output values and the gradients of `project(outputs)`.
+fn run<F>(params: &Params, inputs: &[Tensor], f: F) -> (Vec<Tensor>, Vec<Tensor>, Gradients)
+where
+    F: Fn(&mut Tape, &Params, &[Var]) -> Vec<Var>,
+{
+    let mut t = Tape::new();
+    let vars: Vec<Var> = inputs.iter().map(|x| t.input_with_grad(x.clone())).collect();
+    let ys = f(&mut t, params, &vars);
+    let values = ys.iter().map(|&y| t.value(y).clone()).collect();
+    let loss = project(&mut t, &ys, 77);
+    let g = t.backward(loss);
+    let gi = vars
+        .iter()
+        .map(|v| g.leaf(*v).cloned().unwrap_or_else(|| Tensor::zeros(t.shape(*v))))
+        .collect();
+    (values, gi, g)
+}
+
+/// Compare fused against composed: outputs, input gradients, parameter gradients.
+fn compare<F, G>(what: &str, params: &Params, inputs: &[Tensor], fused: F, composed: G)
+where
+    F: Fn(&mut Tape, &Params, &[Var]) -> Vec<Var>,
+    G: Fn(&mut Tape, &Params, &[Var]) -> Vec<Var>,
+{
+    let (yf, gf, pf) = run(params, inputs, fused);
+    let (yc, gc, pc) = run(params, inputs, composed);
+    let mut worst = 0.0f64;
+    for (k, (a, b)) in yf.iter().zip(&yc).enumerate() {
+        worst = worst.max(agree(&format!("{what} output {k}"), a, b));
+    }
+    for (k, (a, b)) in gf.iter().zip(&gc).enumerate() {
+        worst = worst.max(agree(&format!("{what} d input {k}"), a, b));
+    }
+    for id in params.trainable_ids() {
+        let (a, b) = (pf.param(id), pc.param(id));
+        let (a, b) = (a.expect("fused grad"), b.expect("composed grad"));
+        worst = worst.max(agree(&format!("{what} d {}", params.name(id)), a, b));
+    }
+    eprintln!("FUSED {what} worst {worst:.3e}");
+}
+
+const B: usize = 2;
+const I: usize = 3;
+const H: usize = 4;
+
+fn cell_params(gates: usize) -> (Params, [ParamId; 4]) {
+    let mut p = Params::new();
+    let ids = [
+        p.add("cell.w_ih", rnd(&[gates * H, I], -1.0, 1.0, 11)),
+        p.add("cell.w_hh", rnd(&[gates * H, H], -1.0, 1.0, 12)),
+        p.add("cell.b_ih", rnd(&[gates * H], -1.0, 1.0, 13)),
+        p.add("cell.b_hh", rnd(&[gates * H], -1.0, 1.0, 14)),
+    ];
+    (p, ids)
+}
+
+/// x_1..x_3, h_0 (, c_0).
+fn unroll_inputs(with_c: bool) -> Vec<Tensor> {
+    let mut v: Vec<Tensor> = (0..3).map(|s| rnd(&[B, I], -1.0, 1.0, 20 + s)).collect();
+    v.push(rnd(&[B, H], -1.0, 1.0, 30));
+    if with_c {
+        v.push(rnd(&[B, H], -1.0, 1.0, 31));
+    }
+    v
+}
+
+/// Gate block `k` (of width H) of a `[B, nH]` pre-activation.
+fn block(t: &mut Tape, pre: Var, k: usize) -> Var {
+    t.narrow(pre, 1, k * H, H)
+}
+
+fn lstm_composed(t: &mut Tape, w: [Var; 4], x: Var, h: Var, c: Var) -> (Var, Var) {
+    let gi = t.linear(x, w[0], Some(w[2]));
+    let gh = t.linear(h, w[1], Some(w[3]));
+    let pre = t.add(gi, gh);
+    let (i, f, g, o) = (
+        block(t, pre, 0),
+        block(t, pre, 1),
+        block(t, pre, 2),
+        block(t, pre, 3),
+    );
+    let (i, f, g, o) = (t.sigmoid(i), t.sigmoid(f), t.tanh(g), t.sigmoid(o));
+    let fc = t.mul(f, c);
+    let ig = t.mul(i, g);
+    let c2 = t.add(fc, ig);
+    let tc = t.tanh(c2);
+    (t.mul(o, tc), c2)
+}
+
+fn gru_composed(t: &mut Tape, w: [Var; 4], x: Var, h: Var) -> Var {
+    let gi = t.linear(x, w[0], Some(w[2]));
+    let gh = t.linear(h, w[1], Some(w[3]));
+    let (ir, iz, inn) = (block(t, gi, 0), block(t, gi, 1), block(t, gi, 2));
+    let (hr, hz, hn) = (block(t, gh, 0), block(t, gh, 1), block(t, gh, 2));
+    let r = t.add(ir, hr);
+    let r = t.sigmoid(r);
+    let z = t.add(iz, hz);
+    let z = t.sigmoid(z);
+    let rh = t.mul(r, hn); // reset gate after the recurrent matmul + bias
+    let n = t.add(inn, rh);
+    let n = t.tanh(n);
+    // (1 − z) n + z h = n + z (h − n)
+    let d = t.sub(h, n);
+    let zd = t.mul(z, d);
+    t.add(n, zd)
+}
+
+#[test]
+fn lstm_cell_matches_composed() {
+    let (p, ids) = cell_params(4);
+    let unroll = |composed: bool| {
+        move |t: &mut Tape, p: &Params, v: &[Var]| {
+            let w = ids.map(|id| t.param(p, id));
+            let (mut h, mut c) = (v[3], v[4]);
+            let mut outs = vec![];
+            for &x in &v[..3] {
+                (h, c) = if composed {
+                    lstm_composed(t, w, x, h, c)
+                } else {
+                    t.lstm_cell(x, h, c, w[0], w[1], w[2], w[3])
+                };
+                outs.push(h);
+            }
+            outs.push(c);
+            outs
+        }
+    };
+    compare(
+        "lstm_cell",
+        &p,
+        &unroll_inputs(true),
+        unroll(false),
+        unroll(true),
+    );
+}
+
+#[test]
+fn lstm_gates_match_composed() {
+    let pre = rnd(&[B, 4 * H], -2.0, 2.0, 40);
+    let gh = rnd(&[B, 4 * H], -2.0, 2.0, 41);
+    let c = rnd(&[B, H], -1.0, 1.0, 42);
+    let composed = |t: &mut Tape, v: &[Var], pre: Var| {
+        let (i, f, g, o) = (block(t, pre, 0), block(t, pre, 1), block(t, pre, 2), block(t, pre, 3));
+        let (i, f, g, o) = (t.sigmoid(i), t.sigmoid(f), t.tanh(g), t.sigmoid(o));
+        let fc = t.mul(f, v[v.len() - 1]);
+        let ig = t.mul(i, g);
+        let c2 = t.add(fc, ig);
+        let tc = t.tanh(c2);
+        vec![t.mul(o, tc), c2]
+    };
+    compare(
+        "lstm_gates",
+        &Params::new(),
+        &[pre.clone(), c.clone()],
+        |t, _, v| {
+            let (h, c) = t.lstm_gates(v[0], v[1]);
+            vec![h, c]
+        },
+        |t, _, v| composed(t, v, v[0]),
+    );
+    compare(
+        "lstm_gates_split",
+        &Params::new(),
+        &[pre, gh, c],
+        |t, _, v| {
+            let (h, c) = t.lstm_gates_split(v[0], v[1], v[2]);
+            vec![h, c]
+        },
+        |t, _, v| {
+            let pre = t.add(v[0], v[1]);
+            composed(t, v, pre)
+        },
+    );
+}
+
+#[test]
+fn gru_cell_matches_composed() {
+    let (p, ids) = cell_params(3);
+    let unroll = |composed: bool| {
+        move |t: &mut Tape, p: &Params, v: &[Var]| {
+            let w = ids.map(|id| t.param(p, id));
+            let mut h = v[3];
+            let mut outs = vec![];
+            for &x in &v[..3] {
+                h = if composed {
+                    gru_composed(t, w, x, h)
+                } else {
+                    t.gru_cell(x, h, w[0], w[1], w[2], w[3])
+                };
+                outs.push(h);
+            }
+            outs
+        }
+    };
+    compare(
+        "gru_cell",
+        &p,
+        &unroll_inputs(false),
+        unroll(false),
+        unroll(true),
+    );
+}
+
+#[test]
+fn cross_entropy_matches_log_softmax_and_gather() {
+    let z = rnd(&[5, 4], -3.0, 3.0, 50);
+    let t = [3, 0, 1, 1, 2];
+    let w = [0.5, 2.0, 1.0, 0.0, 1.5];
+    for weights in [None, Some(&w[..])] {
+        let composed = move |tp: &mut Tape, _: &Params, v: &[Var]| {
+            let lp = tp.log_softmax(v[0], 1);
+            let picked = tp.gather(lp, 1, &t); // [N, 1]
+            let picked = match weights {
+                Some(w) => {
+                    let wv = tp.input(Tensor::from_vec(&[5, 1], w.to_vec()));
+                    tp.mul(picked, wv)
+                }
+                None => picked,
+            };
+            let m = tp.mean_all(picked);
+            vec![tp.neg(m)]
+        };
+        let name = if weights.is_some() {
+            "cross_entropy weighted"
+        } else {
+            "cross_entropy"
+        };
+        compare(
+            name,
+            &Params::new(),
+            std::slice::from_ref(&z),
+            move |tp, _, v| vec![tp.cross_entropy(v[0], &t, weights)],
+            composed,
+        );
+    }
+}
+
+/// Soft Gumbel sample from primitives: `softmax((logits + G) / tau)`.
+fn gumbel_soft_composed(t: &mut Tape, logits: Var, noise: &Tensor, tau: Var) -> Var {
+    let g = t.input(noise.clone());
+    let y = t.add(logits, g);
+    let z = t.broadcast_div(y, tau);
+    t.softmax(z, 1)
+}
+
+#[test]
+fn gumbel_st_matches_composed_soft_path() {
+    let (n, c) = (4, 6);
+    let logits = rnd(&[n, c], -2.0, 2.0, 60);
+    let noise = gumbel_noise(&[n, c], &mut ChaCha8Rng::seed_from_u64(61));
+    let tau = rnd(&[n, 1], 0.3, 1.5, 62);
+    let inputs = [logits, tau];
+    // Soft op: forward and backward against the composed soft sample.
+    compare(
+        "gumbel_softmax",
+        &Params::new(),
+        &inputs,
+        |t, _, v| vec![t.gumbel_softmax(v[0], &noise, v[1])],
+        |t, _, v| vec![gumbel_soft_composed(t, v[0], &noise, v[1])],
+    );
+    // Straight-through: forward is the one-hot of the composed soft sample's
+    // argmax, backward is the composed soft sample's.
+    let (yf, gf, _) = run(&Params::new(), &inputs, |t, _, v| {
+        vec![t.gumbel_softmax_st(v[0], &noise, v[1])]
+    });
+    let (yc, gc, _) = run(&Params::new(), &inputs, |t, _, v| {
+        let s = gumbel_soft_composed(t, v[0], &noise, v[1]);
+        let hard = t.argmax_one_hot(s);
+        vec![s, hard]
+    });
+    assert_eq!(yf[0], yc[1], "ST forward is not onehot(argmax(soft))");
+    // The composed run projects [soft, hard] but `hard` carries no gradient, and
+    // the ST run projects its one output with the weights the soft one got.
+    agree("gumbel_softmax_st d logits", &gf[0], &gc[0]);
+    agree("gumbel_softmax_st d tau", &gf[1], &gc[1]);
+}
