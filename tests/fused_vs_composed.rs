@@ -36,7 +36,10 @@ fn rel(a: &Tensor, b: &Tensor) -> f64 {
 fn agree(what: &str, a: &Tensor, b: &Tensor) -> f64 {
     let e = rel(a, b);
     eprintln!("FUSED {what} {e:.3e}");
-    assert!(e <= TOL, "{what}: fused and composed differ by {e:.3e} (rel)");
+    assert!(
+        e <= TOL,
+        "{what}: fused and composed differ by {e:.3e} (rel)"
+    );
     e
 }
 
@@ -62,14 +65,21 @@ where
     F: Fn(&mut Tape, &Params, &[Var]) -> Vec<Var>,
 {
     let mut t = Tape::new();
-    let vars: Vec<Var> = inputs.iter().map(|x| t.input_with_grad(x.clone())).collect();
+    let vars: Vec<Var> = inputs
+        .iter()
+        .map(|x| t.input_with_grad(x.clone()))
+        .collect();
     let ys = f(&mut t, params, &vars);
     let values = ys.iter().map(|&y| t.value(y).clone()).collect();
     let loss = project(&mut t, &ys, 77);
     let g = t.backward(loss);
     let gi = vars
         .iter()
-        .map(|v| g.leaf(*v).cloned().unwrap_or_else(|| Tensor::zeros(t.shape(*v))))
+        .map(|v| {
+            g.leaf(*v)
+                .cloned()
+                .unwrap_or_else(|| Tensor::zeros(t.shape(*v)))
+        })
         .collect();
     (values, gi, g)
 }
@@ -198,7 +208,12 @@ fn lstm_gates_match_composed() {
     let gh = rnd(&[B, 4 * H], -2.0, 2.0, 41);
     let c = rnd(&[B, H], -1.0, 1.0, 42);
     let composed = |t: &mut Tape, v: &[Var], pre: Var| {
-        let (i, f, g, o) = (block(t, pre, 0), block(t, pre, 1), block(t, pre, 2), block(t, pre, 3));
+        let (i, f, g, o) = (
+            block(t, pre, 0),
+            block(t, pre, 1),
+            block(t, pre, 2),
+            block(t, pre, 3),
+        );
         let (i, f, g, o) = (t.sigmoid(i), t.sigmoid(f), t.tanh(g), t.sigmoid(o));
         let fc = t.mul(f, v[v.len() - 1]);
         let ig = t.mul(i, g);
