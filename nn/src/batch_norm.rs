@@ -1,18 +1,141 @@
-//! Batch normalisation: folding the batch statistics recorded by train-mode
-//! batch norms into the running buffers.
+//! Batch normalisation layers (1-d [N, C] and 2-d [N, C, H, W]) and folding
+//! the batch statistics of train-mode passes into the running buffers.
+//!
+//! Parameters: `<prefix>.weight` (γ, init 1) and `<prefix>.bias` (β, init 0),
+//! buffers `<prefix>.running_mean` (init 0) and `<prefix>.running_var`
+//! (init 1), all [C] — PyTorch's names and defaults (spec §4.5).
 //!
 //! A train-mode `batch_norm` op cannot write the running statistics itself
 //! (parameters live outside the tape), so it pushes a `BnUpdate` onto
 //! `tape.bn_updates`; after the forward pass the model's owner calls
-//! [`fold_bn_updates`].
+//! [`fold_bn_updates`] (or [`BatchNorm::fold`]).
 
+use crate::init::join;
+use crate::Mode;
 use autodiff::tape::BnUpdate;
-use autodiff::Params;
+use autodiff::{BnMode, ParamId, Params, Tape, Tensor, Var};
+use serde::{Deserialize, Serialize};
 
 /// PyTorch's BatchNorm momentum (spec §4.5).
 pub const BN_MOMENTUM: f32 = 0.1;
 /// PyTorch's BatchNorm eps (spec §4.5).
 pub const BN_EPS: f32 = 1e-5;
+
+/// Configuration of a [`BatchNorm`] layer.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BatchNormConfig {
+    /// Channels C (features for 1-d).
+    pub num_features: usize,
+    /// Added to the variance before the square root.
+    #[serde(default = "default_eps")]
+    pub eps: f32,
+    /// Weight of the batch statistic in the running average.
+    #[serde(default = "default_momentum")]
+    pub momentum: f32,
+}
+
+fn default_eps() -> f32 {
+    BN_EPS
+}
+fn default_momentum() -> f32 {
+    BN_MOMENTUM
+}
+
+impl BatchNormConfig {
+    /// `num_features` channels, eps 1e-5, momentum 0.1.
+    pub fn new(num_features: usize) -> Self {
+        Self {
+            num_features,
+            eps: BN_EPS,
+            momentum: BN_MOMENTUM,
+        }
+    }
+}
+
+/// Batch normalisation over [N, C] (1-d) or [N, C, H, W] (2-d, statistics per
+/// channel over N·H·W); the op accepts both ranks.
+#[derive(Clone, Debug)]
+pub struct BatchNorm {
+    pub cfg: BatchNormConfig,
+    pub weight: ParamId,
+    pub bias: ParamId,
+    pub running_mean: ParamId,
+    pub running_var: ParamId,
+}
+
+/// [`BatchNorm`] used on [N, C].
+pub type BatchNorm1d = BatchNorm;
+/// [`BatchNorm`] used on [N, C, H, W].
+pub type BatchNorm2d = BatchNorm;
+
+impl BatchNorm {
+    /// Register γ, β and the two running buffers under `prefix`. (No RNG:
+    /// the init is deterministic.)
+    #[track_caller]
+    pub fn new(cfg: &BatchNormConfig, params: &mut Params, prefix: &str) -> Self {
+        let c = cfg.num_features;
+        Self {
+            cfg: *cfg,
+            weight: params.add(&join(prefix, "weight"), Tensor::ones(&[c])),
+            bias: params.add(&join(prefix, "bias"), Tensor::zeros(&[c])),
+            running_mean: params.add_buffer(&join(prefix, "running_mean"), Tensor::zeros(&[c])),
+            running_var: params.add_buffer(&join(prefix, "running_var"), Tensor::ones(&[c])),
+        }
+    }
+
+    fn mode(&self, tape: &mut Tape, params: &Params, mode: Mode) -> BnMode {
+        match mode {
+            Mode::Train => BnMode::Train {
+                running_mean: self.running_mean,
+                running_var: self.running_var,
+            },
+            Mode::Eval => BnMode::Eval {
+                mean: tape.param(params, self.running_mean),
+                var: tape.param(params, self.running_var),
+            },
+        }
+    }
+
+    /// x [N, C] or [N, C, H, W] → same shape. Train mode normalises with the
+    /// batch statistics and records a `BnUpdate` on the tape; eval mode uses
+    /// the running buffers.
+    ///
+    /// # Panics
+    /// If x has the wrong rank or channel count (see `Tape::batch_norm`).
+    #[track_caller]
+    pub fn forward(&self, tape: &mut Tape, params: &Params, x: Var, mode: Mode) -> Var {
+        let m = self.mode(tape, params, mode);
+        let (g, b) = (
+            tape.param(params, self.weight),
+            tape.param(params, self.bias),
+        );
+        tape.batch_norm(x, g, b, m, self.cfg.eps)
+    }
+
+    /// ReLU(forward(x)) through the fused op.
+    #[track_caller]
+    pub fn forward_relu(&self, tape: &mut Tape, params: &Params, x: Var, mode: Mode) -> Var {
+        let m = self.mode(tape, params, mode);
+        let (g, b) = (
+            tape.param(params, self.weight),
+            tape.param(params, self.bias),
+        );
+        tape.batch_norm_relu(x, g, b, m, self.cfg.eps)
+    }
+
+    /// Fold the updates this layer recorded on `tape` into its running buffers
+    /// (other layers' updates are left for their owners).
+    pub fn fold(&self, params: &mut Params, tape: &Tape) {
+        let mine: Vec<BnUpdate> = tape
+            .bn_updates
+            .iter()
+            .filter(|u| u.running_mean == self.running_mean)
+            .cloned()
+            .collect();
+        fold_bn_updates(params, &mine, self.cfg.momentum);
+    }
+}
 
 /// running ← (1 − m)·running + m·batch for the mean and the (unbiased)
 /// variance of every update, in recording order (a layer applied twice in
