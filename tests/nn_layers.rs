@@ -398,8 +398,8 @@ fn dueling_head_combines_value_and_centred_advantage() {
     for n in 0..3 {
         let row = &av.data()[n * 7..(n + 1) * 7];
         let mean = row.iter().sum::<f32>() / 7.0;
-        for k in 0..7 {
-            let want = vv.data()[n] + row[k] - mean;
+        for (k, &a) in row.iter().enumerate() {
+            let want = vv.data()[n] + a - mean;
             assert!((qv.data()[n * 7 + k] - want).abs() < 1e-5);
         }
     }
@@ -463,7 +463,7 @@ fn mlp_names_shapes_modes_and_gradcheck() {
         );
         let f =
             move |t: &mut Tape, p: &Params, v: &[Var]| mlp.forward(t, p, v[0], mode, &mut rng(0));
-        check(&p, &[x.clone()], f, &opts()).assert_ok(&format!("Mlp BN {mode:?}"));
+        check(&p, std::slice::from_ref(&x), f, &opts()).assert_ok(&format!("Mlp BN {mode:?}"));
     }
     // With dropout: the closure reseeds its RNG, so the mask is fixed.
     let mut q = Params::new();

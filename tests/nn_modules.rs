@@ -1,13 +1,12 @@
 //! Module-level gradient checks by a directional derivative (one random
-//! direction over every input and parameter at once): an LSTM unrolled over
-//! 5 steps, and the shared observation encoder of spec §4.1
-//! (3 × conv 3×3/2 pad 1 no bias → BN2d → ReLU on [2, 12, 56, 56]).
+//! direction over every input and parameter at once) through the `nn`
+//! recurrent layers: an LSTM unrolled over 5 steps, and the goal encoder's
+//! GRU over 10 positions (spec §4.2). The shared conv encoder's module check
+//! is in `gradcheck_modules.rs`.
 
 use autodiff::gradcheck::{check_directional, CheckOptions};
 use autodiff::{Params, Tape, Tensor, Var};
-use nn::{
-    BatchNorm, BatchNormConfig, Conv2d, Conv2dConfig, Init, Lstm, LstmState, Mode, RnnConfig,
-};
+use nn::{Embedding, EmbeddingConfig, Gru, Lstm, LstmState, RnnConfig};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -43,39 +42,22 @@ fn lstm_over_5_steps_directional() {
 }
 
 #[test]
-fn shared_encoder_directional() {
-    let mut rng = ChaCha8Rng::seed_from_u64(5);
+fn goal_gru_over_10_positions_directional() {
+    // embed (row 0 fixed at zero) → GRU over all 10 positions → last output.
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
     let mut p = Params::new();
-    let chans = [12, 32, 32, 64];
-    let layers: Vec<(Conv2d, BatchNorm)> = (0..3)
-        .map(|i| {
-            let cfg = Conv2dConfig::new(chans[i], chans[i + 1], 3)
-                .stride(2)
-                .padding(1)
-                .no_bias()
-                .with_init(Init::kaiming_relu());
-            let conv = Conv2d::new(&cfg, &mut p, &format!("enc.conv{i}"), &mut rng);
-            let bn = BatchNorm::new(
-                &BatchNormConfig::new(chans[i + 1]),
-                &mut p,
-                &format!("enc.bn{i}"),
-            );
-            (conv, bn)
-        })
-        .collect();
-    let f = |tape: &mut Tape, p: &Params, v: &[Var]| {
-        let mut h = v[0];
-        for (conv, bn) in &layers {
-            let c = conv.forward(tape, p, h);
-            h = bn.forward_relu(tape, p, c, Mode::Train);
-        }
-        h
+    let emb = Embedding::new(
+        &EmbeddingConfig::new(9, 4).padding_idx(0),
+        &mut p,
+        "goal.embed",
+        &mut rng,
+    );
+    let gru = Gru::new(&RnnConfig::new(4, 6), &mut p, "goal.gru", &mut rng);
+    let ids: Vec<usize> = (0..20).map(|k| (k * 5 + 3) % 9).collect();
+    let f = |tape: &mut Tape, p: &Params, _: &[Var]| {
+        let e = emb.forward(tape, p, &ids);
+        let x = tape.reshape(e, &[2, 10, 4]);
+        gru.forward(tape, p, x, None).1
     };
-    let x = rnd(&[2, 12, 56, 56], 6);
-    let mut tape = Tape::no_grad();
-    let xv = tape.input(x.clone());
-    let out = f(&mut tape, &p, &[xv]);
-    assert_eq!(tape.shape(out), &[2, 64, 7, 7]);
-    check_directional(&p, &[x], f, &CheckOptions::default())
-        .assert_ok("Encoder module [2,12,56,56]");
+    check_directional(&p, &[], f, &CheckOptions::default()).assert_ok("Gru module 10 steps");
 }
