@@ -3,7 +3,7 @@
 //!
 //! Parameters: `<prefix>.weight` (γ, init 1) and `<prefix>.bias` (β, init 0),
 //! buffers `<prefix>.running_mean` (init 0) and `<prefix>.running_var`
-//! (init 1), all [C] — PyTorch's names and defaults (spec §4.5).
+//! (init 1), all `[C]` — PyTorch's names and defaults (spec §4.5).
 //!
 //! A train-mode `batch_norm` op cannot write the running statistics itself
 //! (parameters live outside the tape), so it pushes a `BnUpdate` onto

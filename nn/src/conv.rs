@@ -1,7 +1,7 @@
 //! `Conv2d`: cross-correlation with zero padding, weight [out, in, k, k]
 //! (PyTorch's convention, spec §4.5).
 //!
-//! Parameters: `<prefix>.weight` [O, C, k, k], `<prefix>.bias` [O] (optional).
+//! Parameters: `<prefix>.weight` [O, C, k, k], `<prefix>.bias` `[O]` (optional).
 
 use crate::init::{join, Init};
 use autodiff::{ParamId, Params, Tape, Var};

@@ -1,6 +1,6 @@
 //! `Linear`: y = x Wᵀ + b with W [out, in] (PyTorch's layout, spec §4.5).
 //!
-//! Parameters: `<prefix>.weight` [out, in], `<prefix>.bias` [out] (optional).
+//! Parameters: `<prefix>.weight` [out, in], `<prefix>.bias` `[out]` (optional).
 
 use crate::init::{join, Init};
 use autodiff::{ParamId, Params, Tape, Var};

@@ -1,4 +1,5 @@
-//! `Mlp`: a stack of blocks {linear [no bias] → [BN1d] → [dropout] → ReLU},
+//! `Mlp`: a stack of blocks {linear → BN1d → dropout → ReLU} (bias off by
+//! default, BN and dropout optional),
 //! the shape of the RL agent's MLP (256 → 128 → 64 with BN) and the speaker's
 //! (1024 → 512 → 256 with BN and dropout 0.25), spec §4.2–4.3.
 //!
@@ -81,7 +82,7 @@ pub struct MlpBlock {
     pub bn: Option<BatchNorm>,
 }
 
-/// A stack of linear → [BN] → [dropout] → ReLU blocks.
+/// A stack of linear → (BN) → (dropout) → ReLU blocks.
 #[derive(Clone, Debug)]
 pub struct Mlp {
     pub cfg: MlpConfig,
