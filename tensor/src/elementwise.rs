@@ -49,8 +49,9 @@ fn store<const ACC: bool>(d: &mut [f32], v: f32x8) {
     }
 }
 
+/// [`map`] on the calling thread (for kernels already inside a parallel loop).
 #[inline(always)]
-fn map_seq<const ACC: bool>(dst: &mut [f32], x: &[f32], f: &impl Fn(f32x8) -> f32x8) {
+pub(crate) fn map_seq<const ACC: bool>(dst: &mut [f32], x: &[f32], f: &impl Fn(f32x8) -> f32x8) {
     let mut d8 = dst.chunks_exact_mut(8);
     let mut x8 = x.chunks_exact(8);
     for (d, x) in (&mut d8).zip(&mut x8) {
@@ -62,8 +63,9 @@ fn map_seq<const ACC: bool>(dst: &mut [f32], x: &[f32], f: &impl Fn(f32x8) -> f3
     }
 }
 
+/// [`zip`] on the calling thread.
 #[inline(always)]
-fn zip_seq<const ACC: bool>(
+pub(crate) fn zip_seq<const ACC: bool>(
     dst: &mut [f32],
     a: &[f32],
     b: &[f32],

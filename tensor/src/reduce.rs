@@ -17,7 +17,7 @@
 //! To add a reduction: a `_seq` row kernel plus a driver that splits over
 //! `outer` with [`par_rows`]; unit test against a scalar loop below.
 
-use crate::elementwise::exp8;
+use crate::elementwise::{exp8, map_seq, zip_seq};
 use crate::par::{CHUNK, ELEMENTWISE_MIN};
 use rayon::prelude::*;
 use wide::f32x8;
@@ -146,7 +146,7 @@ pub fn sum_axis(dst: &mut [f32], x: &[f32], outer: usize, n: usize, inner: usize
         } else {
             d.copy_from_slice(&s[..inner]);
             for row in s.chunks_exact(inner).skip(1) {
-                crate::elementwise::add_assign(d, row);
+                map_seq::<true>(d, row, &|v| v);
             }
         }
     });
@@ -175,9 +175,10 @@ pub fn sum_axis_backward_acc(
         return;
     }
     // Rows of `dst` are independent writes; split over `outer` by hand.
+    let cv = f32x8::splat(c);
     let body = |d: &mut [f32], gr: &[f32]| {
         for row in d.chunks_exact_mut(inner) {
-            crate::elementwise::scaled_add_assign(row, gr, c);
+            map_seq::<true>(row, gr, &|v| v * cv);
         }
     };
     if dst.len() >= ELEMENTWISE_MIN && outer > 1 {
@@ -270,7 +271,7 @@ pub fn max_axis_backward_acc(
 
 fn softmax_row(d: &mut [f32], x: &[f32]) {
     let m = f32x8::splat(max_seq(x));
-    crate::elementwise::map::<false, _>("softmax", d, x, move |v| exp8(v - m));
+    map_seq::<false>(d, x, &|v| exp8(v - m));
     let s = f32x8::splat(sum_seq(d));
     let mut d8 = d.chunks_exact_mut(8);
     for c in &mut d8 {
@@ -287,22 +288,20 @@ fn log_softmax_row(d: &mut [f32], x: &[f32]) {
     let mv = f32x8::splat(m);
     // Σ e^{x − m}: exponentials go to `d` first so the padded tail lanes of
     // the driver never enter the sum.
-    crate::elementwise::map::<false, _>("log_softmax", d, x, move |v| exp8(v - mv));
+    map_seq::<false>(d, x, &|v| exp8(v - mv));
     let lse = crate::elementwise::ln8(f32x8::splat(sum_seq(d))).to_array()[0];
     let (mv, lv) = (f32x8::splat(m), f32x8::splat(lse));
-    crate::elementwise::map::<false, _>("log_softmax", d, x, move |v| (v - mv) - lv);
+    map_seq::<false>(d, x, &|v| (v - mv) - lv);
 }
 
 fn softmax_backward_row(dx: &mut [f32], y: &[f32], g: &[f32]) {
     let s = f32x8::splat(dot_seq(g, y));
-    crate::elementwise::zip::<true, _>("softmax_backward", dx, y, g, move |y, g| y * (g - s));
+    zip_seq::<true>(dx, y, g, &|y, g| y * (g - s));
 }
 
 fn log_softmax_backward_row(dx: &mut [f32], y: &[f32], g: &[f32]) {
     let s = f32x8::splat(sum_seq(g));
-    crate::elementwise::zip::<true, _>("log_softmax_backward", dx, y, g, move |y, g| {
-        g - exp8(y) * s
-    });
+    zip_seq::<true>(dx, y, g, &|y, g| g - exp8(y) * s);
 }
 
 /// Apply a row kernel along the axis of `[outer, n, inner]`: directly on
