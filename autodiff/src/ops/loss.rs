@@ -4,7 +4,8 @@
 //! L2 normalisation and cosine similarity (§4.3, §5.6).
 //!
 //! Kernels live in `tensor::loss`. Small per-row context (log-sum-exp, norms,
-//! targets) is saved in the op, and only when a gradient is wanted. To add a
+//! targets) is saved in the op; targets and weights are copied only when a
+//! gradient is wanted (the tape drops the op otherwise). To add a
 //! loss: kernels there, a variant here, a `Tape` method, an arm in
 //! [`backward`], and a check in `tests/gradcheck_loss.rs`.
 
@@ -69,10 +70,11 @@ impl Tape {
             k::cross_entropy_fwd(&mut lse, self.value(logits).data(), n, c, targets, weights);
         let mut out = self.alloc(&[]);
         out.data_mut()[0] = loss;
+        let keep = self.any_requires_grad(&[logits]);
         let op = LossOp::CrossEntropy {
             logits,
-            targets: targets.to_vec(),
-            weights: weights.map(<[f32]>::to_vec),
+            targets: if keep { targets.to_vec() } else { vec![] },
+            weights: weights.filter(|_| keep).map(<[f32]>::to_vec),
             lse,
         };
         self.push(out, Op::Loss(op), &[logits])
@@ -117,9 +119,10 @@ impl Tape {
         let (b, l, kk) = (s[0], s[1], s[2]);
         let mut out = self.alloc(&[b, l]);
         k::hinge_fwd(out.data_mut(), self.value(scores).data(), b, l, kk, target);
+        let keep = self.any_requires_grad(&[scores]);
         let op = LossOp::Hinge {
             scores,
-            target: target.to_vec(),
+            target: if keep { target.to_vec() } else { vec![] },
         };
         self.push(out, Op::Loss(op), &[scores])
     }
