@@ -15,7 +15,7 @@
 //! - [`vec_env`]: [`VecEnv`], N wrapped envs in parallel with auto-reset.
 //! - [`expert`]: the privileged BFS expert (spec §10.2).
 //! - [`fixtures`]: the golden-fixture format and the replay checker.
-//! - [`cli`]: the `ether env ...` subcommands.
+//! - [`cli`]: the `ether env ...` subcommands (replay, show, bench).
 pub mod cli;
 pub mod expert;
 pub mod fixtures;

@@ -290,6 +290,36 @@ impl TileAtlas {
             self.view_bytes(),
             "render_view_chw: output length"
         );
+        // The default tile size gets a copy loop with a constant row length,
+        // so each tile row is one 8-byte move instead of a memcpy call.
+        if self.t == TILE {
+            self.blit_chw::<TILE>(enc, out);
+        } else {
+            self.blit_chw_dyn(enc, out);
+        }
+    }
+
+    fn blit_chw<const T: usize>(&self, enc: &[u8; VIEW_BYTES], out: &mut [u8]) {
+        let (tb, side) = (T * T * 3, VIEW * T);
+        for vx in 0..VIEW {
+            for vy in 0..VIEW {
+                let c = vx * VIEW + vy;
+                let id = code_tile(&enc[c * 3..c * 3 + 3], vx == AGENT_VX && vy == AGENT_VY);
+                let tile = &self.chw[id * tb..(id + 1) * tb];
+                for ch in 0..3 {
+                    for r in 0..T {
+                        let o = ch * side * side + (vy * T + r) * side + vx * T;
+                        let src: &[u8; T] =
+                            tile[(ch * T + r) * T..][..T].try_into().expect("T bytes");
+                        let dst: &mut [u8; T] = (&mut out[o..o + T]).try_into().expect("T bytes");
+                        *dst = *src;
+                    }
+                }
+            }
+        }
+    }
+
+    fn blit_chw_dyn(&self, enc: &[u8; VIEW_BYTES], out: &mut [u8]) {
         let t = self.t;
         let (tb, side) = (t * t * 3, VIEW * t);
         for vx in 0..VIEW {
@@ -362,7 +392,13 @@ mod tests {
 
     #[test]
     fn chw_and_hwc_views_agree() {
-        let atlas = TileAtlas::new(5);
+        for t in [5, TILE] {
+            chw_and_hwc_agree_at(t);
+        }
+    }
+
+    fn chw_and_hwc_agree_at(t: usize) {
+        let atlas = TileAtlas::new(t);
         let mut w = World::empty_room();
         w.set(
             super::super::world::Pos::new(3, 1),

@@ -378,8 +378,10 @@ fn write_ring(shared: &Shared, ring: &Ring, out: &mut [f32]) {
         let dst = &mut out[j * 3 * plane_out..(j + 1) * 3 * plane_out];
         match &shared.resize {
             None => {
+                // a plain division loop vectorises (u8 → f32, vdivps) and is
+                // bit-identical to the per-element quotient
                 for (d, &s) in dst.iter_mut().zip(frame) {
-                    *d = shared.to_unit[s as usize];
+                    *d = s as f32 / 255.0;
                 }
             }
             Some(rs) => {
