@@ -255,7 +255,8 @@ impl TileAtlas {
     /// `[7t, 7t, 3]` (row = pixel y), the `RGBImgPartialObsWrapper` image.
     ///
     /// # Panics
-    /// If `out.len() != self.view_bytes()`.
+    /// If `out.len() != self.view_bytes()`, or a visible cell's kind is not
+    /// one of this level's (empty, wall, key, ball, box).
     #[track_caller]
     pub fn render_view_hwc(&self, enc: &[u8; VIEW_BYTES], out: &mut [u8]) {
         assert_eq!(
@@ -282,7 +283,7 @@ impl TileAtlas {
     /// the network's frame stack wants, so no transpose happens later.
     ///
     /// # Panics
-    /// If `out.len() != self.view_bytes()`.
+    /// As [`render_view_hwc`](Self::render_view_hwc).
     #[track_caller]
     pub fn render_view_chw(&self, enc: &[u8; VIEW_BYTES], out: &mut [u8]) {
         assert_eq!(

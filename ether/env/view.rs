@@ -165,6 +165,23 @@ mod tests {
     }
 
     #[test]
+    fn symbolic_full_and_its_2_1_1_transposed_form() {
+        let mut w = World::empty_room();
+        w.set(Pos::new(1, 2), Some(Obj::new(Kind::Box, Color::Red)));
+        w.agent = Pos::new(4, 1);
+        let at = |a: &[i64], x: usize, y: usize| a[(x * SIZE + y) * 3 + 2];
+        let s = symbolic_full(&w, false);
+        assert_eq!(
+            (at(&s, 1, 2), at(&s, 2, 1), at(&s, 4, 1), at(&s, 3, 3)),
+            (7, -1, 10, -1)
+        );
+        assert_eq!((s[(SIZE + 2) * 3], s[(SIZE + 2) * 3 + 1]), (1, 2));
+        let t = symbolic_full(&w, true);
+        // kinds transposed, agent marker at its true [x][y]
+        assert_eq!((at(&t, 2, 1), at(&t, 1, 2), at(&t, 4, 1)), (7, -1, 10));
+    }
+
+    #[test]
     fn carried_object_sits_in_the_agent_cell() {
         let mut w = World::empty_room();
         w.carrying = Some(Obj::new(Kind::Ball, Color::Blue));
