@@ -266,8 +266,10 @@ fn bench(envs: usize, steps: usize, threads: &[usize]) -> Result<()> {
             let mut venv = VecEnv::new(cfg.clone(), envs, 0);
             let mut obs = vec![0f32; envs * venv.obs_len()];
             for with_obs in [false, true] {
+                // the export moves 150 kB per env step: measure it on a quarter
+                let n = if with_obs { (iters / 4).max(1) } else { iters };
                 let (mut episodes, start) = (0usize, Instant::now());
-                for a in actions.chunks_exact(envs) {
+                for a in actions.chunks_exact(envs).take(n) {
                     episodes += venv.step(a).done.iter().filter(|&&d| d).count();
                     if with_obs {
                         venv.write_obs(&mut obs);
@@ -281,7 +283,7 @@ fn bench(envs: usize, steps: usize, threads: &[usize]) -> Result<()> {
                 };
                 println!(
                     "threads {t}: {what:<32} {:>10.0} steps/s ({episodes} episodes)",
-                    (iters * envs) as f64 / secs
+                    (n * envs) as f64 / secs
                 );
             }
         });

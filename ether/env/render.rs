@@ -6,8 +6,8 @@
 //!
 //! A tile is a pure function of (object, highlight, agent direction), so
 //! the atlas renders each once and the hot path only copies bytes. To draw
-//! a new object kind, add its shapes in [`draw_object`] and a slot range in
-//! [`slot`].
+//! a new object kind, add its shapes in `draw_object` and a slot range in
+//! `slot`.
 
 use super::view::{View, AGENT_VX, AGENT_VY, VIEW, VIEW_BYTES};
 use super::world::{Color, Kind, Obj, World, IDX_EMPTY, IDX_UNSEEN, SIZE};

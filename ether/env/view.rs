@@ -126,8 +126,8 @@ fn visibility(g: &[Option<Obj>; VIEW * VIEW]) -> [bool; VIEW * VIEW] {
 /// c0 = x, c1 = y, c2 = kind index, −1 for empty, 10 at the agent.
 ///
 /// `transposed_2_1_1` reproduces minigrid 2.1.1, where channel 2 of entry
-/// [a][b] holds world cell (x = b, y = a) (only the agent marker is placed
-/// at the true [x][y]).
+/// `[a][b]` holds world cell (x = b, y = a) (only the agent marker is placed
+/// at the true `[x][y]`).
 pub fn symbolic_full(world: &World, transposed_2_1_1: bool) -> [i64; SIZE * SIZE * 3] {
     let mut out = [0i64; SIZE * SIZE * 3];
     for x in 0..SIZE {
