@@ -1,0 +1,118 @@
+//! Conv-side benches: the shared encoder, its three convolutions alone, and
+//! the two FiLM blocks — the ids of `../shared/peers/torch_peer.py`, so
+//! `compare.py` can print ratios. BatchNorm runs in train mode throughout.
+//!
+//! Run: `cargo bench --bench encoder` (2 threads by default; set
+//! `RAYON_NUM_THREADS=1` for one).
+
+mod common;
+
+use autodiff::{Params, Tape};
+use common::*;
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use std::time::Duration;
+
+fn gflop(x: f64) -> Throughput {
+    Throughput::Elements((x * 1e9) as u64)
+}
+
+fn encoder(c: &mut Criterion) {
+    let mut p = Params::new();
+    let enc = Encoder::new(&mut p);
+    let mut g = c.benchmark_group("encoder");
+    g.sample_size(10).measurement_time(Duration::from_secs(5));
+    for b in [32usize, 64] {
+        let x = uniform(&[b, 12, 56, 56], 1);
+        let mut tape = Tape::no_grad();
+        g.throughput(gflop(encoder_gflop(b, false)));
+        g.bench_function(BenchmarkId::new("fwd", b), |bench| {
+            bench.iter(|| {
+                tape.clear();
+                let xv = tape.input(x.clone());
+                enc.forward(&mut tape, &p, xv)
+            })
+        });
+    }
+    for b in [64usize, 1280] {
+        let x = uniform(&[b, 12, 56, 56], 2);
+        let gy = normal(&[b, 64, 7, 7], 3);
+        let mut tape = Tape::new();
+        g.throughput(gflop(encoder_gflop(b, true)));
+        g.bench_function(BenchmarkId::new("fwd_bwd", b), |bench| {
+            bench.iter(|| {
+                tape.clear();
+                let xv = tape.input(x.clone());
+                let y = enc.forward(&mut tape, &p, xv);
+                tape.backward_with(y, gy.clone())
+            })
+        });
+    }
+    g.finish();
+}
+
+fn convs(c: &mut Criterion) {
+    let mut g = c.benchmark_group("conv");
+    g.sample_size(10).measurement_time(Duration::from_secs(4));
+    let b = 256;
+    for (name, cin, cout, hw, input_grad) in [
+        ("c1", 12, 32, 56, false),
+        ("c2", 32, 32, 28, true),
+        ("c3", 32, 64, 14, true),
+    ] {
+        let mut p = Params::new();
+        let w = p.add("w", normal(&[cout, cin, 3, 3], 4));
+        let x = normal(&[b, cin, hw, hw], 5);
+        let gy = normal(&[b, cout, hw / 2, hw / 2], 6);
+        let mult = if input_grad { 3.0 } else { 2.0 };
+        g.throughput(gflop(mult * conv_gflop(b, cin, cout, 3, hw / 2)));
+        let mut tape = Tape::new();
+        g.bench_function(BenchmarkId::new(format!("{name}/fwd_bwd"), b), |bench| {
+            bench.iter(|| {
+                tape.clear();
+                let xv = if input_grad {
+                    tape.input_with_grad(x.clone())
+                } else {
+                    tape.input(x.clone())
+                };
+                let wv = tape.param(&p, w);
+                let y = tape.conv2d(xv, wv, None, 2, 1);
+                tape.backward_with(y, gy.clone())
+            })
+        });
+    }
+    g.finish();
+}
+
+fn film(c: &mut Criterion) {
+    let b = 1280;
+    let mut p = Params::new();
+    let blocks = [
+        FilmBlock::new(&mut p, "film0", 10),
+        FilmBlock::new(&mut p, "film1", 20),
+    ];
+    let x = normal(&[b, 64, 7, 7], 7);
+    let e = normal(&[b, 256], 8);
+    let gy = normal(&[b, 64, 7, 7], 9);
+    let coords = coord_maps(7, 7).broadcast_to(&[b, 4, 7, 7]);
+    let mut g = c.benchmark_group("film");
+    g.sample_size(10).measurement_time(Duration::from_secs(5));
+    g.throughput(gflop(film_gflop(b)));
+    let mut tape = Tape::new();
+    g.bench_function(BenchmarkId::new("fwd_bwd", b), |bench| {
+        bench.iter(|| {
+            tape.clear();
+            let xv = tape.input_with_grad(x.clone());
+            let ev = tape.input_with_grad(e.clone());
+            let cv = tape.input(coords.clone());
+            let mut h = xv;
+            for blk in &blocks {
+                h = blk.forward(&mut tape, &p, h, ev, cv);
+            }
+            tape.backward_with(h, gy.clone())
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, encoder, convs, film);
+criterion_main!(benches);

@@ -1,0 +1,42 @@
+//! `matmul/2048`: fp32 2048³ through `tensor::matmul::gemm` (faer), the
+//! ceiling every GEMM-bound kernel is measured against.
+//!
+//! Run: `cargo bench --bench matmul`.
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use rand::SeedableRng;
+use std::time::Duration;
+use tensor::matmul::{gemm, Acc};
+use tensor::Tensor;
+
+fn matmul(c: &mut Criterion) {
+    let n = 2048;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let a = Tensor::normal(&[n, n], 0.0, 1.0, &mut rng);
+    let b = Tensor::normal(&[n, n], 0.0, 1.0, &mut rng);
+    let mut out = vec![0.0f32; n * n];
+    let mut g = c.benchmark_group("matmul");
+    g.sample_size(20).measurement_time(Duration::from_secs(5));
+    g.throughput(Throughput::Elements(2 * (n * n * n) as u64));
+    g.bench_function(BenchmarkId::from_parameter(n), |bench| {
+        bench.iter(|| {
+            gemm(
+                &mut out,
+                Acc::Replace,
+                a.data(),
+                false,
+                b.data(),
+                false,
+                n,
+                n,
+                n,
+                1.0,
+                tensor::par::faer_par(n * n * n),
+            )
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, matmul);
+criterion_main!(benches);
