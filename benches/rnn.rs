@@ -39,6 +39,7 @@ fn lstm_params(p: &mut Params, i: usize, h: usize) -> LstmP {
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 /// Unroll from (h0, c0) over x [T·B, I] (time-major rows); returns the hidden states.
 fn unroll(
     t: &mut Tape,

@@ -13,7 +13,12 @@ fn rnd(shape: &[usize], seed: u64) -> Tensor {
 fn checker_rejects_a_wrong_backward() {
     let x = rnd(&[3, 4], 1);
     let f = |t: &mut Tape, _: &Params, v: &[Var]| t.broken_square_for_test(v[0]);
-    let rep = check(&Params::new(), &[x.clone()], f, &CheckOptions::default());
+    let rep = check(
+        &Params::new(),
+        std::slice::from_ref(&x),
+        f,
+        &CheckOptions::default(),
+    );
     assert!(
         !rep.passed(),
         "the checker passed a backward that is off by a factor 2: {rep:?}"
@@ -56,7 +61,7 @@ fn linear_with_and_without_bias() {
         let (wv, bv) = (t.param(p, w), t.param(p, b));
         t.linear(v[0], wv, Some(bv))
     };
-    check(&p, &[x.clone()], f, &CheckOptions::default()).assert_ok("linear+bias");
+    check(&p, std::slice::from_ref(&x), f, &CheckOptions::default()).assert_ok("linear+bias");
     let f = move |t: &mut Tape, p: &Params, v: &[Var]| {
         let wv = t.param(p, w);
         t.linear(v[0], wv, None)

@@ -106,13 +106,11 @@ fn projection(shape: &[usize], seed: u64) -> Tensor {
     Tensor::uniform(shape, -1.0, 1.0, &mut rng)
 }
 
+/// Projection, input gradients and parameter gradients of one analytic pass.
+type Analytic = (Tensor, Vec<Option<Tensor>>, Vec<(ParamId, Option<Tensor>)>);
+
 /// Analytic gradients of `L = Σ w·y` w.r.t. every input and trainable parameter.
-fn analytic<F>(
-    f: &F,
-    params: &Params,
-    inputs: &[Tensor],
-    seed: u64,
-) -> (Tensor, Vec<Option<Tensor>>, Vec<(ParamId, Option<Tensor>)>)
+fn analytic<F>(f: &F, params: &Params, inputs: &[Tensor], seed: u64) -> Analytic
 where
     F: Fn(&mut Tape, &Params, &[Var]) -> Var,
 {

@@ -189,8 +189,12 @@ fn read_varint(b: &[u8], pos: &mut usize) -> Result<u64, String> {
     Err("varint too long".into())
 }
 
-/// Iterate the fields of a protobuf message: (field, wire type, slice or value).
-fn fields(b: &[u8]) -> Result<Vec<(u32, u8, &[u8], u64)>, String> {
+/// One protobuf field: (field number, wire type, bytes for length-delimited and
+/// fixed fields, value for varints).
+type Field<'a> = (u32, u8, &'a [u8], u64);
+
+/// The fields of a protobuf message, in order.
+fn fields(b: &[u8]) -> Result<Vec<Field<'_>>, String> {
     let mut pos = 0;
     let mut out = Vec::new();
     while pos < b.len() {

@@ -105,10 +105,10 @@ pub fn sequence_loss(b: &SequenceBatch, p: &LossParams) -> SequenceLoss {
     for s in 0..bs {
         let row = s * t_len;
         // Step 3: double-Q bootstrap values.
-        for t in 0..t_len {
+        for (t, q) in qbar.iter_mut().enumerate() {
             let off = (row + t) * na;
             let a_star = argmax(&b.q_online[off..off + na]);
-            qbar[t] = b.q_target[off + a_star] as f64;
+            *q = b.q_target[off + a_star] as f64;
         }
         let mut max_abs = 0.0f64;
         let mut mean_abs = 0.0f64;
@@ -244,8 +244,8 @@ mod tests {
             sequence_loss(&b, &p)
         };
         let base = eval(&q_on);
-        for s in 0..bs * t {
-            let i = s * na + taken[s];
+        for (s, &a) in taken.iter().enumerate() {
+            let i = s * na + a;
             let h = 1e-3f32;
             let mut qp = q_on.clone();
             qp[i] += h;
