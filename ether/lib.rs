@@ -5,4 +5,5 @@
 pub mod config;
 pub mod env;
 pub mod logging;
+pub mod nets;
 pub mod r2d2;
