@@ -108,14 +108,12 @@ impl<'a> BackwardCtx<'a> {
 
     /// A pooled scratch tensor with unspecified contents.
     pub fn alloc(&mut self, shape: &[usize]) -> Tensor {
-        let n = tensor::tensor::numel(shape);
-        Tensor::from_vec(shape, self.pool.take_uninit(n))
+        self.pool.tensor_uninit(shape)
     }
 
     /// A pooled scratch tensor of zeros.
     pub fn alloc_zeroed(&mut self, shape: &[usize]) -> Tensor {
-        let n = tensor::tensor::numel(shape);
-        Tensor::from_vec(shape, self.pool.take_zeroed(n))
+        self.pool.tensor_zeroed(shape)
     }
 
     /// Return a scratch buffer to the pool.

@@ -158,14 +158,12 @@ impl Tape {
 
     /// A tensor of `shape` with unspecified contents, from the pool.
     pub fn alloc(&mut self, shape: &[usize]) -> Tensor {
-        let n = tensor::tensor::numel(shape);
-        Tensor::from_vec(shape, self.pool.take_uninit(n))
+        self.pool.tensor_uninit(shape)
     }
 
     /// A tensor of zeros of `shape`, from the pool.
     pub fn alloc_zeroed(&mut self, shape: &[usize]) -> Tensor {
-        let n = tensor::tensor::numel(shape);
-        Tensor::from_vec(shape, self.pool.take_zeroed(n))
+        self.pool.tensor_zeroed(shape)
     }
 
     /// A copy of the value of `v` in a pooled buffer (to modify in place).

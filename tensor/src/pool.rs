@@ -37,6 +37,18 @@ impl Pool {
         b
     }
 
+    /// A tensor of `shape` with unspecified contents, backed by a pooled buffer.
+    pub fn tensor_uninit(&mut self, shape: &[usize]) -> crate::Tensor {
+        let n = crate::tensor::numel(shape);
+        crate::Tensor::from_vec(shape, self.take_uninit(n))
+    }
+
+    /// A tensor of zeros of `shape`, backed by a pooled buffer.
+    pub fn tensor_zeroed(&mut self, shape: &[usize]) -> crate::Tensor {
+        let n = crate::tensor::numel(shape);
+        crate::Tensor::from_vec(shape, self.take_zeroed(n))
+    }
+
     /// Give a buffer back for reuse.
     pub fn put(&mut self, buf: Vec<f32>) {
         let len = buf.len();
