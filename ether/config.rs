@@ -28,6 +28,8 @@ pub struct Config {
     pub net: NetConfig,
     pub feedback: FeedbackConfig,
     pub log: LogConfig,
+    /// The referential game (spec §3.4–3.5, §4.3–4.4).
+    pub rg: crate::rg::RgConfig,
 }
 
 /// Environment and wrappers (spec §1).
@@ -171,6 +173,7 @@ impl Default for Config {
             net: NetConfig::default(),
             feedback: FeedbackConfig::default(),
             log: LogConfig::default(),
+            rg: crate::rg::RgConfig::default(),
         }
     }
 }
@@ -428,7 +431,7 @@ impl Config {
                 bail!("invalid config: {msg}");
             }
         }
-        Ok(())
+        self.rg.validate()
     }
 
     /// The config as TOML text (written into the run folder).
@@ -479,6 +482,7 @@ mod tests {
         assert!(err(&["r2d2.batch_size=x"]).contains("invalid config"));
         assert!(err(&["r2d2=3"]).contains("is a section"));
         assert!(err(&["seed"]).contains("expected key=value"));
+        assert!(err(&["rg.blur_kernel=4"]).contains("rg.blur_kernel"));
         let missing = Config::load(Some(Path::new("/nonexistent/x.toml")), &[]).unwrap_err();
         assert!(format!("{missing:#}").contains("/nonexistent/x.toml"));
     }

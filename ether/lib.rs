@@ -7,3 +7,4 @@ pub mod env;
 pub mod logging;
 pub mod nets;
 pub mod r2d2;
+pub mod rg;

@@ -1,0 +1,198 @@
+//! `RgConfig`: the `[rg]` section of the run config — the referential game's
+//! sizes and hyper-parameters (spec §3.4–3.5, §4.3–4.4), defaults from the
+//! spec. To add a field: a documented field and default here, its range in
+//! [`RgConfig::validate`], and a line in `configs/smoke.toml` if the smoke run
+//! needs a smaller value.
+
+use anyhow::{bail, Result};
+use serde::{Deserialize, Serialize};
+
+/// Co-occurrence grounding loss of ETHER+ (spec §5.6).
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum CoMode {
+    /// Not used (plain ETHER).
+    Off,
+    /// +(1−ε) if the token is in the sample's goal, −(1−ε) otherwise (the paper's text).
+    Dual,
+    /// Absent entries masked out (the version most likely behind the numbers).
+    PositivesOnly,
+}
+
+/// Referential-game settings.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RgConfig {
+    /// Speaker MLP widths after the flattened encoder features.
+    pub speaker_mlp: Vec<usize>,
+    /// Dropout of the speaker MLP blocks.
+    pub speaker_dropout: f32,
+    /// Token embedding width of the speaker.
+    pub token_embed: usize,
+    /// Speaker GRU hidden size (also the initial-state MLP and decoder width).
+    pub speaker_hidden: usize,
+    /// Mix the semantic prior π(v) into the decoder's distribution (ETHER: on).
+    pub semantic_prior: bool,
+    /// Channels of the listener's three convs (7×7/2, 4×4/2, 3×3/2).
+    pub listener_channels: [usize; 3],
+    /// Widths of the listener's feature converter (the last is the score width).
+    pub listener_converter: [usize; 3],
+    /// Width of the listener's message embedding (linear 64 → this, no bias).
+    pub listener_embed: usize,
+    /// Learnable no-target logit ν and target replacement w.p. 1/(K+2).
+    pub descriptive: bool,
+    /// Distractors per training game.
+    pub k_train: usize,
+    /// Distractors per validation game.
+    pub k_val: usize,
+    /// Targets per batch.
+    pub batch_size: usize,
+    /// D_RG capacity (stimuli).
+    pub capacity: usize,
+    /// Fraction of buffer slots in the training split (the rest validate).
+    pub train_frac: f64,
+    /// RG epochs per update.
+    pub epochs: usize,
+    /// Stop early when validation accuracy reaches this.
+    pub early_stop_acc: f64,
+    pub learning_rate: f64,
+    pub adam_eps: f64,
+    /// Weight of the lazy loss.
+    pub lazy_factor: f64,
+    /// The lazy loss is on only while the running train accuracy exceeds this.
+    pub lazy_gate_acc: f64,
+    /// Hard forward, soft backward (STGS). `false` sends the soft Gumbel sample.
+    pub straight_through: bool,
+    /// Probability of blurring each stimulus.
+    pub blur_p: f64,
+    /// Range of the blur's σ, drawn per 3-channel frame.
+    pub blur_sigma: [f64; 2],
+    /// Side of the blur kernel (odd).
+    pub blur_kernel: usize,
+    /// Co-occurrence loss mode (ETHER+).
+    pub cooccurrence: CoMode,
+    /// λ of the co-occurrence loss.
+    pub co_lambda: f64,
+    /// ε_noise ~ U[0, co_eps_max].
+    pub co_eps_max: f64,
+    /// Also train the speaker with the supervised CE on (stimulus, goal) (§5.2).
+    pub supervised: bool,
+}
+
+impl Default for RgConfig {
+    fn default() -> Self {
+        Self {
+            speaker_mlp: vec![1024, 512, 256],
+            speaker_dropout: 0.25,
+            token_embed: 256,
+            speaker_hidden: 1024,
+            semantic_prior: true,
+            listener_channels: [32, 64, 128],
+            listener_converter: [32, 64, 256],
+            listener_embed: 64,
+            descriptive: false,
+            k_train: 31,
+            k_val: 7,
+            batch_size: 32,
+            capacity: 4096,
+            train_frac: 0.75,
+            epochs: 8,
+            early_stop_acc: 0.99,
+            learning_rate: 3e-4,
+            adam_eps: 1e-16,
+            lazy_factor: 1e-5,
+            lazy_gate_acc: 0.1,
+            straight_through: true,
+            blur_p: 0.5,
+            blur_sigma: [0.1, 2.0],
+            blur_kernel: 5,
+            cooccurrence: CoMode::Off,
+            co_lambda: 100.0,
+            co_eps_max: 0.2,
+            supervised: false,
+        }
+    }
+}
+
+impl RgConfig {
+    /// Check ranges.
+    ///
+    /// # Errors
+    /// The first violated rule, naming the `rg.` key.
+    pub fn validate(&self) -> Result<()> {
+        let checks: Vec<(bool, String)> = vec![
+            (
+                !self.speaker_mlp.is_empty() && self.speaker_mlp.iter().all(|&w| w > 0),
+                "rg.speaker_mlp widths must be > 0 (at least one)".into(),
+            ),
+            (
+                (0.0..1.0).contains(&self.speaker_dropout),
+                format!(
+                    "rg.speaker_dropout must be in [0, 1), got {}",
+                    self.speaker_dropout
+                ),
+            ),
+            (
+                self.token_embed > 0 && self.speaker_hidden > 0 && self.listener_embed > 0,
+                "rg.token_embed, rg.speaker_hidden and rg.listener_embed must be > 0".into(),
+            ),
+            (
+                self.listener_channels.iter().all(|&c| c > 0)
+                    && self.listener_converter.iter().all(|&c| c > 0),
+                "rg.listener_channels and rg.listener_converter must be > 0".into(),
+            ),
+            (
+                self.k_train > 0 && self.k_val > 0,
+                "rg.k_train and rg.k_val must be > 0".into(),
+            ),
+            (
+                self.batch_size > 1,
+                "rg.batch_size must be > 1 (batch norm)".into(),
+            ),
+            (
+                self.train_frac > 0.0 && self.train_frac < 1.0,
+                format!("rg.train_frac must be in (0, 1), got {}", self.train_frac),
+            ),
+            (
+                self.capacity > self.k_train + 1,
+                format!(
+                    "rg.capacity must exceed rg.k_train + 1 = {}",
+                    self.k_train + 1
+                ),
+            ),
+            (self.epochs > 0, "rg.epochs must be > 0".into()),
+            (
+                self.learning_rate > 0.0 && self.learning_rate.is_finite(),
+                format!("rg.learning_rate must be > 0, got {}", self.learning_rate),
+            ),
+            (self.adam_eps > 0.0, "rg.adam_eps must be > 0".into()),
+            (
+                self.lazy_factor >= 0.0,
+                "rg.lazy_factor must be >= 0".into(),
+            ),
+            (
+                (0.0..=1.0).contains(&self.blur_p),
+                "rg.blur_p must be in [0, 1]".into(),
+            ),
+            (
+                self.blur_sigma[0] > 0.0 && self.blur_sigma[0] <= self.blur_sigma[1],
+                "rg.blur_sigma must be [lo, hi] with 0 < lo <= hi".into(),
+            ),
+            (
+                self.blur_kernel % 2 == 1,
+                format!("rg.blur_kernel must be odd, got {}", self.blur_kernel),
+            ),
+            (self.co_lambda >= 0.0, "rg.co_lambda must be >= 0".into()),
+            (
+                (0.0..1.0).contains(&self.co_eps_max),
+                "rg.co_eps_max must be in [0, 1)".into(),
+            ),
+        ];
+        for (ok, msg) in checks {
+            if !ok {
+                bail!("invalid config: {msg}");
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,20 @@
+//! The referential game of ETHER (spec §3.4–3.5, §4.3–4.4, §5.2–5.7, §8):
+//! a speaker describes a target stimulus with 10 tokens of the shared
+//! 64-id vocabulary, a listener picks it among K distractors.
+//!
+//! One concept per file:
+//! - [`config`]: the `[rg]` section of the run config.
+//! - [`speaker`]: the instruction generator / speaker (shared encoder, GRU
+//!   decoder, semantic prior, STGS messages).
+//! - [`listener`]: the listener's CNN, message LSTM and dot-product scores.
+//!
+//! To add a piece (a loss, an augmentation, a metric), give it its own file
+//! and a line here.
+
+pub mod config;
+pub mod listener;
+pub mod speaker;
+
+pub use config::{CoMode, RgConfig};
+pub use listener::Listener;
+pub use speaker::{MessageMode, Speaker, SpeakerOutput};

@@ -1,0 +1,290 @@
+//! Speaker and listener of the referential game (spec §4.3–4.4): shapes,
+//! STGS with fixed noise (hard forward = one-hot of the argmax, gradient =
+//! the soft path's), greedy eval messages, and a directional gradient check
+//! through speaker → listener → impatient hinge at tiny sizes.
+
+use autodiff::gradcheck::{check_directional, CheckOptions};
+use autodiff::{Params, Tape, Tensor, Var};
+use ether::env::tokenizer::{EOS, GOAL_LEN, VOCAB};
+use ether::nets::encoder::Encoder;
+use ether::rg::speaker::argmax;
+use ether::rg::{Listener, MessageMode, RgConfig, Speaker};
+use nn::Mode;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// Tiny sizes: 12 × 16 × 16 stimuli.
+fn tiny_cfg() -> RgConfig {
+    RgConfig {
+        speaker_mlp: vec![8, 6],
+        token_embed: 5,
+        speaker_hidden: 7,
+        listener_channels: [2, 3, 3],
+        listener_converter: [5, 4, 6],
+        listener_embed: 4,
+        ..RgConfig::default()
+    }
+}
+
+struct Game {
+    p: Params,
+    enc: Encoder,
+    sp: Speaker,
+    li: Listener,
+}
+
+fn game(cfg: &RgConfig, side: usize) -> Game {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut p = Params::new();
+    let enc = Encoder::new(12, [2, 2, 3], &mut p, "enc", &mut rng);
+    let s = enc.out_side(side);
+    let sp = Speaker::new(cfg, 3 * s * s, &mut p, "speaker", &mut rng);
+    let li = Listener::new(cfg, 12, side, &mut p, "listener", &mut rng);
+    Game { p, enc, sp, li }
+}
+
+fn rnd(shape: &[usize], seed: u64) -> Tensor {
+    Tensor::uniform(shape, 0.0, 1.0, &mut ChaCha8Rng::seed_from_u64(seed))
+}
+
+#[test]
+fn shapes_follow_the_spec_at_full_size() {
+    let cfg = RgConfig::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut p = Params::new();
+    let enc = Encoder::new(12, [32, 32, 64], &mut p, "enc", &mut rng);
+    let sp = Speaker::new(&cfg, 3136, &mut p, "speaker", &mut rng);
+    let li = Listener::new(&cfg, 12, 56, &mut p, "listener", &mut rng);
+    let (g, k1) = (2, 3);
+    let mut t = Tape::no_grad();
+    let x = t.input(rnd(&[g, 12, 56, 56], 1));
+    let noise = Speaker::draw_noise(g, &mut rng);
+    let out = sp.forward(
+        &mut t,
+        &p,
+        &enc,
+        x,
+        Mode::Train,
+        MessageMode::Stgs(&noise),
+        None,
+        &mut rng,
+    );
+    assert_eq!(t.shape(out.message), &[g, GOAL_LEN, VOCAB]);
+    assert_eq!(out.logits.len(), GOAL_LEN);
+    assert_eq!(t.shape(out.logits[0]), &[g, VOCAB]);
+    assert_eq!(t.shape(out.tau[0]), &[g, 1]);
+    assert_eq!(t.shape(out.cos.unwrap()), &[g, VOCAB]);
+    let stim = t.input(rnd(&[g * k1, 12, 56, 56], 2));
+    let s = li.forward(&mut t, &p, out.message, stim, Mode::Train);
+    assert_eq!(t.shape(s), &[g, GOAL_LEN, k1]);
+    // spec §4.4 sizes: 26 → 13 → 7, flatten 6272
+    assert_eq!(
+        p.get(p.id("listener.convert0.weight").unwrap()).shape(),
+        &[32, 6272]
+    );
+    assert_eq!(
+        p.get(p.id("speaker.mlp.0.linear.weight").unwrap()).shape(),
+        &[1024, 3136]
+    );
+    for tau in &out.tau {
+        // τ = 1/(softplus + 0.2) lies in (0, 5)
+        assert!(t.value(*tau).data().iter().all(|&v| v > 0.0 && v < 5.0));
+    }
+}
+
+#[test]
+fn stgs_forward_is_onehot_of_the_argmax_and_ids_mask_after_eos() {
+    let cfg = tiny_cfg();
+    let g = game(&cfg, 16);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let b = 4;
+    let noise = Speaker::draw_noise(b, &mut rng);
+    let mut t = Tape::new();
+    let x = t.input(rnd(&[b, 12, 16, 16], 9));
+    let out = g.sp.forward(
+        &mut t,
+        &g.p,
+        &g.enc,
+        x,
+        Mode::Train,
+        MessageMode::Stgs(&noise),
+        None,
+        &mut rng,
+    );
+    let m = t.value(out.message).data().to_vec();
+    for l in 0..GOAL_LEN {
+        let lp = t.value(out.logp[l]).data();
+        let tau = t.value(out.tau[l]).data();
+        for i in 0..b {
+            let z: Vec<f32> = (0..VOCAB)
+                .map(|w| (lp[i * VOCAB + w] + noise[l].data()[i * VOCAB + w]) / tau[i])
+                .collect();
+            let row = &m[(i * GOAL_LEN + l) * VOCAB..][..VOCAB];
+            let hot = argmax(&z);
+            for (w, &v) in row.iter().enumerate() {
+                assert_eq!(v, if w == hot { 1.0 } else { 0.0 });
+            }
+            assert_eq!(
+                out.ids[i][l] as usize == argmax(&lp[i * VOCAB..][..VOCAB]),
+                {
+                    let first_eos = (0..l).any(|k| out.ids[i][k] == EOS);
+                    !first_eos || out.ids[i][l] == EOS
+                }
+            );
+        }
+    }
+    for row in &out.ids {
+        if let Some(k) = row.iter().position(|&w| w == EOS) {
+            assert!(row[k..].iter().all(|&w| w == EOS));
+        }
+    }
+}
+
+/// The listener's hinge on the speaker's message (`compose_st`: rebuild STGS from primitives).
+#[allow(clippy::too_many_arguments)]
+fn hinge_of(
+    g: &Game,
+    p: &Params,
+    t: &mut Tape,
+    x: Var,
+    stim: Var,
+    mode: MessageMode,
+    compose_st: bool,
+    teacher: Option<&[u32]>,
+) -> Var {
+    let mut rng = ChaCha8Rng::seed_from_u64(11); // dropout masks: same every call
+    let out =
+        g.sp.forward(t, p, &g.enc, x, Mode::Train, mode, teacher, &mut rng);
+    let mut msg = out.message;
+    if compose_st {
+        // hard + soft − detach(soft): the straight-through estimator from primitives
+        let b = t.shape(msg)[0];
+        let flat = t.reshape(msg, &[b * GOAL_LEN, VOCAB]);
+        let hard = t.argmax_one_hot(flat);
+        let stop = t.detach(flat);
+        let d = t.sub(flat, stop);
+        let y = t.add(d, hard);
+        msg = t.reshape(y, &[b, GOAL_LEN, VOCAB]);
+    }
+    let s = g.li.forward(t, p, msg, stim, Mode::Train);
+    let h = t.hinge_impatient(s, &[1, 0, 2]);
+    t.mean_all(h)
+}
+
+#[test]
+fn stgs_gradient_is_the_soft_paths() {
+    let cfg = tiny_cfg();
+    let g = game(&cfg, 16);
+    let noise = Speaker::draw_noise(3, &mut ChaCha8Rng::seed_from_u64(2));
+    let grads = |st: bool| {
+        let mut t = Tape::new();
+        let x = t.input(rnd(&[3, 12, 16, 16], 4));
+        let stim = t.input(rnd(&[9, 12, 16, 16], 5));
+        let mode = if st {
+            MessageMode::Stgs(&noise)
+        } else {
+            MessageMode::Soft(&noise)
+        };
+        let loss = hinge_of(&g, &g.p, &mut t, x, stim, mode, !st, None);
+        (t.value(loss).item(), t.backward(loss))
+    };
+    let (la, ga) = grads(true);
+    let (lb, gb) = grads(false);
+    assert_eq!(la, lb);
+    let mut worst = 0.0f32;
+    let mut speaker_grad = 0.0f32;
+    for (id, a) in &ga.params {
+        let b = gb.param(*id).expect("same parameters reached");
+        let scale = a.data().iter().fold(1e-6f32, |m, v| m.max(v.abs()));
+        worst = worst.max(a.max_abs_diff(b) / scale);
+        if g.p.name(*id).starts_with("speaker.temperature") {
+            speaker_grad += a.data().iter().map(|v| v.abs()).sum::<f32>();
+        }
+    }
+    eprintln!("STGS vs composed straight-through: worst rel diff {worst:.3e}");
+    assert!(
+        worst < 1e-5,
+        "STGS gradient differs from the composed soft path: {worst}"
+    );
+    assert!(speaker_grad > 0.0, "the temperature head gets a gradient");
+}
+
+#[test]
+fn eval_message_is_greedy_onehot() {
+    let cfg = tiny_cfg();
+    let g = game(&cfg, 16);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut t = Tape::no_grad();
+    let x = t.input(rnd(&[3, 12, 16, 16], 4));
+    let out = g.sp.forward(
+        &mut t,
+        &g.p,
+        &g.enc,
+        x,
+        Mode::Eval,
+        MessageMode::Greedy,
+        None,
+        &mut rng,
+    );
+    let m = t.value(out.message).data();
+    for (i, row) in out.ids.iter().enumerate() {
+        for (l, &w) in row.iter().enumerate() {
+            let r = &m[(i * GOAL_LEN + l) * VOCAB..][..VOCAB];
+            assert_eq!(argmax(r), w as usize);
+            assert_eq!(r.iter().sum::<f32>(), 1.0);
+        }
+    }
+    // teacher forcing changes the inputs, hence later logits
+    let goals: Vec<u32> = (0..3 * GOAL_LEN).map(|k| 2 + (k as u32 * 7) % 40).collect();
+    let tf = g.sp.forward(
+        &mut t,
+        &g.p,
+        &g.enc,
+        x,
+        Mode::Eval,
+        MessageMode::Greedy,
+        Some(&goals),
+        &mut rng,
+    );
+    assert_eq!(t.value(tf.logits[0]), t.value(out.logits[0]));
+    assert_ne!(t.value(tf.logits[3]), t.value(out.logits[3]));
+}
+
+#[test]
+fn game_gradient_directional_speaker_listener_hinge() {
+    // Soft Gumbel messages: the piecewise-constant hard forward has no finite
+    // difference, and STGS's gradient is the soft path's (test above). The
+    // GRU inputs are teacher-forced for the same reason (greedy ids are argmaxes).
+    let teacher: Vec<u32> = (0..3 * GOAL_LEN).map(|k| 2 + (k as u32 * 5) % 50).collect();
+    for (seed, descriptive) in [(1u64, false), (2, true)] {
+        let cfg = RgConfig {
+            descriptive,
+            ..tiny_cfg()
+        };
+        let g = game(&cfg, 16);
+        let noise = Speaker::draw_noise(3, &mut ChaCha8Rng::seed_from_u64(seed));
+        let inputs = [rnd(&[3, 12, 16, 16], 4), rnd(&[9, 12, 16, 16], 5)];
+        let f = |t: &mut Tape, p: &Params, v: &[Var]| {
+            hinge_of(
+                &g,
+                p,
+                t,
+                v[0],
+                v[1],
+                MessageMode::Soft(&noise),
+                false,
+                Some(&teacher),
+            )
+        };
+        // eps 1e-4: at 1e-3 a ReLU / hinge kink lies inside the step (the
+        // numeric slope then drifts by ~2 %; at 3e-4 and below it agrees to 1e-4).
+        let opts = CheckOptions {
+            seed,
+            eps: 1e-4,
+            ..CheckOptions::default()
+        };
+        check_directional(&g.p, &inputs, f, &opts).assert_ok(&format!(
+            "rg_game speaker→listener→hinge descriptive={descriptive}"
+        ));
+    }
+}
