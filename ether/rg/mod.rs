@@ -7,14 +7,26 @@
 //! - [`speaker`]: the instruction generator / speaker (shared encoder, GRU
 //!   decoder, semantic prior, STGS messages).
 //! - [`listener`]: the listener's CNN, message LSTM and dot-product scores.
+//! - [`data`]: D_RG (stimuli, goals, symbolic views), splits, distractors.
+//! - [`augment`]: the per-stimulus Gaussian blur.
+//! - [`losses`]: impatient hinge, lazy, supervised CE, co-occurrence.
+//! - [`metrics`]: length, decision, histogram, entropy, alignment (§8).
+//! - [`game`]: the model, batch assembly and train / validation passes.
 //!
 //! To add a piece (a loss, an augmentation, a metric), give it its own file
 //! and a line here.
 
+pub mod augment;
 pub mod config;
+pub mod data;
+pub mod game;
 pub mod listener;
+pub mod losses;
+pub mod metrics;
 pub mod speaker;
 
 pub use config::{CoMode, RgConfig};
+pub use data::{Split, Stimuli};
+pub use game::{PassStats, RgModel};
 pub use listener::Listener;
 pub use speaker::{MessageMode, Speaker, SpeakerOutput};

@@ -1,0 +1,155 @@
+//! D_RG, the referential game's stimulus buffer (spec §3.4, §6): successor
+//! observations with the goal of their episode and the symbolic view of the
+//! same frame, FIFO over `capacity` slots, split by slot (first
+//! `train_frac` of the slots train, the rest validate), and the distractor
+//! sampler: K indices uniformly without replacement from the current split
+//! (validation draws from validation ∪ train), never the target.
+
+use crate::env::tokenizer::GOAL_LEN;
+use crate::env::view::VIEW_BYTES;
+use rand::seq::index::sample;
+use rand::Rng;
+
+fn to_byte(v: f32) -> u8 {
+    (v * 255.0).round().clamp(0.0, 255.0) as u8
+}
+
+/// Which split a game is drawn from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Split {
+    Train,
+    Validation,
+}
+
+/// The stimulus buffer.
+#[derive(Clone, Debug)]
+pub struct Stimuli {
+    /// f32 elements of one stimulus (`C·S·S`).
+    pub obs_len: usize,
+    pub capacity: usize,
+    pub train_frac: f64,
+    /// Stimuli as bytes (the env's values are exactly `v / 255`): 4× less memory.
+    obs: Vec<u8>,
+    goals: Vec<[u32; GOAL_LEN]>,
+    views: Vec<[u8; VIEW_BYTES]>,
+    /// Next slot written once full (FIFO overwrite).
+    head: usize,
+}
+
+impl Stimuli {
+    pub fn new(obs_len: usize, capacity: usize, train_frac: f64) -> Self {
+        Self {
+            obs_len,
+            capacity,
+            train_frac,
+            obs: Vec::new(),
+            goals: Vec::new(),
+            views: Vec::new(),
+            head: 0,
+        }
+    }
+
+    /// Stored stimuli.
+    pub fn len(&self) -> usize {
+        self.goals.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.goals.is_empty()
+    }
+
+    /// Store one stimulus (overwriting the oldest slot when full).
+    ///
+    /// # Panics
+    /// If `obs.len() != obs_len`.
+    #[track_caller]
+    pub fn push(&mut self, obs: &[f32], goal: [u32; GOAL_LEN], view: [u8; VIEW_BYTES]) {
+        assert_eq!(obs.len(), self.obs_len, "Stimuli::push: observation length");
+        if self.len() < self.capacity {
+            self.obs.extend(obs.iter().map(|&v| to_byte(v)));
+            self.goals.push(goal);
+            self.views.push(view);
+        } else {
+            let s = self.head;
+            for (d, &v) in self.obs[s * self.obs_len..(s + 1) * self.obs_len]
+                .iter_mut()
+                .zip(obs)
+            {
+                *d = to_byte(v);
+            }
+            self.goals[s] = goal;
+            self.views[s] = view;
+            self.head = (s + 1) % self.capacity;
+        }
+    }
+
+    /// Slots `[0, n_train)` are the training split.
+    pub fn n_train(&self) -> usize {
+        ((self.len() as f64 * self.train_frac).floor() as usize).clamp(1, self.len().max(1))
+    }
+
+    /// Slot range of a split's targets.
+    pub fn targets(&self, split: Split) -> std::ops::Range<usize> {
+        match split {
+            Split::Train => 0..self.n_train(),
+            Split::Validation => self.n_train()..self.len(),
+        }
+    }
+
+    /// Slot range distractors of a split are drawn from.
+    pub fn pool(&self, split: Split) -> std::ops::Range<usize> {
+        match split {
+            Split::Train => 0..self.n_train(),
+            Split::Validation => 0..self.len(),
+        }
+    }
+
+    /// Write stimulus `i` (values in [0, 1]) into `out`.
+    pub fn write_obs(&self, i: usize, out: &mut [f32]) {
+        for (o, &b) in out
+            .iter_mut()
+            .zip(&self.obs[i * self.obs_len..(i + 1) * self.obs_len])
+        {
+            *o = f32::from(b) / 255.0;
+        }
+    }
+
+    pub fn goal(&self, i: usize) -> &[u32; GOAL_LEN] {
+        &self.goals[i]
+    }
+
+    pub fn view(&self, i: usize) -> &[u8; VIEW_BYTES] {
+        &self.views[i]
+    }
+
+    /// `k` distinct slots of `split`'s pool, none equal to `target`.
+    ///
+    /// # Panics
+    /// If the pool holds fewer than `k + 1` slots or `target` is not in it.
+    #[track_caller]
+    pub fn distractors<R: Rng + ?Sized>(
+        &self,
+        split: Split,
+        target: usize,
+        k: usize,
+        rng: &mut R,
+    ) -> Vec<usize> {
+        let pool = self.pool(split);
+        assert!(
+            pool.contains(&target) && pool.len() > k,
+            "Stimuli::distractors: {k} distractors for target {target} from pool {pool:?}"
+        );
+        // draw from the pool without the target, then map indices past it up by one
+        sample(rng, pool.len() - 1, k)
+            .into_iter()
+            .map(|j| {
+                let s = pool.start + j;
+                if s >= target {
+                    s + 1
+                } else {
+                    s
+                }
+            })
+            .collect()
+    }
+}

@@ -1,0 +1,344 @@
+//! One referential game: the model (shared encoder, speaker, listener and
+//! one Adam over all of them), batch assembly (speaker's target, the
+//! listener's independently augmented copy at a random position among K
+//! distractors; descriptive variant: target replaced w.p. 1/(K+2), label
+//! K+1), the total loss of spec §5.7 and train / validation passes with
+//! their metrics. To add a loss term: compute it in [`RgModel::batch`] and
+//! add it to the total and to [`PassStats`].
+
+use crate::env::tokenizer::{Tokenizer, GOAL_LEN};
+use crate::nets::encoder::Encoder;
+use crate::rg::augment::augment;
+use crate::rg::config::{CoMode, RgConfig};
+use crate::rg::data::{Split, Stimuli};
+use crate::rg::listener::Listener;
+use crate::rg::losses;
+use crate::rg::metrics::{self, Alignment};
+use crate::rg::speaker::{MessageMode, Speaker};
+use autodiff::{Params, Tape, Tensor};
+use nn::{Adam, AdamConfig, Mode, BN_MOMENTUM};
+use rand::seq::SliceRandom;
+use rand::Rng;
+
+/// Parameters and layers of the game.
+pub struct RgModel {
+    pub cfg: RgConfig,
+    pub params: Params,
+    pub encoder: Encoder,
+    pub speaker: Speaker,
+    pub listener: Listener,
+    pub adam: Adam,
+    /// Stimulus planes and side.
+    pub channels: usize,
+    pub side: usize,
+}
+
+/// Totals of one pass (means over batches; accuracy over games).
+#[derive(Clone, Debug, Default)]
+pub struct PassStats {
+    pub games: usize,
+    pub correct: usize,
+    pub batches: usize,
+    pub loss: f64,
+    pub hinge: f64,
+    pub lazy: f64,
+    pub co: f64,
+    pub sup: f64,
+    pub sup_acc: f64,
+    pub lengths: [usize; GOAL_LEN],
+    pub entropy: [f64; GOAL_LEN],
+    pub alignment: Alignment,
+}
+
+impl PassStats {
+    pub fn accuracy(&self) -> f64 {
+        if self.games == 0 {
+            0.0
+        } else {
+            self.correct as f64 / self.games as f64
+        }
+    }
+
+    pub fn mean_length(&self) -> f64 {
+        let n: usize = self.lengths.iter().sum();
+        let s: usize = self
+            .lengths
+            .iter()
+            .enumerate()
+            .map(|(i, c)| (i + 1) * c)
+            .sum();
+        if n == 0 {
+            0.0
+        } else {
+            s as f64 / n as f64
+        }
+    }
+
+    fn mean(&self, v: f64) -> f64 {
+        v / self.batches.max(1) as f64
+    }
+
+    /// `(key, value)` rows for the logger under `area/` (`rg/` or `rg_val/`).
+    pub fn rows(&self, area: &str) -> Vec<(String, f64)> {
+        let mut r = vec![
+            (format!("{area}/accuracy"), self.accuracy()),
+            (format!("{area}/loss"), self.mean(self.loss)),
+            (format!("{area}/hinge"), self.mean(self.hinge)),
+            (format!("{area}/lazy"), self.mean(self.lazy)),
+            (format!("{area}/cooccurrence"), self.mean(self.co)),
+            (format!("{area}/supervised"), self.mean(self.sup)),
+            (
+                format!("{area}/supervised_accuracy"),
+                self.mean(self.sup_acc),
+            ),
+            (format!("{area}/mean_length"), self.mean_length()),
+        ];
+        for (l, e) in self.entropy.iter().enumerate() {
+            r.push((format!("{area}/entropy_{l}"), self.mean(*e)));
+        }
+        for (l, c) in self.lengths.iter().enumerate() {
+            r.push((format!("{area}/length_{}", l + 1), *c as f64));
+        }
+        for (k, v) in self.alignment.percent() {
+            r.push((format!("{area}/{k}"), v));
+        }
+        r
+    }
+}
+
+/// One assembled batch of games.
+pub struct Batch {
+    /// Speaker inputs [G, C, S, S].
+    pub speaker_x: Tensor,
+    /// Listener stimuli [G·(K+1), C, S, S], game-major.
+    pub stimuli: Tensor,
+    /// Label per game (position of the target, or K+1 when it was removed).
+    pub label: Vec<usize>,
+    /// Slots of the targets.
+    pub targets: Vec<usize>,
+}
+
+impl RgModel {
+    /// A fresh game for stimuli of `channels` × `side` × `side`, the encoder
+    /// built with `encoder_channels` (the ETHER agent passes its own instead).
+    pub fn new<R: Rng + ?Sized>(
+        cfg: &RgConfig,
+        channels: usize,
+        side: usize,
+        encoder_channels: [usize; 3],
+        rng: &mut R,
+    ) -> Self {
+        let mut params = Params::new();
+        let encoder = Encoder::new(channels, encoder_channels, &mut params, "encoder", rng);
+        let s = encoder.out_side(side);
+        let speaker = Speaker::new(
+            cfg,
+            encoder.out_channels * s * s,
+            &mut params,
+            "speaker",
+            rng,
+        );
+        let listener = Listener::new(cfg, channels, side, &mut params, "listener", rng);
+        let adam =
+            Adam::new(AdamConfig::new(cfg.learning_rate as f32).with_eps(cfg.adam_eps as f32));
+        Self {
+            cfg: cfg.clone(),
+            params,
+            encoder,
+            speaker,
+            listener,
+            adam,
+            channels,
+            side,
+        }
+    }
+
+    /// Distractors per game in `split`.
+    pub fn k(&self, split: Split) -> usize {
+        match split {
+            Split::Train => self.cfg.k_train,
+            Split::Validation => self.cfg.k_val,
+        }
+    }
+
+    /// Assemble games for `targets` of `split`: every stimulus augmented independently.
+    pub fn assemble<R: Rng + ?Sized>(
+        &self,
+        data: &Stimuli,
+        split: Split,
+        targets: &[usize],
+        rng: &mut R,
+    ) -> Batch {
+        let (n, k) = (data.obs_len, self.k(split));
+        let g = targets.len();
+        let mut sx = vec![0.0f32; g * n];
+        let mut st = vec![0.0f32; g * (k + 1) * n];
+        let mut label = Vec::with_capacity(g);
+        for (gi, &t) in targets.iter().enumerate() {
+            let s = &mut sx[gi * n..(gi + 1) * n];
+            data.write_obs(t, s);
+            augment(s, self.side, &self.cfg, rng);
+            let mut others = data.distractors(split, t, k + usize::from(self.cfg.descriptive), rng);
+            let pos = rng.random_range(0..=k);
+            // descriptive: w.p. 1/(K+2) the listener's target is a different stimulus
+            let removed = self.cfg.descriptive && rng.random_range(0..k + 2) == 0;
+            let spare = if self.cfg.descriptive {
+                others.pop()
+            } else {
+                None
+            };
+            let mut slots = others;
+            let first = if removed {
+                spare.expect("descriptive draws a spare")
+            } else {
+                t
+            };
+            slots.insert(pos, first);
+            label.push(if removed { k + 1 } else { pos });
+            for (j, &slot) in slots.iter().enumerate() {
+                let o = &mut st[(gi * (k + 1) + j) * n..][..n];
+                data.write_obs(slot, o);
+                augment(o, self.side, &self.cfg, rng);
+            }
+        }
+        let (c, sd) = (self.channels, self.side);
+        Batch {
+            speaker_x: Tensor::from_vec(&[g, c, sd, sd], sx),
+            stimuli: Tensor::from_vec(&[g * (k + 1), c, sd, sd], st),
+            label,
+            targets: targets.to_vec(),
+        }
+    }
+
+    /// Forward one batch (and, when `train`, backward + one Adam step + BN fold);
+    /// adds its metrics to `stats`. `lazy_on` applies the lazy term.
+    pub fn batch<R: Rng>(
+        &mut self,
+        data: &Stimuli,
+        tok: &Tokenizer,
+        b: &Batch,
+        train: bool,
+        lazy_on: bool,
+        stats: &mut PassStats,
+        rng: &mut R,
+    ) {
+        let mode = if train { Mode::Train } else { Mode::Eval };
+        let mut tape = if train { Tape::new() } else { Tape::no_grad() };
+        let p = &self.params;
+        let g = b.targets.len();
+        let x = tape.input(b.speaker_x.clone());
+        let noise = Speaker::draw_noise(g, rng);
+        let msg_mode = match (train, self.cfg.straight_through) {
+            (false, _) => MessageMode::Greedy,
+            (true, true) => MessageMode::Stgs(&noise),
+            (true, false) => MessageMode::Soft(&noise),
+        };
+        let out = self
+            .speaker
+            .forward(&mut tape, p, &self.encoder, x, mode, msg_mode, None, rng);
+        let stim = tape.input(b.stimuli.clone());
+        let scores = self.listener.forward(&mut tape, p, out.message, stim, mode);
+        let hinge = losses::impatient_hinge(&mut tape, scores, &b.label);
+        let mut total = hinge;
+        let lazy = losses::lazy_loss(&mut tape, &out.probs);
+        stats.lazy += tape.value(lazy).item() as f64;
+        if lazy_on {
+            let l = tape.scale(lazy, self.cfg.lazy_factor as f32);
+            total = tape.add(total, l);
+        }
+        let goals: Vec<[u32; GOAL_LEN]> = b.targets.iter().map(|&t| *data.goal(t)).collect();
+        if let (Some(cos), true) = (out.cos, self.cfg.cooccurrence != CoMode::Off) {
+            let (t, m) = losses::cooccurrence_targets(
+                &goals,
+                self.cfg.cooccurrence,
+                self.cfg.co_eps_max,
+                rng,
+            );
+            let co = losses::cooccurrence_loss(&mut tape, cos, t, m, self.cfg.co_lambda);
+            stats.co += tape.value(co).item() as f64;
+            total = tape.add(total, co);
+        }
+        if self.cfg.supervised {
+            let flat: Vec<u32> = goals.iter().flatten().copied().collect();
+            let tf = self.speaker.forward(
+                &mut tape,
+                p,
+                &self.encoder,
+                x,
+                mode,
+                MessageMode::Greedy,
+                Some(&flat),
+                rng,
+            );
+            let sup = losses::supervised_loss(&mut tape, &tf.logits, &flat);
+            let raw: Vec<[u32; GOAL_LEN]> = (0..g)
+                .map(|i| {
+                    let mut r = [0u32; GOAL_LEN];
+                    for (l, lp) in tf.logp.iter().enumerate() {
+                        let v = tape.value(*lp).data();
+                        let n = v.len() / g;
+                        r[l] = crate::rg::speaker::argmax(&v[i * n..(i + 1) * n]) as u32;
+                    }
+                    r
+                })
+                .collect();
+            stats.sup_acc += losses::supervised_accuracy(&raw, &flat);
+            stats.sup += tape.value(sup).item() as f64;
+            total = tape.add(total, sup);
+        }
+        stats.hinge += tape.value(hinge).item() as f64;
+        stats.loss += tape.value(total).item() as f64;
+        let n = tape.shape(scores)[2];
+        let dec = metrics::decisions(tape.value(scores).data(), n, &out.ids);
+        stats.correct += dec.iter().zip(&b.label).filter(|(d, l)| d == l).count();
+        stats.games += g;
+        stats.batches += 1;
+        for (h, c) in stats
+            .lengths
+            .iter_mut()
+            .zip(metrics::length_histogram(&out.ids))
+        {
+            *h += c;
+        }
+        for (e, v) in stats
+            .entropy
+            .iter_mut()
+            .zip(metrics::position_entropy(&out.ids))
+        {
+            *e += v;
+        }
+        for (row, &t) in out.ids.iter().zip(&b.targets) {
+            stats.alignment.add(tok, row, data.view(t));
+        }
+        if train {
+            let grads = tape.backward(total);
+            self.adam.step(&mut self.params, &grads);
+            nn::fold_bn_updates(&mut self.params, &tape.bn_updates, BN_MOMENTUM);
+        }
+    }
+
+    /// One pass over `split`'s targets in shuffled batches (a trailing batch
+    /// of one game is dropped: batch norm needs two rows).
+    pub fn pass<R: Rng>(
+        &mut self,
+        data: &Stimuli,
+        tok: &Tokenizer,
+        split: Split,
+        rng: &mut R,
+    ) -> PassStats {
+        let mut order: Vec<usize> = data.targets(split).collect();
+        order.shuffle(rng);
+        let train = split == Split::Train;
+        let mut stats = PassStats::default();
+        for chunk in order.chunks(self.cfg.batch_size) {
+            if chunk.len() < 2 {
+                continue;
+            }
+            // the lazy gate reads the running accuracy of this epoch so far
+            let lazy_on = train && stats.accuracy() > self.cfg.lazy_gate_acc;
+            let b = self.assemble(data, split, chunk, rng);
+            self.batch(data, tok, &b, train, lazy_on, &mut stats, rng);
+        }
+        stats
+    }
+}

@@ -1,0 +1,146 @@
+//! Losses of the referential game and the instruction generator
+//! (spec §5.2, §5.3, §5.5, §5.6), each a scalar `[]` on the tape:
+//! impatient hinge over the 10 positions, the lazy speaker's length
+//! penalty, the supervised cross-entropy with teacher forcing, and ETHER+'s
+//! co-occurrence grounding of the prior cosines. To add a loss: a function
+//! here taking the tape and the speaker / listener outputs, and a test in
+//! `tests/rg_game.rs` against a hand computation.
+
+use crate::env::tokenizer::{EOS, GOAL_LEN, VOCAB};
+use crate::rg::config::CoMode;
+use autodiff::{Tape, Tensor, Var};
+use rand::Rng;
+
+/// `L_imp = (1/10) Σ_l H_l`, batch mean, for scores [B, 10, K] and one target
+/// index per game (spec §5.3).
+pub fn impatient_hinge(tape: &mut Tape, scores: Var, target: &[usize]) -> Var {
+    let h = tape.hinge_impatient(scores, target);
+    tape.mean_all(h)
+}
+
+/// β(l) = 64·(l − 1) for l = 1…10 (spec §5.5).
+pub fn lazy_beta(l: usize) -> f32 {
+    64.0 * (l as f32 - 1.0)
+}
+
+/// `L_lazy = (1/10) Σ_l β(l)·(−log(p_l(EoS) + 1e-8))`, batch mean, from the
+/// decoder distributions p_l [B, 64] (unweighted: the caller applies 1e-5
+/// and the accuracy gate, §5.7).
+pub fn lazy_loss(tape: &mut Tape, probs: &[Var]) -> Var {
+    let mut total = None;
+    for (k, &p) in probs.iter().enumerate() {
+        let beta = lazy_beta(k + 1);
+        if beta == 0.0 {
+            continue;
+        }
+        let nl = tape.neg_log_prob_at(p, EOS as usize, 1e-8);
+        let m = tape.mean_all(nl);
+        let term = tape.scale(m, beta / probs.len() as f32);
+        total = Some(match total {
+            Some(t) => tape.add(t, term),
+            None => term,
+        });
+    }
+    total.expect("lazy_loss: at least two positions")
+}
+
+/// `L_sup = mean_b (1/10) Σ_l CE(z_l, g_l)` over all 10 positions (EoS padding
+/// included) on the raw logits z_l [B, 64] of a teacher-forced pass (spec §5.2).
+/// `goals` is [B·10].
+///
+/// # Panics
+/// If `goals.len() != B·10`.
+#[track_caller]
+pub fn supervised_loss(tape: &mut Tape, logits: &[Var], goals: &[u32]) -> Var {
+    let b = tape.shape(logits[0])[0];
+    assert_eq!(
+        goals.len(),
+        b * GOAL_LEN,
+        "supervised_loss: goals {} for batch {b}",
+        goals.len()
+    );
+    let mut total = None;
+    for (l, &z) in logits.iter().enumerate() {
+        let t: Vec<usize> = (0..b).map(|i| goals[i * GOAL_LEN + l] as usize).collect();
+        let ce = tape.cross_entropy(z, &t, None);
+        let term = tape.scale(ce, 1.0 / logits.len() as f32);
+        total = Some(match total {
+            Some(s) => tape.add(s, term),
+            None => term,
+        });
+    }
+    total.expect("supervised_loss: no positions")
+}
+
+/// Fraction of correct greedy tokens over the positions where the goal is not
+/// EoS (spec §5.2's validation accuracy); `ids` from a teacher-forced pass.
+pub fn supervised_accuracy(ids: &[[u32; GOAL_LEN]], goals: &[u32]) -> f64 {
+    let (mut hit, mut n) = (0usize, 0usize);
+    for (i, row) in ids.iter().enumerate() {
+        for (l, &w) in row.iter().enumerate() {
+            let g = goals[i * GOAL_LEN + l];
+            if g != EOS {
+                n += 1;
+                hit += usize::from(w == g);
+            }
+        }
+    }
+    if n == 0 {
+        0.0
+    } else {
+        hit as f64 / n as f64
+    }
+}
+
+/// The constant parts of the co-occurrence loss: targets t [B, 64] and
+/// weights M [B, 64] (token mask, and in `positives_only` the presence).
+pub fn cooccurrence_targets<R: Rng + ?Sized>(
+    goals: &[[u32; GOAL_LEN]],
+    mode: CoMode,
+    eps_max: f64,
+    rng: &mut R,
+) -> (Tensor, Tensor) {
+    let b = goals.len();
+    let mut present = vec![false; b * VOCAB];
+    for (i, g) in goals.iter().enumerate() {
+        for &w in g {
+            present[i * VOCAB + w as usize] = true;
+        }
+    }
+    let eps: Vec<f32> = (0..VOCAB)
+        .map(|_| rng.random_range(0.0..=eps_max) as f32)
+        .collect();
+    let mut t = Tensor::zeros(&[b, VOCAB]);
+    let mut m = Tensor::zeros(&[b, VOCAB]);
+    for w in 0..VOCAB {
+        let count = (0..b).filter(|&i| present[i * VOCAB + w]).count();
+        // zero entropy over the batch (in every goal or in none): no signal
+        let on = count > 0 && count < b;
+        for i in 0..b {
+            let p = present[i * VOCAB + w];
+            t.data_mut()[i * VOCAB + w] = if p { 1.0 - eps[w] } else { eps[w] - 1.0 };
+            let keep = on && (p || mode == CoMode::Dual);
+            m.data_mut()[i * VOCAB + w] = f32::from(u8::from(keep));
+        }
+    }
+    (t, m)
+}
+
+/// `L_co = λ · mean_b (1/64) Σ_w M_w (c_{b,w} − t_{b,w})²` for cosines
+/// `cos` [B, 64] (spec §5.6), with `(targets, mask)` from [`cooccurrence_targets`].
+pub fn cooccurrence_loss(
+    tape: &mut Tape,
+    cos: Var,
+    targets: Tensor,
+    mask: Tensor,
+    lambda: f64,
+) -> Var {
+    let b = tape.shape(cos)[0];
+    let t = tape.input(targets);
+    let m = tape.input(mask);
+    let d = tape.sub(cos, t);
+    let sq = tape.square(d);
+    let w = tape.mul(sq, m);
+    let s = tape.sum_all(w);
+    tape.scale(s, (lambda / (VOCAB * b) as f64) as f32)
+}

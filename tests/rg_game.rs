@@ -1,0 +1,276 @@
+//! The referential game's pieces against known answers: distractor
+//! sampling and splits, the blur, the lazy / supervised / co-occurrence
+//! losses, message length and decisions, and the §8 alignment metrics on
+//! hand-made utterances and views; plus one tiny train + validation pass.
+
+use autodiff::{Tape, Tensor};
+use ether::env::tokenizer::{Tokenizer, EOS, GOAL_LEN, VOCAB};
+use ether::env::view::VIEW_BYTES;
+use ether::rg::augment::{augment, blur_plane, gaussian_kernel};
+use ether::rg::losses::{
+    cooccurrence_loss, cooccurrence_targets, lazy_loss, supervised_accuracy, supervised_loss,
+};
+use ether::rg::metrics::{
+    decisions, length_histogram, message_length, position_entropy, Alignment,
+};
+use ether::rg::{CoMode, RgConfig, RgModel, Split, Stimuli};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::collections::HashSet;
+
+fn buffer(n: usize, obs_len: usize) -> Stimuli {
+    let mut s = Stimuli::new(obs_len, n, 0.75);
+    for i in 0..n {
+        let obs: Vec<f32> = (0..obs_len)
+            .map(|j| ((i * 7 + j) % 256) as f32 / 255.0)
+            .collect();
+        s.push(&obs, [2 + (i % 40) as u32; GOAL_LEN], [0; VIEW_BYTES]);
+    }
+    s
+}
+
+#[test]
+fn distractors_are_distinct_never_the_target_and_respect_the_split() {
+    let s = buffer(40, 3);
+    assert_eq!(s.targets(Split::Train), 0..30);
+    assert_eq!(s.targets(Split::Validation), 30..40);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut seen = HashSet::new();
+    for rep in 0..200 {
+        let t = rep % 30;
+        let d = s.distractors(Split::Train, t, 29, &mut rng);
+        assert_eq!(d.len(), 29);
+        assert!(!d.contains(&t));
+        assert!(d.iter().all(|&i| i < 30), "train draws only train slots");
+        assert_eq!(d.iter().collect::<HashSet<_>>().len(), 29);
+        let v = 30 + rep % 10;
+        let dv = s.distractors(Split::Validation, v, 7, &mut rng);
+        assert!(!dv.contains(&v) && dv.iter().all(|&i| i < 40));
+        seen.extend(dv);
+    }
+    assert!(
+        seen.iter().any(|&i| i < 30) && seen.iter().any(|&i| i >= 30),
+        "val ∪ train"
+    );
+    // round trip through the byte store
+    let mut out = vec![0.0; 3];
+    s.write_obs(5, &mut out);
+    assert_eq!(out, vec![35.0 / 255.0, 36.0 / 255.0, 37.0 / 255.0]);
+}
+
+#[test]
+fn blur_kernel_is_normalised_and_keeps_constants() {
+    let w = gaussian_kernel(5, 1.0);
+    assert!((w.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+    assert!(w[2] > w[1] && w[1] > w[0] && (w[0] - w[4]).abs() < 1e-7);
+    let mut plane = vec![0.3f32; 64];
+    blur_plane(&mut plane, 8, &w);
+    assert!(plane.iter().all(|v| (v - 0.3).abs() < 1e-6));
+    // an impulse spreads and keeps its mass away from the borders
+    let mut imp = vec![0.0f32; 81];
+    imp[4 * 9 + 4] = 1.0;
+    blur_plane(&mut imp, 9, &w);
+    assert!((imp.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+    assert!((imp[4 * 9 + 4] - w[2] * w[2]).abs() < 1e-6);
+    let cfg = RgConfig {
+        blur_p: 1.0,
+        ..RgConfig::default()
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let orig: Vec<f32> = (0..6 * 64).map(|i| (i % 5) as f32 / 4.0).collect();
+    let mut a = orig.clone();
+    assert!(augment(&mut a, 8, &cfg, &mut rng));
+    assert_ne!(a, orig);
+    let mut b = orig.clone();
+    assert!(augment(&mut b, 8, &cfg, &mut ChaCha8Rng::seed_from_u64(1)));
+    assert_eq!(a, b, "same seed, same blur");
+    let off = RgConfig { blur_p: 0.0, ..cfg };
+    let mut c = orig.clone();
+    assert!(!augment(&mut c, 8, &off, &mut rng));
+    assert_eq!(c, orig);
+}
+
+#[test]
+fn lazy_loss_matches_the_hand_sum() {
+    let b = 2;
+    let mut t = Tape::new();
+    let mut probs = Vec::new();
+    let mut want = 0.0f64;
+    for l in 0..GOAL_LEN {
+        let mut p = Tensor::full(&[b, VOCAB], 0.5 / (VOCAB - 1) as f32);
+        for i in 0..b {
+            let pe = 0.1 + 0.05 * (l + i) as f32;
+            p.data_mut()[i * VOCAB + EOS as usize] = pe;
+            want += 64.0 * l as f64 * -((pe + 1e-8) as f64).ln() / GOAL_LEN as f64 / b as f64;
+        }
+        probs.push(t.input(p));
+    }
+    let got = lazy_loss(&mut t, &probs);
+    let g = t.value(got).item() as f64;
+    assert!((g - want).abs() < 1e-4 * want, "{g} vs {want}");
+}
+
+#[test]
+fn supervised_loss_and_accuracy_by_hand() {
+    let mut t = Tape::new();
+    let mut logits = Vec::new();
+    let goals: Vec<u32> = (0..2 * GOAL_LEN)
+        .map(|k| if k % GOAL_LEN < 3 { 5 } else { 0 })
+        .collect();
+    for l in 0..GOAL_LEN {
+        let mut z = Tensor::zeros(&[2, VOCAB]);
+        z.data_mut()[5] = l as f32 * 0.1; // row 0 favours 5 a little
+        logits.push(t.input(z));
+    }
+    let sup = supervised_loss(&mut t, &logits, &goals);
+    let got = t.value(sup).item() as f64;
+    let ln = |x: f64| x.ln();
+    let mut want = 0.0;
+    for l in 0..GOAL_LEN {
+        let a = l as f64 * 0.1;
+        let lse0 = ln(63.0 + a.exp());
+        let lse1 = ln(64.0);
+        let (t0, t1) = if l < 3 {
+            (lse0 - a, lse1)
+        } else {
+            (lse0, lse1)
+        };
+        want += (t0 + t1) / 2.0 / GOAL_LEN as f64;
+    }
+    assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+    let ids = vec![
+        [5, 5, 7, 0, 0, 0, 0, 0, 0, 0],
+        [5, 0, 5, 0, 0, 0, 0, 0, 0, 0],
+    ];
+    assert_eq!(supervised_accuracy(&ids, &goals), 4.0 / 6.0);
+}
+
+#[test]
+fn cooccurrence_masks_zero_entropy_tokens() {
+    // token 0 (EoS) and 9 in every goal: masked; 7 in one goal; 8 in none
+    let goals = vec![
+        [9, 7, 0, 0, 0, 0, 0, 0, 0, 0],
+        [9, 3, 0, 0, 0, 0, 0, 0, 0, 0],
+    ];
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let (t, m) = cooccurrence_targets(&goals, CoMode::Dual, 0.2, &mut rng);
+    let at = |x: &Tensor, b: usize, w: usize| x.data()[b * VOCAB + w];
+    for w in [0, 9, 8] {
+        assert_eq!(at(&m, 0, w) + at(&m, 1, w), 0.0, "token {w} masked");
+    }
+    assert_eq!((at(&m, 0, 7), at(&m, 1, 7)), (1.0, 1.0));
+    assert!(at(&t, 0, 7) >= 0.8 && at(&t, 0, 7) <= 1.0);
+    assert!(
+        (at(&t, 1, 7) + at(&t, 0, 7)).abs() < 1e-7,
+        "−(1−ε) for the absent goal"
+    );
+    let (_, mp) = cooccurrence_targets(&goals, CoMode::PositivesOnly, 0.2, &mut rng);
+    assert_eq!((at(&mp, 0, 7), at(&mp, 1, 7)), (1.0, 0.0));
+    // loss = λ mean_b (1/64) Σ_w M (c − t)² at c = 0
+    let mut tape = Tape::new();
+    let c = tape.input(Tensor::zeros(&[2, VOCAB]));
+    let want: f64 = t
+        .data()
+        .iter()
+        .zip(m.data())
+        .map(|(&tv, &mv)| (mv * tv * tv) as f64)
+        .sum::<f64>()
+        * 100.0
+        / (2.0 * 64.0);
+    let l = cooccurrence_loss(&mut tape, c, t, m, 100.0);
+    assert!((tape.value(l).item() as f64 - want).abs() < 1e-4);
+}
+
+#[test]
+fn length_decision_histogram_entropy() {
+    let a = [4, 5, 0, 0, 0, 0, 0, 0, 0, 0];
+    let b = [4, 6, 7, 8, 9, 10, 11, 12, 13, 14];
+    let c = [0; GOAL_LEN];
+    assert_eq!(message_length(&a), 3);
+    assert_eq!(message_length(&b), 10);
+    assert_eq!(message_length(&c), 1);
+    let h = length_histogram(&[a, b, c]);
+    assert_eq!((h[0], h[2], h[9]), (1, 1, 1));
+    let e = position_entropy(&[a, b]);
+    assert_eq!(e[0], 0.0);
+    assert!((e[1] - 2f64.ln()).abs() < 1e-12);
+    // scores [2 games, 10, 3]: decision read at position len − 1
+    let mut s = vec![0.0f32; 2 * GOAL_LEN * 3];
+    s[2 * 3 + 1] = 1.0; // game 0, position 2 → index 1
+    s[(GOAL_LEN + 9) * 3 + 2] = 1.0; // game 1, position 9 → index 2
+    assert_eq!(decisions(&s, 3, &[a, b]), vec![1, 2]);
+}
+
+fn view_with(objs: &[(u8, u8)]) -> [u8; VIEW_BYTES] {
+    let mut v = [0u8; VIEW_BYTES];
+    for c in v.chunks_exact_mut(3) {
+        c[0] = 1; // empty
+    }
+    v[0] = 2; // a wall is not an entity
+    for (i, &(kind, colour)) in objs.iter().enumerate() {
+        v[(i + 5) * 3] = kind;
+        v[(i + 5) * 3 + 1] = colour;
+    }
+    v
+}
+
+#[test]
+fn alignment_on_hand_made_utterances() {
+    let tok = Tokenizer::new(false);
+    let ids = |s: &str| tok.encode(s).unwrap();
+    // red (0) ball (6) and blue (2) key (5) visible
+    let view = view_with(&[(6, 0), (5, 2)]);
+    let mut a = Alignment::default();
+    a.add(&tok, &ids("red ball"), &view); // any colour/shape/object, not all
+    a.add(&tok, &ids("red key blue ball"), &view); // all colours, all shapes, both objects
+    a.add(&tok, &ids("green box"), &view); // nothing
+    a.add(&tok, &ids("red ball"), &view_with(&[])); // no entity: not counted
+    assert_eq!(a.samples, 3);
+    assert_eq!(a.any_colour, 2);
+    assert_eq!(a.all_colour, 1);
+    assert_eq!(a.any_shape, 2);
+    assert_eq!(a.all_shape, 1);
+    // "red key blue ball" has both words of (red, ball) and (blue, key)
+    assert_eq!(a.any_object, 2);
+    assert_eq!(a.all_object, 1);
+    let p = a.percent();
+    assert_eq!(p[0], ("any_colour", 200.0 / 3.0));
+    assert_eq!(p[5], ("all_object", 100.0 / 3.0));
+}
+
+#[test]
+fn tiny_game_trains_and_validates() {
+    let cfg = RgConfig {
+        speaker_mlp: vec![8, 6],
+        token_embed: 5,
+        speaker_hidden: 8,
+        listener_channels: [2, 3, 3],
+        listener_converter: [5, 4, 6],
+        listener_embed: 4,
+        k_train: 3,
+        k_val: 2,
+        batch_size: 4,
+        cooccurrence: CoMode::Dual,
+        supervised: true,
+        descriptive: true,
+        ..RgConfig::default()
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let mut m = RgModel::new(&cfg, 12, 16, [2, 2, 3], &mut rng);
+    let data = buffer(16, 12 * 16 * 16);
+    let tok = Tokenizer::new(false);
+    let before = m
+        .params
+        .get(m.params.id("listener.lstm.w_ih").unwrap())
+        .clone();
+    let tr = m.pass(&data, &tok, Split::Train, &mut rng);
+    assert_eq!(tr.games, 12);
+    assert!(tr.loss.is_finite() && tr.co > 0.0 && tr.sup > 0.0);
+    assert_ne!(
+        &before,
+        m.params.get(m.params.id("listener.lstm.w_ih").unwrap())
+    );
+    let va = m.pass(&data, &tok, Split::Validation, &mut rng);
+    assert_eq!(va.games, 4);
+    assert!((0.0..=1.0).contains(&va.accuracy()));
+}
