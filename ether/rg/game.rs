@@ -212,6 +212,7 @@ impl RgModel {
 
     /// Forward one batch (and, when `train`, backward + one Adam step + BN fold);
     /// adds its metrics to `stats`. `lazy_on` applies the lazy term.
+    #[allow(clippy::too_many_arguments)]
     pub fn batch<R: Rng>(
         &mut self,
         data: &Stimuli,
