@@ -21,23 +21,22 @@ enum Command {
     /// The BabyAI PickupDist environment: fixture replay, episode pictures, speed.
     #[command(subcommand)]
     Env(EnvCmd),
+    /// Train the referential game on frames collected under a policy.
+    Rg(ether::rg::cli::RgArgs),
 }
 
 /// Subcommands the paper needs that have not landed yet (shown honestly).
-const NOT_YET: &[&str] = &[
-    "train (R2D2 / HIGhER / ETHER agents)",
-    "rg (referential game)",
-    "cooccurrence",
-];
+const NOT_YET: &[&str] = &["train (R2D2 / HIGhER / ETHER agents)", "cooccurrence"];
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Some(Command::Env(cmd)) => ether::env::cli::run(cmd),
+        Some(Command::Rg(args)) => ether::rg::cli::run(args),
         None => {
             Cli::command().print_help()?;
             println!(
-                "\nstatus: only `env` is implemented; not implemented yet: {}.",
+                "\nstatus: `env` and `rg` are implemented; not implemented yet: {}.",
                 NOT_YET.join(", ")
             );
             Ok(())

@@ -12,11 +12,13 @@
 //! - [`losses`]: impatient hinge, lazy, supervised CE, co-occurrence.
 //! - [`metrics`]: length, decision, histogram, entropy, alignment (§8).
 //! - [`game`]: the model, batch assembly and train / validation passes.
+//! - [`cli`]: `ether rg` (stimulus collection, training, run folder).
 //!
 //! To add a piece (a loss, an augmentation, a metric), give it its own file
 //! and a line here.
 
 pub mod augment;
+pub mod cli;
 pub mod config;
 pub mod data;
 pub mod game;

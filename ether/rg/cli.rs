@@ -1,0 +1,218 @@
+//! `ether rg`: collect successor frames (with their goals and the symbolic
+//! view of the same frame) from the env under the expert or a random policy,
+//! train the referential game on them, print per-epoch train / validation
+//! accuracy and the alignment metrics, and write a run folder
+//! (`config.toml`, `metrics.jsonl`, TensorBoard events, `accuracy.svg`,
+//! `checkpoint.safetensors`). [`rollout`] is shared with `ether cooccurrence`.
+
+use crate::config::Config;
+use crate::env::cli::Policy;
+use crate::env::expert::Expert;
+use crate::env::tokenizer::Tokenizer;
+use crate::env::vec_env::stream_seed;
+use crate::env::wrappers::Shared;
+use crate::env::{Action, PaperConfig, PaperEnv};
+use crate::logging::plot::{line_chart_svg, Series};
+use crate::logging::Logger;
+use crate::rg::data::{Split, Stimuli};
+use crate::rg::game::RgModel;
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Arguments of `ether rg`.
+#[derive(Debug, Args)]
+pub struct RgArgs {
+    /// Who acts while the stimuli are collected.
+    #[arg(long, value_enum, default_value_t = Policy::Expert)]
+    pub stimuli: Policy,
+    /// Episodes to collect.
+    #[arg(long, default_value_t = 1000)]
+    pub episodes: usize,
+    /// TOML preset merged into the defaults.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override a config key, e.g. `--set rg.k_train=15` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// Run folder (default `runs/rg-<stimuli>-<seed>`).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// The wrapper settings of a run config.
+pub fn paper_config(cfg: &Config) -> PaperConfig {
+    PaperConfig {
+        time_limit: Some(cfg.env.max_steps),
+        obs_size: cfg.env.obs_size,
+        truncate_last_goal_word: cfg.env.truncate_last_goal_word,
+        ..PaperConfig::default()
+    }
+}
+
+/// Play `episodes` episodes under `policy` and call `on_step(env, done)` after
+/// every step (the env then shows the successor frame; on `done` it is reset
+/// right after the call).
+pub fn rollout(
+    policy: Policy,
+    episodes: usize,
+    pc: PaperConfig,
+    seed: u64,
+    mut on_step: impl FnMut(&PaperEnv, bool),
+) {
+    let shared = Shared::new(pc);
+    let mut env = PaperEnv::new(
+        shared,
+        ChaCha8Rng::seed_from_u64(stream_seed(seed, "rg_env", 0)),
+    );
+    let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(seed, "rg_policy", 0));
+    let mut expert = Expert::new();
+    for _ in 0..episodes {
+        expert.reset();
+        loop {
+            let a = match policy {
+                Policy::Expert => expert.act(env.level()),
+                Policy::Random => Action::from_id(rng.random_range(0..Action::COUNT))
+                    .expect("ids below Action::COUNT are actions"),
+            };
+            let tr = env.step(a);
+            on_step(&env, tr.done);
+            if tr.done {
+                env.reset();
+                break;
+            }
+        }
+    }
+}
+
+/// Runs `ether rg`.
+///
+/// # Errors
+/// Bad config or arguments, too few stimuli for the distractors, or an
+/// unwritable run folder.
+pub fn run(args: RgArgs) -> Result<()> {
+    let cfg = Config::load(args.config.as_deref(), &args.sets)?;
+    if args.episodes == 0 {
+        bail!("--episodes must be > 0");
+    }
+    let name = match args.stimuli {
+        Policy::Expert => "expert",
+        Policy::Random => "random",
+    };
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("runs/rg-{name}-{}", cfg.seed)));
+    prepare_dir(&out)?;
+    std::fs::write(out.join("config.toml"), cfg.to_toml())
+        .with_context(|| format!("cannot write {}", out.join("config.toml").display()))?;
+
+    let pc = paper_config(&cfg);
+    let (channels, side) = (3 * pc.frame_stack, pc.obs_size);
+    let mut data = Stimuli::new(pc.obs_len(), cfg.rg.capacity, cfg.rg.train_frac);
+    let mut buf = vec![0.0f32; pc.obs_len()];
+    rollout(
+        args.stimuli,
+        args.episodes,
+        pc.clone(),
+        cfg.seed,
+        |env, _| {
+            env.write_obs(&mut buf);
+            data.push(&buf, *env.goal(), *env.symbolic());
+        },
+    );
+    let n_train = data.n_train();
+    let n_val = data.len() - n_train;
+    if n_train <= cfg.rg.k_train || n_train < 2 || n_val < 2 || data.len() <= cfg.rg.k_val {
+        bail!(
+            "{} stimuli from {} episodes: the train split ({n_train}) must exceed rg.k_train = {} \
+             and the validation split ({n_val}) must hold 2; raise --episodes or lower rg.k_train",
+            data.len(),
+            args.episodes,
+            cfg.rg.k_train
+        );
+    }
+    println!(
+        "rg: {} stimuli ({n_train} train, {n_val} validation) from {} {name} episodes",
+        data.len(),
+        args.episodes
+    );
+
+    let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(cfg.seed, "rg_init", 0));
+    let mut model = RgModel::new(&cfg.rg, channels, side, cfg.net.encoder_channels, &mut rng);
+    let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(cfg.seed, "rg_train", 0));
+    let tok = Tokenizer::new(cfg.env.truncate_last_goal_word);
+    let mut log = Logger::open(&out, cfg.log.tensorboard)?;
+    let (mut tr_curve, mut va_curve) = (Vec::new(), Vec::new());
+    for epoch in 1..=cfg.rg.epochs {
+        let t0 = std::time::Instant::now();
+        let tr = model.pass(&data, &tok, Split::Train, &mut rng);
+        let va = model.pass(&data, &tok, Split::Validation, &mut rng);
+        for (k, v) in tr.rows("rg").into_iter().chain(va.rows("rg_val")) {
+            log.record(&k, v);
+        }
+        log.record("time/epoch_s", t0.elapsed().as_secs_f64());
+        log.dump(epoch as u64)?;
+        let al = |s: &crate::rg::PassStats| {
+            s.alignment
+                .percent()
+                .iter()
+                .map(|(k, v)| format!("{k} {v:.1}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        println!(
+            "epoch {epoch}: train acc {:.3} (loss {:.4}, len {:.2}) | val acc {:.3} (len {:.2}) | \
+             val alignment %: {} [{:.1}s]",
+            tr.accuracy(),
+            tr.loss / tr.batches.max(1) as f64,
+            tr.mean_length(),
+            va.accuracy(),
+            va.mean_length(),
+            al(&va),
+            t0.elapsed().as_secs_f64()
+        );
+        tr_curve.push((epoch as f64, tr.accuracy()));
+        va_curve.push((epoch as f64, va.accuracy()));
+        if va.accuracy() >= cfg.rg.early_stop_acc {
+            println!("validation accuracy ≥ {}: stopping", cfg.rg.early_stop_acc);
+            break;
+        }
+    }
+    log.flush()?;
+    let svg = line_chart_svg(
+        &format!("referential game ({name} stimuli)"),
+        "epoch",
+        "accuracy",
+        &[
+            Series {
+                name: "train",
+                points: &tr_curve,
+            },
+            Series {
+                name: "validation",
+                points: &va_curve,
+            },
+        ],
+    );
+    std::fs::write(out.join("accuracy.svg"), svg).context("cannot write accuracy.svg")?;
+    let mut meta = BTreeMap::new();
+    meta.insert("stimuli".to_string(), name.to_string());
+    meta.insert("episodes".to_string(), args.episodes.to_string());
+    let ck = out.join("checkpoint.safetensors");
+    nn::checkpoint::save(&ck, &model.params, Some(&model.adam), &meta)
+        .with_context(|| format!("cannot write {}", ck.display()))?;
+    println!("run folder: {}", out.display());
+    Ok(())
+}
+
+/// Create the run folder; refuse a path that is a file.
+pub fn prepare_dir(out: &Path) -> Result<()> {
+    if out.is_file() {
+        bail!("--out {} is a file, not a directory", out.display());
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))
+}

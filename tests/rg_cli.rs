@@ -1,0 +1,89 @@
+//! `ether rg` end to end at smoke sizes: collects expert frames, trains one
+//! epoch, writes the run folder; bad input is an error naming the problem.
+//! The full smoke run (`--episodes 200`, 4 epochs, about 2 minutes) is
+//! `cargo test --test rg_cli -- --ignored`.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn ether() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_ether"))
+}
+
+fn smoke() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/smoke.toml")
+}
+
+fn tmp(name: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("ether-rg-cli-{}-{name}", std::process::id()))
+}
+
+fn run_rg(episodes: &str, extra: &[&str], out: &PathBuf) -> std::process::Output {
+    let mut c = ether();
+    c.args([
+        "rg",
+        "--stimuli",
+        "expert",
+        "--episodes",
+        episodes,
+        "--config",
+    ])
+    .arg(smoke())
+    .args(extra)
+    .arg("--out")
+    .arg(out);
+    c.output().expect("ether runs")
+}
+
+#[test]
+fn rg_smoke_writes_a_run_folder() {
+    let out = tmp("smoke");
+    let o = run_rg(
+        "40",
+        &["--set", "rg.epochs=1", "--set", "rg.capacity=96"],
+        &out,
+    );
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(stdout.contains("epoch 1: train acc"), "{stdout}");
+    assert!(stdout.contains("any_colour"), "{stdout}");
+    for f in [
+        "config.toml",
+        "metrics.jsonl",
+        "accuracy.svg",
+        "checkpoint.safetensors",
+    ] {
+        assert!(out.join(f).exists(), "{f} missing");
+    }
+    let m = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    assert!(
+        m.contains("\"rg_val/accuracy\"") && m.contains("\"rg/all_object\""),
+        "{m}"
+    );
+    std::fs::remove_dir_all(&out).ok();
+}
+
+#[test]
+fn rg_bad_input_is_an_error() {
+    let out = tmp("bad");
+    let o = run_rg("2", &[], &out);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("raise --episodes"));
+    let o = run_rg("5", &["--set", "rg.k_trian=3"], &out);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("rg.k_trian"));
+    std::fs::remove_dir_all(&out).ok();
+}
+
+#[test]
+#[ignore = "about 2 minutes: the issue's smoke command"]
+fn rg_smoke_200_episodes() {
+    let out = tmp("full");
+    let o = run_rg("200", &[], &out);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    println!("{}", String::from_utf8_lossy(&o.stdout));
+    std::fs::remove_dir_all(&out).ok();
+}
