@@ -245,11 +245,13 @@ fn bench(envs: usize, steps: usize, threads: &[usize]) -> Result<()> {
         bail!("--envs must be > 0 and --steps >= --envs");
     }
     let cfg = PaperConfig::default();
+    let limit = cfg
+        .time_limit
+        .map_or("no step limit".to_string(), |t| format!("{t}-step limit"));
     println!(
-        "vectorised PickupDist: {envs} envs, RGB {0}x{0} views, {1}-frame stack, one pickup, {2:?}-step limit",
+        "vectorised PickupDist: {envs} envs, RGB {0}x{0} views, {1}-frame stack, one pickup, {limit}",
         cfg.frame_side(),
         cfg.frame_stack,
-        cfg.time_limit
     );
     let iters = steps / envs;
     // actions are drawn up front so the policy's cost is not measured
