@@ -23,20 +23,26 @@ enum Command {
     Env(EnvCmd),
     /// Train the referential game on frames collected under a policy.
     Rg(ether::rg::cli::RgArgs),
+    /// Train an agent (R2D2 so far): `ether train --agent r2d2 --config configs/smoke.toml`.
+    Train(ether::r2d2::train::TrainArgs),
 }
 
 /// Subcommands the paper needs that have not landed yet (shown honestly).
-const NOT_YET: &[&str] = &["train (R2D2 / HIGhER / ETHER agents)", "cooccurrence"];
+const NOT_YET: &[&str] = &[
+    "train --agent higher/ether (only r2d2 so far)",
+    "cooccurrence",
+];
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Some(Command::Env(cmd)) => ether::env::cli::run(cmd),
         Some(Command::Rg(args)) => ether::rg::cli::run(args),
+        Some(Command::Train(args)) => ether::r2d2::train::run(&args),
         None => {
             Cli::command().print_help()?;
             println!(
-                "\nstatus: `env` and `rg` are implemented; not implemented yet: {}.",
+                "\nstatus: `env`, `rg` and `train --agent r2d2` are implemented; not implemented yet: {}.",
                 NOT_YET.join(", ")
             );
             Ok(())

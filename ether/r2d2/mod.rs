@@ -3,10 +3,14 @@
 //! burn-in, double-Q mixed n-step targets and sequence priorities.
 //!
 //! Files: `sum_tree.rs` (priorities), `loss.rs` (targets, masks, loss and its
-//! gradient on plain arrays), `epsilon.rs` (per-actor exploration).
+//! gradient on plain arrays), `epsilon.rs` (per-actor exploration), `network.rs` (the §4.2 agent),
+//! `learner.rs` (one §5.1 update), `train.rs` (the §7.1 loop and `ether train`).
 
 pub mod epsilon;
 pub mod feedback;
+pub mod learner;
 pub mod loss;
+pub mod network;
 pub mod replay;
 pub mod sum_tree;
+pub mod train;

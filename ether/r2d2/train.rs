@@ -1,0 +1,639 @@
+//! `ether train --agent r2d2`: the common actor loop of spec §7.1 with the
+//! R2D2 baseline's (empty) hooks (§7.2), logging (§8), checkpoints and
+//! `--resume`.
+//!
+//! The loop reads top to bottom in [`train`]: act with the online net (BN
+//! train mode) and per-actor Ape-X ε, step the envs, append to the
+//! per-actor episode buffers, at an episode end rewrite the rewards into
+//! feedbacks (§3.2) and push the episode into the actor's sequence deque →
+//! replay, run `updates_per_cycle` learner updates per `episodes_per_cycle`
+//! finished episodes once warm-up is met, log a block every
+//! `block_episodes` finished episodes, evaluate greedily and checkpoint
+//! every N observations and at the end, then plot the learning curve.
+//!
+//! Resume: a checkpoint holds the online parameters with Adam's state
+//! (`online.safetensors`), the target (`target.safetensors`), and
+//! `state.json` (counters, ε/replay RNG positions). The replay buffer, the
+//! actors' deques and the envs' states are *not* saved: a resumed run
+//! restarts its envs from a fresh seed stream, refills replay (warm-up
+//! again) and so does not reproduce an uninterrupted run exactly.
+//!
+//! To add an agent hook (HIGhER, ETHER), add it at the `END_OF_EPISODE` /
+//! `AFTER_TRANSITION` comments.
+
+use super::epsilon::epsilon;
+use super::feedback::feedbacks;
+use super::learner::Learner;
+use super::network::{distinct_goals, AgentNet, GOAL_LEN, N_ACTIONS};
+use super::replay::{Replay, SequenceDeque, Transition};
+use crate::config::Config;
+use crate::env::vec_env::{stream_seed, VecEnv};
+use crate::env::wrappers::{Outcome, PaperConfig};
+use crate::logging::plot::{line_chart_svg, Series};
+use crate::logging::Logger;
+use anyhow::{bail, Context, Result};
+use autodiff::{Params, Tape, Tensor};
+use nn::Mode;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// `ether train` arguments.
+#[derive(Debug, Clone, clap::Args)]
+pub struct TrainArgs {
+    /// Agent to train (only `r2d2` so far).
+    #[arg(long, default_value = "r2d2")]
+    pub agent: String,
+    /// TOML preset merged into the defaults (e.g. configs/r2d2.toml).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override a config key, e.g. `--set r2d2.batch_size=32` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// Master seed (overrides the config's `seed`).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Observation budget (overrides `budget_obs`).
+    #[arg(long)]
+    pub budget: Option<u64>,
+    /// Run folder to create (must not exist); default `runs/<agent>-seed<S>-<unix time>`.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue the run in this folder from its last checkpoint.
+    #[arg(long, conflicts_with_all = ["config", "sets", "seed", "out"])]
+    pub resume: Option<PathBuf>,
+    /// No progress line on stderr.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// Counters and RNG positions saved with each checkpoint.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+struct RunState {
+    observations: u64,
+    episodes: u64,
+    updates: u64,
+    /// Checkpoints written so far (also names the resumed env seed stream).
+    checkpoints: u64,
+    next_eval_obs: u64,
+    next_checkpoint_obs: u64,
+    evals: u64,
+    /// ChaCha8 (seed, stream, word position) of the ε-greedy and replay RNGs.
+    act_rng: ([u8; 32], u64, u128),
+    replay_rng: ([u8; 32], u64, u128),
+}
+
+fn rng_state(r: &ChaCha8Rng) -> ([u8; 32], u64, u128) {
+    (r.get_seed(), r.get_stream(), r.get_word_pos())
+}
+
+fn rng_from(s: &([u8; 32], u64, u128)) -> ChaCha8Rng {
+    let mut r = ChaCha8Rng::from_seed(s.0);
+    r.set_stream(s.1);
+    r.set_word_pos(s.2);
+    r
+}
+
+/// Success / wrong-pickup / timeout counts and lengths of a block of episodes.
+#[derive(Clone, Debug, Default)]
+struct Block {
+    n: usize,
+    success: usize,
+    wrong: usize,
+    timeout: usize,
+    len_sum: u64,
+}
+
+impl Block {
+    fn add(&mut self, outcome: Option<Outcome>, len: u32) {
+        self.n += 1;
+        self.len_sum += len as u64;
+        match outcome {
+            Some(Outcome::Success) => self.success += 1,
+            Some(Outcome::WrongPickup) => self.wrong += 1,
+            _ => self.timeout += 1,
+        }
+    }
+
+    fn record(&self, log: &mut Logger, area: &str) {
+        let n = self.n.max(1) as f64;
+        log.record(&format!("{area}/success_ratio"), self.success as f64 / n);
+        log.record(&format!("{area}/wrong_pickup_ratio"), self.wrong as f64 / n);
+        log.record(&format!("{area}/timeout_ratio"), self.timeout as f64 / n);
+        log.record(&format!("{area}/episode_length"), self.len_sum as f64 / n);
+    }
+}
+
+fn paper_config(cfg: &Config) -> PaperConfig {
+    PaperConfig {
+        time_limit: Some(cfg.env.max_steps),
+        obs_size: cfg.env.obs_size,
+        truncate_last_goal_word: cfg.env.truncate_last_goal_word,
+        ..PaperConfig::default()
+    }
+}
+
+fn git_commit() -> String {
+    std::process::Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_else(|| "unknown".into())
+}
+
+/// Goal encodings of the current goals, each distinct goal encoded once and
+/// cached until the parameters change.
+struct GoalCache {
+    map: HashMap<[u8; GOAL_LEN], Vec<f32>>,
+    tape: Tape,
+}
+
+impl GoalCache {
+    fn rows(&mut self, net: &AgentNet, params: &Params, goals: &[[u8; GOAL_LEN]]) -> Tensor {
+        let missing: Vec<[u8; GOAL_LEN]> = goals
+            .iter()
+            .filter(|g| !self.map.contains_key(*g))
+            .copied()
+            .collect();
+        if !missing.is_empty() {
+            let (list, _) = distinct_goals(&missing);
+            self.tape.clear();
+            let e = net.encode_goals(&mut self.tape, params, &list);
+            let d = net.cfg.goal_out;
+            for (g, row) in list.iter().zip(self.tape.value(e).data().chunks_exact(d)) {
+                self.map.insert(*g, row.to_vec());
+            }
+            self.tape.clear();
+        }
+        let d = net.cfg.goal_out;
+        let mut data = Vec::with_capacity(goals.len() * d);
+        for g in goals {
+            data.extend_from_slice(&self.map[g]);
+        }
+        Tensor::from_vec(&[goals.len(), d], data)
+    }
+}
+
+/// Greedy evaluation (ε = 0, BN eval mode) on `episodes` fresh episodes.
+fn evaluate(cfg: &Config, net: &AgentNet, params: &Params, index: u64, episodes: usize) -> Block {
+    let n = cfg.env.num_actors.min(episodes);
+    let mut env = VecEnv::new(paper_config(cfg), n, stream_seed(cfg.seed, "eval", index));
+    let mut cache = GoalCache {
+        map: HashMap::new(),
+        tape: Tape::no_grad(),
+    };
+    let mut tape = Tape::no_grad();
+    let hsz = net.cfg.lstm_hidden;
+    let (mut h, mut c) = (Tensor::zeros(&[n, hsz]), Tensor::zeros(&[n, hsz]));
+    let mut obs = vec![0.0f32; n * env.obs_len()];
+    let (mut goals, mut pa, mut pr) = (vec![0u32; n * GOAL_LEN], vec![0u8; n], vec![0.0f32; n]);
+    let mut block = Block::default();
+    // Each env contributes its episodes in turn until the quota is met, so
+    // the set does not depend on which env finishes first.
+    let quota: Vec<usize> = (0..n)
+        .map(|i| episodes / n + usize::from(i < episodes % n))
+        .collect();
+    let mut done_count = vec![0usize; n];
+    while block.n < episodes {
+        env.write_obs(&mut obs);
+        env.write_goals(&mut goals);
+        env.write_prev_actions(&mut pa);
+        env.write_prev_rewards(&mut pr);
+        let g: Vec<[u8; GOAL_LEN]> = goals.chunks_exact(GOAL_LEN).map(goal_u8).collect();
+        let e = cache.rows(net, params, &g);
+        let pa_us: Vec<usize> = pa.iter().map(|&a| a as usize).collect();
+        let (q, h2, c2) = net.act(
+            &mut tape,
+            params,
+            &obs,
+            &e,
+            &pa_us,
+            &pr,
+            (&h, &c),
+            Mode::Eval,
+        );
+        let actions: Vec<usize> = q.data().chunks_exact(N_ACTIONS).map(argmax).collect();
+        h = h2;
+        c = c2;
+        let st = env.step(&actions).clone();
+        for i in 0..n {
+            if st.done[i] {
+                if done_count[i] < quota[i] {
+                    block.add(st.outcome[i], st.episode_len[i]);
+                }
+                done_count[i] += 1;
+                zero_row(&mut h, i);
+                zero_row(&mut c, i);
+            }
+        }
+    }
+    block
+}
+
+fn goal_u8(g: &[u32]) -> [u8; GOAL_LEN] {
+    let mut out = [0u8; GOAL_LEN];
+    for (o, &t) in out.iter_mut().zip(g) {
+        *o = t as u8;
+    }
+    out
+}
+
+fn argmax(q: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &v) in q.iter().enumerate() {
+        if v > q[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+fn zero_row(t: &mut Tensor, i: usize) {
+    let w = t.shape()[1];
+    t.data_mut()[i * w..(i + 1) * w].fill(0.0);
+}
+
+/// Write a checkpoint atomically into `dir/checkpoint` (files replaced one by
+/// one, `state.json` last, so a crash leaves the previous state.json
+/// pointing at... the same file names; see the module doc for what is saved).
+fn save_checkpoint(dir: &Path, learner: &Learner, state: &RunState) -> Result<()> {
+    let ck = dir.join("checkpoint");
+    std::fs::create_dir_all(&ck).with_context(|| format!("cannot create {}", ck.display()))?;
+    let meta = BTreeMap::from([("observations".to_string(), state.observations.to_string())]);
+    nn::checkpoint::save(
+        &ck.join("online.safetensors"),
+        &learner.online,
+        Some(&learner.adam),
+        &meta,
+    )?;
+    nn::checkpoint::save(&ck.join("target.safetensors"), &learner.target, None, &meta)?;
+    let tmp = ck.join("state.json.tmp");
+    std::fs::write(&tmp, serde_json::to_string_pretty(state)?)
+        .with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, ck.join("state.json"))?;
+    Ok(())
+}
+
+fn load_checkpoint(dir: &Path, learner: &mut Learner) -> Result<RunState> {
+    let ck = dir.join("checkpoint");
+    let sp = ck.join("state.json");
+    let text = std::fs::read_to_string(&sp)
+        .with_context(|| format!("--resume: cannot read {}", sp.display()))?;
+    let state: RunState = serde_json::from_str(&text)
+        .with_context(|| format!("--resume: {} is corrupt", sp.display()))?;
+    nn::checkpoint::load(
+        &ck.join("online.safetensors"),
+        &mut learner.online,
+        Some(&mut learner.adam),
+    )
+    .context("--resume: cannot load the online parameters")?;
+    nn::checkpoint::load(&ck.join("target.safetensors"), &mut learner.target, None)
+        .context("--resume: cannot load the target parameters")?;
+    learner.updates = state.updates;
+    Ok(state)
+}
+
+/// Resolve the config and the run folder from the arguments, then train.
+///
+/// # Errors
+/// Bad config or arguments, an existing or unwritable output folder, an
+/// unreadable or corrupt checkpoint, or an I/O failure while logging.
+pub fn run(args: &TrainArgs) -> Result<()> {
+    if args.agent != "r2d2" {
+        bail!("--agent {}: only `r2d2` is implemented", args.agent);
+    }
+    if let Some(dir) = &args.resume {
+        let cp = dir.join("config.toml");
+        let mut cfg = Config::load(Some(&cp), &[])
+            .with_context(|| format!("--resume: cannot use {}", cp.display()))?;
+        if let Some(b) = args.budget {
+            cfg.budget_obs = b;
+            cfg.validate()?;
+        }
+        return train(&cfg, dir, true, args.quiet);
+    }
+    let mut cfg = Config::load(args.config.as_deref(), &args.sets)?;
+    if let Some(s) = args.seed {
+        cfg.seed = s;
+    }
+    if let Some(b) = args.budget {
+        cfg.budget_obs = b;
+    }
+    cfg.validate()?;
+    let out = match &args.out {
+        Some(o) => o.clone(),
+        None => {
+            let secs = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs())
+                .unwrap_or(0);
+            PathBuf::from("runs").join(format!("{}-seed{}-{secs}", args.agent, cfg.seed))
+        }
+    };
+    if out.exists() {
+        bail!(
+            "output folder {} already exists; pick another --out or continue it with --resume",
+            out.display()
+        );
+    }
+    std::fs::create_dir_all(&out)
+        .with_context(|| format!("cannot create output folder {}", out.display()))?;
+    let text = format!("# git commit {}\n{}", git_commit(), cfg.to_toml());
+    std::fs::write(out.join("config.toml"), text)
+        .with_context(|| format!("cannot write {}", out.join("config.toml").display()))?;
+    train(&cfg, &out, false, args.quiet)
+}
+
+/// The actor loop of spec §7.1 for R2D2, writing into `dir`.
+///
+/// # Errors
+/// A corrupt checkpoint on resume, or an I/O failure.
+pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> {
+    let r = &cfg.r2d2;
+    let n = cfg.env.num_actors;
+    let pcfg = paper_config(cfg);
+    let in_channels = 3 * pcfg.frame_stack;
+
+    // Setup: params, target ← params, RNG streams per component.
+    let mut init_rng = ChaCha8Rng::seed_from_u64(stream_seed(cfg.seed, "init", 0));
+    let mut params = Params::new();
+    let net = AgentNet::new(
+        &cfg.net,
+        in_channels,
+        cfg.env.obs_size,
+        &mut params,
+        "r2d2",
+        &mut init_rng,
+    );
+    let mut learner = Learner::new(net, params, r);
+    let mut state = RunState {
+        next_eval_obs: cfg.log.eval_every_obs,
+        next_checkpoint_obs: cfg.log.checkpoint_every_obs,
+        act_rng: rng_state(&ChaCha8Rng::seed_from_u64(stream_seed(cfg.seed, "act", 0))),
+        replay_rng: rng_state(&ChaCha8Rng::seed_from_u64(stream_seed(
+            cfg.seed, "replay", 0,
+        ))),
+        ..RunState::default()
+    };
+    let mut env_seed = cfg.seed;
+    if resume {
+        state = load_checkpoint(dir, &mut learner)?;
+        // Envs cannot be restored; continue on a fresh, reproducible stream.
+        env_seed = stream_seed(cfg.seed, "resume", state.checkpoints);
+        if state.observations >= cfg.budget_obs {
+            bail!(
+                "--resume: the run in {} already used its budget of {} observations",
+                dir.display(),
+                cfg.budget_obs
+            );
+        }
+    }
+    let mut act_rng = rng_from(&state.act_rng);
+    let mut replay_rng = rng_from(&state.replay_rng);
+    let mut log = Logger::open(dir, cfg.log.tensorboard)?;
+
+    let mut env = VecEnv::new(pcfg, n, env_seed);
+    let period = r.unroll - r.overlap;
+    let mut replay = Replay::new(
+        (r.replay_capacity_obs / period).max(1),
+        r.is_exponent,
+        r.is_weights,
+    );
+    let mut deques: Vec<SequenceDeque> = (0..n)
+        .map(|_| SequenceDeque::new(r.unroll, r.overlap))
+        .collect();
+    let mut episodes: Vec<Vec<Transition>> = vec![Vec::new(); n];
+    let hsz = cfg.net.lstm_hidden;
+    let (mut h, mut c) = (Tensor::zeros(&[n, hsz]), Tensor::zeros(&[n, hsz]));
+    let mut tape = Tape::no_grad();
+    let mut cache = GoalCache {
+        map: HashMap::new(),
+        tape: Tape::no_grad(),
+    };
+    let ol = env.obs_len();
+    let mut obs = vec![0.0f32; n * ol];
+    let (mut goals, mut pa, mut pr) = (vec![0u32; n * GOAL_LEN], vec![0u8; n], vec![0.0f32; n]);
+    let mut block = Block::default();
+    let (mut since_cycle, mut stored) = (0usize, 0usize);
+    let (mut loss_sum, mut gn_sum, mut n_upd) = (0.0f64, 0.0f64, 0usize);
+    let start = Instant::now();
+    let start_obs = state.observations;
+
+    while state.observations < cfg.budget_obs {
+        // Q ← online net (BN train mode) on the current observations.
+        env.write_obs(&mut obs);
+        env.write_goals(&mut goals);
+        env.write_prev_actions(&mut pa);
+        env.write_prev_rewards(&mut pr);
+        let g: Vec<[u8; GOAL_LEN]> = goals.chunks_exact(GOAL_LEN).map(goal_u8).collect();
+        let e = cache.rows(&learner.net, &learner.online, &g);
+        let pa_us: Vec<usize> = pa.iter().map(|&a| a as usize).collect();
+        let (q, h2, c2) = learner.net.act(
+            &mut tape,
+            &learner.online,
+            &obs,
+            &e,
+            &pa_us,
+            &pr,
+            (&h, &c),
+            Mode::Train,
+        );
+        AgentNet::fold_bn(&mut learner.online, &tape);
+        tape.clear();
+
+        // a_i ← ε_i-greedy(Q_i).
+        let actions: Vec<usize> = q
+            .data()
+            .chunks_exact(N_ACTIONS)
+            .enumerate()
+            .map(|(i, qi)| {
+                let eps = epsilon(i, n, state.observations, r.epsilon_decay_steps);
+                if act_rng.random::<f64>() < eps {
+                    act_rng.random_range(0..N_ACTIONS)
+                } else {
+                    argmax(qi)
+                }
+            })
+            .collect();
+        let st = env.step(&actions).clone();
+        state.observations += n as u64;
+        let mut full_blocks = Vec::new();
+        for i in 0..n {
+            // Append the transition (with the state used and the extra inputs);
+            // `reward` holds the env reward until the episode is rewritten.
+            episodes[i].push(Transition {
+                obs: obs[i * ol..(i + 1) * ol]
+                    .iter()
+                    .map(|&v| (v * 255.0).round() as u8)
+                    .collect(),
+                goal: g[i],
+                prev_action: pa[i],
+                prev_reward: pr[i],
+                action: actions[i] as u8,
+                reward: st.reward[i] as f32,
+                done: st.done[i],
+                state_h: h.data()[i * hsz..(i + 1) * hsz].to_vec(),
+                state_c: c.data()[i * hsz..(i + 1) * hsz].to_vec(),
+            });
+            if st.done[i] {
+                // END_OF_EPISODE(i): success, feedbacks, (hooks), push to the deque.
+                let ep = std::mem::take(&mut episodes[i]);
+                let success: Vec<bool> = ep.iter().map(|t| t.reward > 0.0).collect();
+                let fb = feedbacks(&success, &cfg.feedback, cfg.env.max_steps);
+                for (mut t, f) in ep.into_iter().zip(fb) {
+                    t.reward = f;
+                    stored += 1;
+                    if let Some(seq) = deques[i].push(t) {
+                        replay.push(seq);
+                    }
+                }
+                block.add(st.outcome[i], st.episode_len[i]);
+                if block.n == cfg.log.block_episodes {
+                    // Exactly `block_episodes` per block, in actor order.
+                    full_blocks.push(std::mem::take(&mut block));
+                }
+                state.episodes += 1;
+                since_cycle += 1;
+            }
+            // AFTER_TRANSITION(i): no R2D2 hook.
+        }
+        h = h2;
+        c = c2;
+        for i in 0..n {
+            if st.done[i] {
+                zero_row(&mut h, i);
+                zero_row(&mut c, i);
+            }
+        }
+
+        // Learning cycle.
+        if since_cycle >= r.episodes_per_cycle {
+            since_cycle = 0;
+            let warm = state.observations as usize > r.min_replay_obs && stored > r.min_replay_obs;
+            if warm && !replay.is_empty() {
+                for _ in 0..r.updates_per_cycle {
+                    let batch = learner.sample(&replay, &mut replay_rng);
+                    let s = learner.update(&mut replay, &batch);
+                    loss_sum += s.loss;
+                    gn_sum += s.grad_norm;
+                    n_upd += 1;
+                }
+                cache.map.clear();
+            }
+        }
+
+        // A block of finished episodes: the paper's metric and the rest.
+        for block in full_blocks {
+            block.record(&mut log, "train");
+            if n_upd > 0 {
+                log.record("train/td_loss", loss_sum / n_upd as f64);
+                log.record("train/grad_norm", gn_sum / n_upd as f64);
+            }
+            log.record(
+                "train/epsilon_min",
+                epsilon(n - 1, n, state.observations, r.epsilon_decay_steps),
+            );
+            log.record(
+                "train/epsilon_max",
+                epsilon(0, n, state.observations, r.epsilon_decay_steps),
+            );
+            log.record("train/updates", learner.updates as f64);
+            log.record("train/episodes", state.episodes as f64);
+            let secs = start.elapsed().as_secs_f64().max(1e-9);
+            log.record("time/sps", (state.observations - start_obs) as f64 / secs);
+            log.dump(state.observations)?;
+            if !quiet {
+                let sps = (state.observations - start_obs) as f64 / secs;
+                let left = cfg.budget_obs.saturating_sub(state.observations) as f64 / sps.max(1e-9);
+                eprintln!(
+                    "obs {}/{} | updates {} | success {:.3} | {:.0} obs/s | ETA {:.0}s",
+                    state.observations,
+                    cfg.budget_obs,
+                    learner.updates,
+                    block.success as f64 / block.n as f64,
+                    sps,
+                    left
+                );
+            }
+            loss_sum = 0.0;
+            gn_sum = 0.0;
+            n_upd = 0;
+        }
+
+        let end = state.observations >= cfg.budget_obs;
+        if (cfg.log.eval_every_obs > 0 && state.observations >= state.next_eval_obs) || end {
+            let b = evaluate(
+                cfg,
+                &learner.net,
+                &learner.online,
+                state.evals,
+                cfg.log.eval_episodes,
+            );
+            state.evals += 1;
+            state.next_eval_obs += cfg.log.eval_every_obs.max(1);
+            b.record(&mut log, "eval");
+            log.dump(state.observations)?;
+        }
+        if (cfg.log.checkpoint_every_obs > 0 && state.observations >= state.next_checkpoint_obs)
+            || end
+        {
+            state.next_checkpoint_obs += cfg.log.checkpoint_every_obs.max(1);
+            state.updates = learner.updates;
+            state.checkpoints += 1;
+            state.act_rng = rng_state(&act_rng);
+            state.replay_rng = rng_state(&replay_rng);
+            log.flush()?;
+            save_checkpoint(dir, &learner, &state)?;
+        }
+    }
+    log.flush()?;
+    write_plot(dir)?;
+    if !quiet {
+        eprintln!(
+            "done: {} observations, {} updates; run folder {}",
+            state.observations,
+            learner.updates,
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
+/// The learning curve (training and greedy success ratios against
+/// observations) from `metrics.jsonl`, as `learning_curve.svg`.
+fn write_plot(dir: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(dir.join("metrics.jsonl"))?;
+    let (mut train, mut eval) = (Vec::new(), Vec::new());
+    for line in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(line)?;
+        let step = v["step"].as_f64().unwrap_or(0.0);
+        if let Some(s) = v["train/success_ratio"].as_f64() {
+            train.push((step, s));
+        }
+        if let Some(s) = v["eval/success_ratio"].as_f64() {
+            eval.push((step, s));
+        }
+    }
+    let svg = line_chart_svg(
+        "R2D2 success ratio",
+        "observations",
+        "success ratio",
+        &[
+            Series {
+                name: "train (ε-greedy, blocks of episodes)",
+                points: &train,
+            },
+            Series {
+                name: "greedy eval",
+                points: &eval,
+            },
+        ],
+    );
+    std::fs::write(dir.join("learning_curve.svg"), svg)?;
+    Ok(())
+}

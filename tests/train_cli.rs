@@ -1,0 +1,173 @@
+//! `ether train --agent r2d2` at the smoke size (configs/smoke.toml, under a
+//! second each): a run writes its config, metrics, TensorBoard file,
+//! checkpoint and learning curve; the same seed gives a byte-identical
+//! metrics.jsonl; `--resume` continues a finished run with a larger budget;
+//! bad input fails with a message naming the problem and overwrites nothing.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn ether() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_ether"))
+}
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("ether-train-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&d).expect("temp dir");
+    let p = d.join(name);
+    let _ = std::fs::remove_dir_all(&p);
+    p
+}
+
+fn smoke(out: &Path, extra: &[&str]) -> Output {
+    ether()
+        .args(["train", "--agent", "r2d2", "--quiet", "--config"])
+        .arg(root().join("configs/smoke.toml"))
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .expect("runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn smoke_run_writes_the_run_folder_and_is_reproducible() {
+    let a = tmp("a");
+    let tb = ["--set", "log.tensorboard=true"];
+    let o = smoke(&a, &tb);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for f in [
+        "config.toml",
+        "metrics.jsonl",
+        "timing.jsonl",
+        "learning_curve.svg",
+        "checkpoint/online.safetensors",
+        "checkpoint/target.safetensors",
+        "checkpoint/state.json",
+    ] {
+        assert!(a.join(f).exists(), "{f} missing");
+    }
+    let metrics = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
+    assert!(metrics.contains("train/success_ratio"), "{metrics}");
+    assert!(
+        metrics.contains("train/td_loss"),
+        "no learner updates: {metrics}"
+    );
+    assert!(metrics.contains("eval/success_ratio"), "{metrics}");
+    assert!(std::fs::read_dir(&a).unwrap().any(|e| e
+        .unwrap()
+        .file_name()
+        .to_string_lossy()
+        .starts_with("events.out.tfevents")));
+    let cfg = std::fs::read_to_string(a.join("config.toml")).unwrap();
+    assert!(cfg.starts_with("# git commit "), "{cfg}");
+
+    let b = tmp("b");
+    let o = smoke(&b, &tb);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        metrics,
+        std::fs::read_to_string(b.join("metrics.jsonl")).unwrap(),
+        "same seed, different metrics"
+    );
+    let c = tmp("c");
+    let o = smoke(&c, &["--seed", "2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_ne!(
+        metrics,
+        std::fs::read_to_string(c.join("metrics.jsonl")).unwrap()
+    );
+}
+
+#[test]
+fn resume_continues_from_the_checkpoint() {
+    let a = tmp("resume");
+    let o = smoke(&a, &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let before = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
+    let o = ether()
+        .args(["train", "--quiet", "--budget", "720", "--resume"])
+        .arg(&a)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let after = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
+    assert!(after.starts_with(&before) && after.len() > before.len());
+    let state = std::fs::read_to_string(a.join("checkpoint/state.json")).unwrap();
+    assert!(state.contains("\"observations\": 720"), "{state}");
+    // The budget is used up: resuming again is refused.
+    let o = ether()
+        .args(["train", "--resume"])
+        .arg(&a)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("already used its budget"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn bad_input_names_the_problem_and_overwrites_nothing() {
+    let fail = |args: &[&str], out: &Path, want: &str| {
+        let o = smoke(out, args);
+        assert!(!o.status.success(), "{args:?} succeeded");
+        assert!(stderr(&o).contains(want), "{args:?}: {}", stderr(&o));
+    };
+    let d = tmp("bad");
+    fail(
+        &["--set", "r2d2.batchsize=3"],
+        &d,
+        "unknown config key `r2d2.batchsize`",
+    );
+    fail(
+        &["--set", "r2d2.batch_size=0"],
+        &d,
+        "r2d2.batch_size must be > 0",
+    );
+    fail(&["--budget", "0"], &d, "budget_obs must be > 0");
+    fail(&["--set", "r2d2.burn_in=6"], &d, "burn_in");
+    fail(&["--set", "r2d2.n_step=4"], &d, "n_step");
+    assert!(!d.exists(), "a failed run created its folder");
+
+    // An existing output folder is refused and left untouched.
+    std::fs::create_dir_all(&d).unwrap();
+    std::fs::write(d.join("keep.txt"), "x").unwrap();
+    fail(&[], &d, "already exists");
+    assert_eq!(std::fs::read_dir(&d).unwrap().count(), 1);
+
+    // A corrupt checkpoint is named, and nothing is written.
+    let r = tmp("corrupt");
+    assert!(smoke(&r, &[]).status.success());
+    let ck = r.join("checkpoint/online.safetensors");
+    std::fs::write(&ck, b"not a safetensors file").unwrap();
+    let metrics = std::fs::read_to_string(r.join("metrics.jsonl")).unwrap();
+    let o = ether()
+        .args(["train", "--budget", "960", "--resume"])
+        .arg(&r)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("online"), "{}", stderr(&o));
+    assert_eq!(
+        metrics,
+        std::fs::read_to_string(r.join("metrics.jsonl")).unwrap()
+    );
+    let o = ether()
+        .args(["train", "--resume"])
+        .arg(tmp("missing"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("config.toml"), "{}", stderr(&o));
+}
