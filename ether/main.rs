@@ -25,13 +25,12 @@ enum Command {
     Rg(ether::rg::cli::RgArgs),
     /// Train an agent (R2D2 so far): `ether train --agent r2d2 --config configs/smoke.toml`.
     Train(ether::r2d2::train::TrainArgs),
+    /// Colours and shapes seen per goal over whole trajectories (paper §3.3).
+    Cooccurrence(ether::rg::cli::CooccurrenceArgs),
 }
 
 /// Subcommands the paper needs that have not landed yet (shown honestly).
-const NOT_YET: &[&str] = &[
-    "train --agent higher/ether (only r2d2 so far)",
-    "cooccurrence",
-];
+const NOT_YET: &[&str] = &["train --agent higher/ether (only r2d2 so far)"];
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
@@ -39,10 +38,11 @@ fn main() -> Result<()> {
         Some(Command::Env(cmd)) => ether::env::cli::run(cmd),
         Some(Command::Rg(args)) => ether::rg::cli::run(args),
         Some(Command::Train(args)) => ether::r2d2::train::run(&args),
+        Some(Command::Cooccurrence(args)) => ether::rg::cli::run_cooccurrence(args),
         None => {
             Cli::command().print_help()?;
             println!(
-                "\nstatus: `env`, `rg` and `train --agent r2d2` are implemented; not implemented yet: {}.",
+                "\nstatus: `env`, `rg`, `cooccurrence` and `train --agent r2d2` are implemented; not implemented yet: {}.",
                 NOT_YET.join(", ")
             );
             Ok(())

@@ -87,3 +87,37 @@ fn rg_smoke_200_episodes() {
     println!("{}", String::from_utf8_lossy(&o.stdout));
     std::fs::remove_dir_all(&out).ok();
 }
+
+#[test]
+fn cooccurrence_writes_csv_svgs_and_the_summary() {
+    let out = tmp("co");
+    let o = ether()
+        .args([
+            "cooccurrence",
+            "--policy",
+            "random",
+            "--episodes",
+            "30",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .expect("ether runs");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(stdout.contains("goal colour most observed in"), "{stdout}");
+    let csv = std::fs::read_to_string(out.join("cooccurrence_random.csv")).unwrap();
+    assert!(csv.starts_with("policy,goal,frames,attribute,value,count\n"));
+    let svgs = std::fs::read_dir(&out)
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .path()
+                .extension()
+                .is_some_and(|x| x == "svg")
+        })
+        .count();
+    assert!(svgs > 5, "{svgs} charts");
+    std::fs::remove_dir_all(&out).ok();
+}

@@ -216,3 +216,63 @@ pub fn prepare_dir(out: &Path) -> Result<()> {
     }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))
 }
+
+/// Arguments of `ether cooccurrence`.
+#[derive(Debug, Args)]
+pub struct CooccurrenceArgs {
+    /// Who acts.
+    #[arg(long, value_enum, default_value_t = Policy::Expert)]
+    pub policy: Policy,
+    /// Episodes to play.
+    #[arg(long, default_value_t = 1000)]
+    pub episodes: usize,
+    /// Master seed.
+    #[arg(long, default_value_t = 10)]
+    pub seed: u64,
+    /// Output folder (CSV, one SVG per goal).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// Runs `ether cooccurrence`.
+///
+/// # Errors
+/// Zero episodes or an unwritable output folder.
+pub fn run_cooccurrence(args: CooccurrenceArgs) -> Result<()> {
+    use crate::rg::cooccurrence::{bar_chart_svg, goal_name, policy_name, Cooccurrence};
+    if args.episodes == 0 {
+        bail!("--episodes must be > 0");
+    }
+    prepare_dir(&args.out)?;
+    let name = policy_name(args.policy);
+    let mut co = Cooccurrence::default();
+    rollout(
+        args.policy,
+        args.episodes,
+        PaperConfig::default(),
+        args.seed,
+        |env, _| {
+            co.add(&env.level().mission.desc, env.symbolic());
+        },
+    );
+    let csv = args.out.join(format!("cooccurrence_{name}.csv"));
+    std::fs::write(&csv, co.csv(name))
+        .with_context(|| format!("cannot write {}", csv.display()))?;
+    for (g, h) in co.goals.values() {
+        let title = format!("{name}: goal \"{}\" ({} frames)", goal_name(g), h.frames);
+        let file = args
+            .out
+            .join(format!("{name}_{}.svg", goal_name(g).replace(' ', "_")));
+        std::fs::write(&file, bar_chart_svg(&title, g, h))
+            .with_context(|| format!("cannot write {}", file.display()))?;
+    }
+    let (ch, cn, sh, sn) = co.summary();
+    println!(
+        "{name} ({} episodes, {} goals): goal colour most observed in {ch}/{cn} goals, \
+         goal shape most observed in {sh}/{sn} goals",
+        args.episodes,
+        co.goals.len()
+    );
+    println!("wrote {} and {} SVG charts", csv.display(), co.goals.len());
+    Ok(())
+}

@@ -12,7 +12,9 @@
 //! - [`losses`]: impatient hinge, lazy, supervised CE, co-occurrence.
 //! - [`metrics`]: length, decision, histogram, entropy, alignment (§8).
 //! - [`game`]: the model, batch assembly and train / validation passes.
-//! - [`cli`]: `ether rg` (stimulus collection, training, run folder).
+//! - [`cli`]: `ether rg` (stimulus collection, training, run folder) and
+//!   `ether cooccurrence`.
+//! - [`cooccurrence`]: the paper's semantic co-occurrence histograms.
 //!
 //! To add a piece (a loss, an augmentation, a metric), give it its own file
 //! and a line here.
@@ -20,6 +22,7 @@
 pub mod augment;
 pub mod cli;
 pub mod config;
+pub mod cooccurrence;
 pub mod data;
 pub mod game;
 pub mod listener;
