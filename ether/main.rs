@@ -4,7 +4,7 @@
 //! a line in `main`'s match, and drop it from [`NOT_YET`].
 
 use anyhow::Result;
-use clap::{CommandFactory, Parser, Subcommand};
+use clap::{Parser, Subcommand};
 use ether::env::cli::EnvCmd;
 
 /// ETHER (Emergent Textual Hindsight Experience Replay), from scratch in Rust.
@@ -40,12 +40,15 @@ fn main() -> Result<()> {
         Some(Command::Train(args)) => ether::r2d2::train::run(&args),
         Some(Command::Cooccurrence(args)) => ether::rg::cli::run_cooccurrence(args),
         None => {
-            Cli::command().print_help()?;
-            println!(
-                "\nstatus: `env`, `rg`, `cooccurrence` and `train --agent r2d2` are implemented; not implemented yet: {}.",
+            // The main job: the paper's R2D2 preset (the config defaults equal
+            // configs/r2d2.toml) into a fresh run folder under runs/.
+            eprintln!(
+                "ether: no subcommand, so training the paper's R2D2 preset into runs/ \
+                 (`ether --help` lists the commands; implemented: env, rg, cooccurrence, train --agent r2d2; \
+                 not implemented yet: {}).",
                 NOT_YET.join(", ")
             );
-            Ok(())
+            ether::r2d2::train::run(&ether::r2d2::train::TrainArgs::paper_default())
         }
     }
 }

@@ -102,11 +102,9 @@ fn show_writes_png_and_gif() {
 
 #[test]
 fn bare_ether_lists_subcommands_and_status() {
-    let out = ether().output().expect("runs");
+    // Bare `ether` now trains the paper preset; `--help` lists the commands.
+    let out = ether().arg("--help").output().expect("runs");
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success());
-    assert!(
-        text.contains("env") && text.contains("not implemented yet"),
-        "{text}"
-    );
+    assert!(text.contains("env") && text.contains("train"), "{text}");
 }

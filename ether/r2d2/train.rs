@@ -70,6 +70,23 @@ pub struct TrainArgs {
     pub quiet: bool,
 }
 
+impl TrainArgs {
+    /// What `ether` with no arguments runs: R2D2 with the paper's defaults
+    /// into `runs/r2d2-seed10-<unix time>`.
+    pub fn paper_default() -> Self {
+        Self {
+            agent: "r2d2".into(),
+            config: None,
+            sets: Vec::new(),
+            seed: None,
+            budget: None,
+            out: None,
+            resume: None,
+            quiet: false,
+        }
+    }
+}
+
 /// Counters and RNG positions saved with each checkpoint.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
 struct RunState {
