@@ -274,3 +274,44 @@ fn tiny_game_trains_and_validates() {
     assert_eq!(va.games, 4);
     assert!((0.0..=1.0).contains(&va.accuracy()));
 }
+
+#[test]
+fn blur_matches_a_direct_2d_convolution_with_reflect_padding() {
+    let side = 7;
+    let w = gaussian_kernel(5, 0.8);
+    let plane: Vec<f32> = (0..side * side)
+        .map(|i| ((i * 37) % 11) as f32 / 10.0)
+        .collect();
+    let refl = |i: isize| -> usize {
+        let n = side as isize;
+        let j = if i < 0 {
+            -i
+        } else if i >= n {
+            2 * (n - 1) - i
+        } else {
+            i
+        };
+        j as usize
+    };
+    let mut want = vec![0.0f32; side * side];
+    for y in 0..side {
+        for x in 0..side {
+            let mut acc = 0.0;
+            for (a, &wa) in w.iter().enumerate() {
+                for (b, &wb) in w.iter().enumerate() {
+                    let yy = refl(y as isize + a as isize - 2);
+                    let xx = refl(x as isize + b as isize - 2);
+                    acc += wa * wb * plane[yy * side + xx];
+                }
+            }
+            want[y * side + x] = acc;
+        }
+    }
+    let mut got = plane.clone();
+    blur_plane(&mut got, side, &w);
+    let diff = got
+        .iter()
+        .zip(&want)
+        .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(diff < 1e-6, "{diff}");
+}

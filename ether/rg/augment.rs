@@ -35,26 +35,34 @@ fn reflect(i: isize, n: usize) -> usize {
     i.clamp(0, n - 1) as usize
 }
 
-/// Blur one plane [S, S] in place with the separable kernel `w`.
+/// Blur one plane [S, S] in place with the separable kernel `w`. Rows are
+/// copied into a reflect-padded buffer and columns accumulate whole rows, so
+/// both passes are contiguous multiply-adds the compiler vectorises.
 pub fn blur_plane(plane: &mut [f32], side: usize, w: &[f32]) {
-    let r = (w.len() / 2) as isize;
+    let r = w.len() / 2;
     let mut tmp = vec![0.0f32; plane.len()];
+    let mut pad = vec![0.0f32; side + 2 * r];
     for y in 0..side {
-        for x in 0..side {
-            tmp[y * side + x] = w
-                .iter()
-                .enumerate()
-                .map(|(k, &wk)| wk * plane[y * side + reflect(x as isize + k as isize - r, side)])
-                .sum();
+        let row = &plane[y * side..(y + 1) * side];
+        for (i, p) in pad.iter_mut().enumerate() {
+            *p = row[reflect(i as isize - r as isize, side)];
+        }
+        let out = &mut tmp[y * side..(y + 1) * side];
+        out.fill(0.0);
+        for (k, &wk) in w.iter().enumerate() {
+            for (o, &p) in out.iter_mut().zip(&pad[k..k + side]) {
+                *o += wk * p;
+            }
         }
     }
     for y in 0..side {
-        for x in 0..side {
-            plane[y * side + x] = w
-                .iter()
-                .enumerate()
-                .map(|(k, &wk)| wk * tmp[reflect(y as isize + k as isize - r, side) * side + x])
-                .sum();
+        let out = &mut plane[y * side..(y + 1) * side];
+        out.fill(0.0);
+        for (k, &wk) in w.iter().enumerate() {
+            let src = reflect(y as isize + k as isize - r as isize, side);
+            for (o, &t) in out.iter_mut().zip(&tmp[src * side..(src + 1) * side]) {
+                *o += wk * t;
+            }
         }
     }
 }
