@@ -275,9 +275,10 @@ fn zero_row(t: &mut Tensor, i: usize) {
     t.data_mut()[i * w..(i + 1) * w].fill(0.0);
 }
 
-/// Write a checkpoint atomically into `dir/checkpoint` (files replaced one by
-/// one, `state.json` last, so a crash leaves the previous state.json
-/// pointing at... the same file names; see the module doc for what is saved).
+/// Write a checkpoint into `dir/checkpoint`. Each file is replaced
+/// atomically (temporary file + rename) and `state.json` goes last, but the
+/// three files are not one transaction: a crash between them can leave
+/// parameters one checkpoint newer than `state.json`.
 fn save_checkpoint(dir: &Path, learner: &Learner, state: &RunState) -> Result<()> {
     let ck = dir.join("checkpoint");
     std::fs::create_dir_all(&ck).with_context(|| format!("cannot create {}", ck.display()))?;
@@ -438,6 +439,7 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
     let mut block = Block::default();
     let (mut since_cycle, mut stored) = (0usize, 0usize);
     let (mut loss_sum, mut gn_sum, mut n_upd) = (0.0f64, 0.0f64, 0usize);
+    let mut update_secs = 0.0f64;
     let start = Instant::now();
     let start_obs = state.observations;
 
@@ -533,6 +535,7 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
             since_cycle = 0;
             let warm = state.observations as usize > r.min_replay_obs && stored > r.min_replay_obs;
             if warm && !replay.is_empty() {
+                let t0 = Instant::now();
                 for _ in 0..r.updates_per_cycle {
                     let batch = learner.sample(&replay, &mut replay_rng);
                     let s = learner.update(&mut replay, &batch);
@@ -541,6 +544,7 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
                     n_upd += 1;
                 }
                 cache.map.clear();
+                update_secs += t0.elapsed().as_secs_f64();
             }
         }
 
@@ -550,6 +554,7 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
             if n_upd > 0 {
                 log.record("train/td_loss", loss_sum / n_upd as f64);
                 log.record("train/grad_norm", gn_sum / n_upd as f64);
+                log.record("time/update_seconds", update_secs / n_upd as f64);
             }
             log.record(
                 "train/epsilon_min",
@@ -564,6 +569,8 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
             let secs = start.elapsed().as_secs_f64().max(1e-9);
             log.record("time/sps", (state.observations - start_obs) as f64 / secs);
             log.dump(state.observations)?;
+            // Flushed per block so a killed run keeps its curve.
+            log.flush()?;
             if !quiet {
                 let sps = (state.observations - start_obs) as f64 / secs;
                 let left = cfg.budget_obs.saturating_sub(state.observations) as f64 / sps.max(1e-9);
@@ -580,6 +587,7 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
             loss_sum = 0.0;
             gn_sum = 0.0;
             n_upd = 0;
+            update_secs = 0.0;
         }
 
         let end = state.observations >= cfg.budget_obs;
@@ -595,6 +603,7 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
             state.next_eval_obs += cfg.log.eval_every_obs.max(1);
             b.record(&mut log, "eval");
             log.dump(state.observations)?;
+            log.flush()?;
         }
         if (cfg.log.checkpoint_every_obs > 0 && state.observations >= state.next_checkpoint_obs)
             || end
