@@ -1,8 +1,8 @@
 //! Referential-game benches with the ids of `../shared/peers/torch_peer.py`:
 //! `speaker/fwd_bwd/32` (32 targets → STGS one-hots, loss ⟨onehots, G1⟩ +
 //! ⟨logits, G2⟩), `listener/fwd_bwd/32x32` (32 games × 32 stimuli, impatient
-//! hinge, gradients to parameters and message) and `rg_update/32x32` (speaker
-//! + listener + hinge + 1e-5 lazy + co-occurrence, backward, Adam), all at
+//! hinge, gradients to parameters and message) and `rg_update/32x32` (speaker,
+//! listener, hinge, 1e-5 lazy and co-occurrence, backward, Adam), all at
 //! paper sizes in train mode.
 //!
 //! Run: `cargo bench --bench rg` (2 threads by default).
