@@ -1,6 +1,6 @@
 //! `ether rg` end to end at smoke sizes: collects expert frames, trains one
 //! epoch, writes the run folder; bad input is an error naming the problem.
-//! The full smoke run (`--episodes 200`, 4 epochs, about 2 minutes) is
+//! The full smoke run (`--episodes 200`, 6 epochs, about 70 s optimised) is
 //! `cargo test --test rg_cli -- --ignored`.
 
 use std::path::PathBuf;
@@ -79,7 +79,7 @@ fn rg_bad_input_is_an_error() {
 }
 
 #[test]
-#[ignore = "about 2 minutes: the issue's smoke command"]
+#[ignore = "about 70 s: the issue's smoke command"]
 fn rg_smoke_200_episodes() {
     let out = tmp("full");
     let o = run_rg("200", &[], &out);
@@ -120,4 +120,25 @@ fn cooccurrence_writes_csv_svgs_and_the_summary() {
         .count();
     assert!(svgs > 5, "{svgs} charts");
     std::fs::remove_dir_all(&out).ok();
+}
+
+#[test]
+fn rg_same_seed_same_metrics() {
+    let (a, b) = (tmp("det-a"), tmp("det-b"));
+    for out in [&a, &b] {
+        let o = run_rg(
+            "30",
+            &["--set", "rg.epochs=1", "--set", "rg.capacity=80"],
+            out,
+        );
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let read = |d: &PathBuf| std::fs::read(d.join("metrics.jsonl")).unwrap();
+    assert_eq!(
+        read(&a),
+        read(&b),
+        "metrics.jsonl differs between identical runs"
+    );
+    std::fs::remove_dir_all(&a).ok();
+    std::fs::remove_dir_all(&b).ok();
 }
