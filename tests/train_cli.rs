@@ -1,7 +1,9 @@
 //! `ether train --agent r2d2` at the smoke size (configs/smoke.toml, under a
 //! second each): a run writes its config, metrics, TensorBoard file,
 //! checkpoint and learning curve; the same seed gives a byte-identical
-//! metrics.jsonl; `--resume` continues a finished run with a larger budget;
+//! metrics.jsonl; `--resume` continues a finished run with a larger budget,
+//! and a run killed with SIGKILL after its first checkpoint and resumed ends
+//! with the same metrics.jsonl as an uninterrupted one;
 //! bad input fails with a message naming the problem and overwrites nothing.
 
 use std::path::{Path, PathBuf};
@@ -170,4 +172,71 @@ fn bad_input_names_the_problem_and_overwrites_nothing() {
         .unwrap();
     assert!(!o.status.success());
     assert!(stderr(&o).contains("config.toml"), "{}", stderr(&o));
+}
+
+/// The uninterrupted smoke run's metrics (budget 720).
+fn reference_metrics(name: &str) -> String {
+    let r = tmp(name);
+    let o = smoke(&r, &["--budget", "720"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    std::fs::read_to_string(r.join("metrics.jsonl")).unwrap()
+}
+
+#[test]
+fn resume_is_exact() {
+    let want = reference_metrics("reference-exact");
+    // Stop at a checkpoint (budget 480), continue to 720.
+    let a = tmp("exact");
+    assert!(smoke(&a, &["--budget", "480"]).status.success());
+    let o = ether()
+        .args(["train", "--quiet", "--budget", "720", "--resume"])
+        .arg(&a)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let got = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
+    // The short run's final eval at 480 is also the long run's eval at 480.
+    assert_eq!(got, want, "resumed run differs from the uninterrupted one");
+}
+
+#[test]
+fn sigkill_then_resume_matches_the_uninterrupted_run() {
+    let want = reference_metrics("reference-kill");
+    let mut interrupted = 0;
+    for (k, delay_ms) in [0u64, 7, 23].into_iter().enumerate() {
+        let a = tmp(&format!("killed{k}"));
+        let mut child = ether()
+            .args([
+                "train", "--agent", "r2d2", "--quiet", "--budget", "720", "--config",
+            ])
+            .arg(root().join("configs/smoke.toml"))
+            .arg("--out")
+            .arg(&a)
+            .spawn()
+            .unwrap();
+        // Wait for the first checkpoint, then kill at a varying moment after it.
+        let state = a.join("checkpoint/state.json");
+        let t0 = std::time::Instant::now();
+        while !state.exists() && t0.elapsed().as_secs() < 60 {
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(delay_ms));
+        child.kill().unwrap();
+        let finished = child.wait().unwrap().success();
+        eprintln!("sigkill {delay_ms} ms after the first checkpoint: finished before the kill: {finished}");
+        if !finished {
+            interrupted += 1;
+            let o = ether()
+                .args(["train", "--quiet", "--resume"])
+                .arg(&a)
+                .output()
+                .unwrap();
+            assert!(o.status.success(), "{}", stderr(&o));
+        }
+        let got = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
+        assert_eq!(
+            got, want,
+            "kill after {delay_ms} ms (finished before the kill: {finished})"
+        );
+    }
 }

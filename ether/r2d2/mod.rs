@@ -12,5 +12,6 @@ pub mod learner;
 pub mod loss;
 pub mod network;
 pub mod replay;
+pub mod snapshot;
 pub mod sum_tree;
 pub mod train;

@@ -95,6 +95,24 @@ impl SequenceDeque {
         self.buf.len()
     }
 
+    /// The buffered transitions, the pushes since the last commit and whether
+    /// a sequence was committed yet (what a checkpoint saves).
+    pub fn parts(&self) -> (&VecDeque<Transition>, usize, bool) {
+        (&self.buf, self.since_commit, self.committed_once)
+    }
+
+    /// Restore what [`SequenceDeque::parts`] returned.
+    pub fn restore(
+        &mut self,
+        buf: VecDeque<Transition>,
+        since_commit: usize,
+        committed_once: bool,
+    ) {
+        self.buf = buf;
+        self.since_commit = since_commit;
+        self.committed_once = committed_once;
+    }
+
     pub fn is_empty(&self) -> bool {
         self.buf.is_empty()
     }
@@ -205,6 +223,42 @@ impl Replay {
 
     pub fn priority(&self, slot: usize) -> f64 {
         self.tree.get(slot)
+    }
+
+    /// Every slot, the next slot to write, and the running max priority
+    /// (with [`Replay::priority`], what a checkpoint saves).
+    pub fn parts(&self) -> (&[Option<Sequence>], usize, f64) {
+        (&self.slots, self.next, self.max_priority)
+    }
+
+    /// Restore slots, their priorities, the write position and the running
+    /// max priority. The sum tree recomputes every inner sum from its
+    /// children, so the restored tree is bit-identical to the saved one.
+    ///
+    /// # Panics
+    /// If the lengths differ from the capacity.
+    #[track_caller]
+    pub fn restore(
+        &mut self,
+        slots: Vec<Option<Sequence>>,
+        priorities: &[f64],
+        next: usize,
+        max_priority: f64,
+    ) {
+        assert!(
+            slots.len() == self.slots.len() && priorities.len() == self.slots.len(),
+            "Replay::restore: {} slots and {} priorities for capacity {}",
+            slots.len(),
+            priorities.len(),
+            self.slots.len()
+        );
+        self.len = slots.iter().filter(|s| s.is_some()).count();
+        self.slots = slots;
+        for (i, &p) in priorities.iter().enumerate() {
+            self.tree.set(i, p);
+        }
+        self.next = next;
+        self.max_priority = max_priority;
     }
 }
 

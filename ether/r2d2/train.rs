@@ -11,12 +11,14 @@
 //! `block_episodes` finished episodes, evaluate greedily and checkpoint
 //! every N observations and at the end, then plot the learning curve.
 //!
-//! Resume: a checkpoint holds the online parameters with Adam's state
-//! (`online.safetensors`), the target (`target.safetensors`), and
-//! `state.json` (counters, ε/replay RNG positions). The replay buffer, the
-//! actors' deques and the envs' states are *not* saved: a resumed run
-//! restarts its envs from a fresh seed stream, refills replay (warm-up
-//! again) and so does not reproduce an uninterrupted run exactly.
+//! Resume is exact: a checkpoint holds the online parameters with Adam's
+//! state (`online.safetensors`), the target (`target.safetensors`), the
+//! replay buffer, deques, running episodes and recurrent states
+//! (`snapshot.bin`), every env step's actions (`actions.bin`: the envs are
+//! rebuilt by re-stepping them from the seed), and `state.json` (counters,
+//! RNG positions, the open metric block, the length of `metrics.jsonl`,
+//! which a resume truncates back to). A run killed at any moment and resumed
+//! writes the same `metrics.jsonl` as an uninterrupted one.
 //!
 //! To add an agent hook (HIGhER, ETHER), add it at the `END_OF_EPISODE` /
 //! `AFTER_TRANSITION` comments.
@@ -26,6 +28,7 @@ use super::feedback::feedbacks;
 use super::learner::Learner;
 use super::network::{distinct_goals, AgentNet, GOAL_LEN, N_ACTIONS};
 use super::replay::{Replay, SequenceDeque, Transition};
+use super::snapshot::{read_snapshot, write_snapshot};
 use crate::config::Config;
 use crate::env::vec_env::{stream_seed, VecEnv};
 use crate::env::wrappers::{Outcome, PaperConfig};
@@ -101,6 +104,16 @@ struct RunState {
     /// ChaCha8 (seed, stream, word position) of the ε-greedy and replay RNGs.
     act_rng: ([u8; 32], u64, u128),
     replay_rng: ([u8; 32], u64, u128),
+    /// The open block of training episodes and the loop's accumulators.
+    block: Block,
+    since_cycle: usize,
+    stored: usize,
+    loss_sum: f64,
+    gn_sum: f64,
+    n_upd: usize,
+    /// Env steps in `actions.bin` and bytes of `metrics.jsonl` at the checkpoint.
+    action_steps: u64,
+    metrics_bytes: u64,
 }
 
 fn rng_state(r: &ChaCha8Rng) -> ([u8; 32], u64, u128) {
@@ -115,7 +128,7 @@ fn rng_from(s: &([u8; 32], u64, u128)) -> ChaCha8Rng {
 }
 
 /// Success / wrong-pickup / timeout counts and lengths of a block of episodes.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
 struct Block {
     n: usize,
     success: usize,
@@ -177,14 +190,14 @@ impl GoalCache {
             .filter(|g| !self.map.contains_key(*g))
             .copied()
             .collect();
-        if !missing.is_empty() {
-            let (list, _) = distinct_goals(&missing);
+        // One goal per call: a row's value then never depends on which other
+        // goals happened to miss the cache (GEMM paths differ with the row
+        // count), which an exact resume with an empty cache relies on.
+        let (list, _) = distinct_goals(&missing);
+        for g in list {
             self.tape.clear();
-            let e = net.encode_goals(&mut self.tape, params, &list);
-            let d = net.cfg.goal_out;
-            for (g, row) in list.iter().zip(self.tape.value(e).data().chunks_exact(d)) {
-                self.map.insert(*g, row.to_vec());
-            }
+            let e = net.encode_goals(&mut self.tape, params, &[g]);
+            self.map.insert(g, self.tape.value(e).data().to_vec());
             self.tape.clear();
         }
         let d = net.cfg.goal_out;
@@ -279,9 +292,36 @@ fn zero_row(t: &mut Tensor, i: usize) {
 /// atomically (temporary file + rename) and `state.json` goes last, but the
 /// three files are not one transaction: a crash between them can leave
 /// parameters one checkpoint newer than `state.json`.
-fn save_checkpoint(dir: &Path, learner: &Learner, state: &RunState) -> Result<()> {
-    let ck = dir.join("checkpoint");
+fn save_checkpoint(
+    dir: &Path,
+    learner: &Learner,
+    state: &RunState,
+    actors: (
+        &Replay,
+        &[SequenceDeque],
+        &[Vec<Transition>],
+        &Tensor,
+        &Tensor,
+    ),
+    action_log: &[u8],
+) -> Result<()> {
+    let (replay, deques, episodes, h, c) = actors;
+    let ck = dir.join("checkpoint.new");
+    if ck.exists() {
+        std::fs::remove_dir_all(&ck).with_context(|| format!("cannot clear {}", ck.display()))?;
+    }
     std::fs::create_dir_all(&ck).with_context(|| format!("cannot create {}", ck.display()))?;
+    let tmp = ck.join("actions.tmp");
+    std::fs::write(&tmp, action_log).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, ck.join("actions.bin"))?;
+    write_snapshot(
+        &ck.join("snapshot.bin"),
+        replay,
+        deques,
+        episodes,
+        h.data(),
+        c.data(),
+    )?;
     let meta = BTreeMap::from([("observations".to_string(), state.observations.to_string())]);
     nn::checkpoint::save(
         &ck.join("online.safetensors"),
@@ -294,11 +334,36 @@ fn save_checkpoint(dir: &Path, learner: &Learner, state: &RunState) -> Result<()
     std::fs::write(&tmp, serde_json::to_string_pretty(state)?)
         .with_context(|| format!("cannot write {}", tmp.display()))?;
     std::fs::rename(&tmp, ck.join("state.json"))?;
+    // Swap directories: at every moment `checkpoint` or `checkpoint.old`
+    // holds a complete checkpoint.
+    let (cur, old) = (dir.join("checkpoint"), dir.join("checkpoint.old"));
+    if old.exists() {
+        std::fs::remove_dir_all(&old)?;
+    }
+    if cur.exists() {
+        std::fs::rename(&cur, &old)?;
+    }
+    std::fs::rename(&ck, &cur)?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old)?;
+    }
     Ok(())
 }
 
+/// The folder of the last complete checkpoint (`checkpoint`, or
+/// `checkpoint.old` if a kill interrupted the swap).
+fn checkpoint_dir(dir: &Path) -> PathBuf {
+    let cur = dir.join("checkpoint");
+    let old = dir.join("checkpoint.old");
+    if !cur.exists() && old.exists() {
+        old
+    } else {
+        cur
+    }
+}
+
 fn load_checkpoint(dir: &Path, learner: &mut Learner) -> Result<RunState> {
-    let ck = dir.join("checkpoint");
+    let ck = checkpoint_dir(dir);
     let sp = ck.join("state.json");
     let text = std::fs::read_to_string(&sp)
         .with_context(|| format!("--resume: cannot read {}", sp.display()))?;
@@ -398,11 +463,8 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
         ))),
         ..RunState::default()
     };
-    let mut env_seed = cfg.seed;
     if resume {
         state = load_checkpoint(dir, &mut learner)?;
-        // Envs cannot be restored; continue on a fresh, reproducible stream.
-        env_seed = stream_seed(cfg.seed, "resume", state.checkpoints);
         if state.observations >= cfg.budget_obs {
             bail!(
                 "--resume: the run in {} already used its budget of {} observations",
@@ -413,9 +475,10 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
     }
     let mut act_rng = rng_from(&state.act_rng);
     let mut replay_rng = rng_from(&state.replay_rng);
-    let mut log = Logger::open(dir, cfg.log.tensorboard)?;
-
-    let mut env = VecEnv::new(pcfg, n, env_seed);
+    let mut env = VecEnv::new(pcfg, n, cfg.seed);
+    // Every env step's actions, so a resume can rebuild the envs' states by
+    // re-stepping them (they are deterministic given seed and actions).
+    let mut action_log: Vec<u8> = Vec::new();
     let period = r.unroll - r.overlap;
     let mut replay = Replay::new(
         (r.replay_capacity_obs / period).max(1),
@@ -439,6 +502,56 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
     let mut block = Block::default();
     let (mut since_cycle, mut stored) = (0usize, 0usize);
     let (mut loss_sum, mut gn_sum, mut n_upd) = (0.0f64, 0.0f64, 0usize);
+    if resume {
+        let ck = checkpoint_dir(dir);
+        let ap = ck.join("actions.bin");
+        action_log = std::fs::read(&ap)
+            .with_context(|| format!("--resume: cannot read {}", ap.display()))?;
+        if action_log.len() as u64 != state.action_steps * n as u64
+            || action_log.iter().any(|&a| a as usize >= N_ACTIONS)
+        {
+            bail!(
+                "--resume: {} does not match state.json (incomplete or corrupt checkpoint)",
+                ap.display()
+            );
+        }
+        for step in action_log.chunks_exact(n) {
+            let a: Vec<usize> = step.iter().map(|&a| a as usize).collect();
+            env.step(&a);
+        }
+        let snap = read_snapshot(&ck.join("snapshot.bin")).context("--resume")?;
+        if snap.deques.len() != n
+            || snap.episodes.len() != n
+            || snap.replay_slots.len() != replay.capacity()
+            || snap.h.len() != n * hsz
+            || snap.c.len() != n * hsz
+        {
+            bail!("--resume: the snapshot does not match the config's sizes");
+        }
+        replay.restore(
+            snap.replay_slots,
+            &snap.priorities,
+            snap.replay_next,
+            snap.max_priority,
+        );
+        for (d, (buf, since, once)) in deques.iter_mut().zip(snap.deques) {
+            d.restore(buf, since, once);
+        }
+        episodes = snap.episodes;
+        h = Tensor::from_vec(&[n, hsz], snap.h);
+        c = Tensor::from_vec(&[n, hsz], snap.c);
+        block = state.block.clone();
+        (since_cycle, stored) = (state.since_cycle, state.stored);
+        (loss_sum, gn_sum, n_upd) = (state.loss_sum, state.gn_sum, state.n_upd);
+        // Drop the rows written after the checkpoint (a killed run's tail).
+        let mp = dir.join("metrics.jsonl");
+        let f = std::fs::OpenOptions::new()
+            .write(true)
+            .open(&mp)
+            .with_context(|| format!("--resume: cannot open {}", mp.display()))?;
+        f.set_len(state.metrics_bytes)?;
+    }
+    let mut log = Logger::open(dir, cfg.log.tensorboard)?;
     let mut update_secs = 0.0f64;
     let start = Instant::now();
     let start_obs = state.observations;
@@ -480,6 +593,8 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
             })
             .collect();
         let st = env.step(&actions).clone();
+        action_log.extend(actions.iter().map(|&a| a as u8));
+        state.action_steps += 1;
         state.observations += n as u64;
         let mut full_blocks = Vec::new();
         for i in 0..n {
@@ -614,7 +729,19 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
             state.act_rng = rng_state(&act_rng);
             state.replay_rng = rng_state(&replay_rng);
             log.flush()?;
-            save_checkpoint(dir, &learner, &state)?;
+            state.block = block.clone();
+            (state.since_cycle, state.stored) = (since_cycle, stored);
+            (state.loss_sum, state.gn_sum, state.n_upd) = (loss_sum, gn_sum, n_upd);
+            state.metrics_bytes = std::fs::metadata(dir.join("metrics.jsonl"))
+                .map(|m| m.len())
+                .unwrap_or(0);
+            save_checkpoint(
+                dir,
+                &learner,
+                &state,
+                (&replay, &deques, &episodes, &h, &c),
+                &action_log,
+            )?;
         }
     }
     log.flush()?;
