@@ -239,4 +239,8 @@ fn sigkill_then_resume_matches_the_uninterrupted_run() {
             "kill after {delay_ms} ms (finished before the kill: {finished})"
         );
     }
+    assert!(
+        interrupted > 0,
+        "every run finished before its kill: the test proved nothing"
+    );
 }
