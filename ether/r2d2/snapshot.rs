@@ -227,3 +227,74 @@ pub fn read_snapshot(path: &Path) -> Result<Snapshot> {
     };
     parse().with_context(|| format!("{} is corrupt", path.display()))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::IsWeights;
+
+    fn tr(i: usize) -> Transition {
+        Transition {
+            obs: vec![i as u8; 5],
+            goal: [i as u8; GOAL_LEN],
+            prev_action: (i % 7) as u8,
+            prev_reward: i as f32 * 0.5,
+            action: ((i + 1) % 7) as u8,
+            reward: -1.0,
+            done: i % 3 == 0,
+            state_h: vec![i as f32; 2],
+            state_c: vec![-(i as f32); 2],
+        }
+    }
+
+    #[test]
+    fn round_trip_and_corruption() {
+        let mut replay = Replay::new(3, 0.6, IsWeights::Original);
+        let mut d = SequenceDeque::new(4, 2);
+        for i in 0..9 {
+            if let Some(s) = d.push(tr(i)) {
+                replay.push(s);
+            }
+        }
+        replay.update_priorities(&[0, 1], &[0.25, 3.0]);
+        let dir = std::env::temp_dir().join(format!("ether-snapshot-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("snapshot.bin");
+        let eps = vec![vec![tr(20), tr(21)], vec![]];
+        write_snapshot(
+            &p,
+            &replay,
+            std::slice::from_ref(&d),
+            &eps,
+            &[1.0, 2.0],
+            &[3.0, 4.0],
+        )
+        .unwrap();
+        let s = read_snapshot(&p).unwrap();
+        let mut back = Replay::new(3, 0.6, IsWeights::Original);
+        back.restore(s.replay_slots, &s.priorities, s.replay_next, s.max_priority);
+        for i in 0..3 {
+            assert_eq!(back.priority(i), replay.priority(i));
+            assert_eq!(back.get(i).steps.len(), replay.get(i).steps.len());
+            assert_eq!(back.get(i).steps[1].obs, replay.get(i).steps[1].obs);
+        }
+        assert_eq!(back.parts().1, replay.parts().1);
+        assert_eq!(
+            back.sample(&[0.3, 0.9]).slots,
+            replay.sample(&[0.3, 0.9]).slots
+        );
+        let (buf, since, once) = &s.deques[0];
+        assert_eq!((buf.len(), *since, *once), (4, d.parts().1, true));
+        assert_eq!(s.episodes[0][1].state_c, vec![-21.0, -21.0]);
+        assert_eq!((s.h, s.c), (vec![1.0, 2.0], vec![3.0, 4.0]));
+
+        let bytes = std::fs::read(&p).unwrap();
+        std::fs::write(&p, &bytes[..bytes.len() - 3]).unwrap();
+        let e = format!("{:#}", read_snapshot(&p).err().expect("truncated file"));
+        assert!(e.contains("is corrupt") && e.contains("exceeds the file"), "{e}");
+        std::fs::write(&p, b"garbage!garbage").unwrap();
+        let e = format!("{:#}", read_snapshot(&p).err().expect("bad magic"));
+        assert!(e.contains("bad magic"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
