@@ -291,7 +291,10 @@ mod tests {
         let bytes = std::fs::read(&p).unwrap();
         std::fs::write(&p, &bytes[..bytes.len() - 3]).unwrap();
         let e = format!("{:#}", read_snapshot(&p).err().expect("truncated file"));
-        assert!(e.contains("is corrupt") && e.contains("exceeds the file"), "{e}");
+        assert!(
+            e.contains("is corrupt") && e.contains("exceeds the file"),
+            "{e}"
+        );
         std::fs::write(&p, b"garbage!garbage").unwrap();
         let e = format!("{:#}", read_snapshot(&p).err().expect("bad magic"));
         assert!(e.contains("bad magic"), "{e}");

@@ -555,6 +555,8 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
     let mut update_secs = 0.0f64;
     let start = Instant::now();
     let start_obs = state.observations;
+    let mut last_print = Instant::now();
+    let mut last_success = f64::NAN;
 
     while state.observations < cfg.budget_obs {
         // Q ← online net (BN train mode) on the current observations.
@@ -686,18 +688,17 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
             log.dump(state.observations)?;
             // Flushed per block so a killed run keeps its curve.
             log.flush()?;
+            last_success = block.success as f64 / block.n as f64;
             if !quiet {
-                let sps = (state.observations - start_obs) as f64 / secs;
-                let left = cfg.budget_obs.saturating_sub(state.observations) as f64 / sps.max(1e-9);
-                eprintln!(
-                    "obs {}/{} | updates {} | success {:.3} | {:.0} obs/s | ETA {:.0}s",
-                    state.observations,
+                progress(
+                    &state,
                     cfg.budget_obs,
                     learner.updates,
-                    block.success as f64 / block.n as f64,
-                    sps,
-                    left
+                    last_success,
+                    start,
+                    start_obs,
                 );
+                last_print = Instant::now();
             }
             loss_sum = 0.0;
             gn_sum = 0.0;
@@ -705,6 +706,17 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
             update_secs = 0.0;
         }
 
+        if !quiet && last_print.elapsed().as_secs() >= 10 {
+            progress(
+                &state,
+                cfg.budget_obs,
+                learner.updates,
+                last_success,
+                start,
+                start_obs,
+            );
+            last_print = Instant::now();
+        }
         let end = state.observations >= cfg.budget_obs;
         if (cfg.log.eval_every_obs > 0 && state.observations >= state.next_eval_obs) || end {
             let b = evaluate(
@@ -755,6 +767,26 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
         );
     }
     Ok(())
+}
+
+/// One progress line on stderr: observations, updates, the last block's
+/// success ratio, observations per second since (re)start, ETA.
+fn progress(
+    state: &RunState,
+    budget: u64,
+    updates: u64,
+    success: f64,
+    start: Instant,
+    start_obs: u64,
+) {
+    let secs = start.elapsed().as_secs_f64().max(1e-9);
+    let sps = (state.observations - start_obs) as f64 / secs;
+    let left = budget.saturating_sub(state.observations) as f64 / sps.max(1e-9);
+    eprintln!(
+        "obs {}/{budget} | updates {updates} | success {success:.3} (last block) | {sps:.0} obs/s | ETA {:.0} min",
+        state.observations,
+        left / 60.0
+    );
 }
 
 /// The learning curve (training and greedy success ratios against
