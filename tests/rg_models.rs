@@ -39,7 +39,7 @@ fn game(cfg: &RgConfig, side: usize) -> Game {
     let enc = Encoder::new(12, [2, 2, 3], &mut p, "enc", &mut rng);
     let s = enc.out_side(side);
     let sp = Speaker::new(cfg, 3 * s * s, &mut p, "speaker", &mut rng);
-    let li = Listener::new(cfg, 12, side, &mut p, "listener", &mut rng);
+    let li = Listener::new_with(cfg, 12, side, &enc, &mut p, "listener", &mut rng);
     Game { p, enc, sp, li }
 }
 
@@ -166,7 +166,8 @@ fn hinge_of(
         let y = t.add(d, hard);
         msg = t.reshape(y, &[b, GOAL_LEN, VOCAB]);
     }
-    let s = g.li.forward(t, p, msg, stim, Mode::Train);
+    let s =
+        g.li.forward_with(t, p, Some(&g.enc), msg, stim, Mode::Train);
     let h = t.hinge_impatient(s, &[1, 0, 2]);
     t.mean_all(h)
 }
@@ -207,6 +208,27 @@ fn stgs_gradient_is_the_soft_paths() {
         "STGS gradient differs from the composed soft path: {worst}"
     );
     assert!(speaker_grad > 0.0, "the temperature head gets a gradient");
+}
+
+#[test]
+fn shared_encoder_listener_has_no_cnn_and_sizes_the_converter_from_e() {
+    let cfg = RgConfig {
+        listener_shares_encoder: true,
+        ..RgConfig::default()
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut p = Params::new();
+    let enc = Encoder::new(12, [32, 32, 64], &mut p, "enc", &mut rng);
+    let li = Listener::new_with(&cfg, 12, 56, &enc, &mut p, "listener", &mut rng);
+    assert!(li.convs.is_empty() && p.id("listener.conv0.weight").is_none());
+    assert_eq!(
+        p.get(p.id("listener.convert0.weight").unwrap()).shape(),
+        &[64, 3136]
+    );
+    assert_eq!(
+        p.get(p.id("listener.convert1.weight").unwrap()).shape(),
+        &[256, 64]
+    );
 }
 
 #[test]
@@ -256,9 +278,10 @@ fn game_gradient_directional_speaker_listener_hinge() {
     // difference, and STGS's gradient is the soft path's (test above). The
     // GRU inputs are teacher-forced for the same reason (greedy ids are argmaxes).
     let teacher: Vec<u32> = (0..3 * GOAL_LEN).map(|k| 2 + (k as u32 * 5) % 50).collect();
-    for (seed, descriptive) in [(1u64, false), (2, true)] {
+    for (seed, descriptive, shares) in [(1u64, false, false), (2, true, false), (3, false, true)] {
         let cfg = RgConfig {
             descriptive,
+            listener_shares_encoder: shares,
             ..tiny_cfg()
         };
         let g = game(&cfg, 16);
@@ -284,7 +307,7 @@ fn game_gradient_directional_speaker_listener_hinge() {
             ..CheckOptions::default()
         };
         check_directional(&g.p, &inputs, f, &opts).assert_ok(&format!(
-            "rg_game speaker→listener→hinge descriptive={descriptive}"
+            "rg_game speaker→listener→hinge descriptive={descriptive} shared_encoder={shares}"
         ));
     }
 }

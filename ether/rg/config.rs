@@ -41,6 +41,10 @@ pub struct RgConfig {
     pub listener_embed: usize,
     /// Learnable no-target logit ν and target replacement w.p. 1/(K+2).
     pub descriptive: bool,
+    /// The listener reads stimuli through the shared encoder E (the paper's
+    /// figure) instead of its own CNN; its converter then starts at the
+    /// flattened E features (3136 → widths 1 and 2 of `listener_converter`).
+    pub listener_shares_encoder: bool,
     /// Distractors per training game.
     pub k_train: usize,
     /// Distractors per validation game.
@@ -91,6 +95,7 @@ impl Default for RgConfig {
             listener_converter: [32, 64, 256],
             listener_embed: 64,
             descriptive: false,
+            listener_shares_encoder: false,
             k_train: 31,
             k_val: 7,
             batch_size: 32,

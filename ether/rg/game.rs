@@ -138,7 +138,8 @@ impl RgModel {
             "speaker",
             rng,
         );
-        let listener = Listener::new(cfg, channels, side, &mut params, "listener", rng);
+        let listener =
+            Listener::new_with(cfg, channels, side, &encoder, &mut params, "listener", rng);
         let adam =
             Adam::new(AdamConfig::new(cfg.learning_rate as f32).with_eps(cfg.adam_eps as f32));
         Self {
@@ -238,7 +239,9 @@ impl RgModel {
             .speaker
             .forward(&mut tape, p, &self.encoder, x, mode, msg_mode, None, rng);
         let stim = tape.input(b.stimuli.clone());
-        let scores = self.listener.forward(&mut tape, p, out.message, stim, mode);
+        let scores =
+            self.listener
+                .forward_with(&mut tape, p, Some(&self.encoder), out.message, stim, mode);
         let hinge = losses::impatient_hinge(&mut tape, scores, &b.label);
         let mut total = hinge;
         let lazy = losses::lazy_loss(&mut tape, &out.probs);

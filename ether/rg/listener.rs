@@ -4,12 +4,16 @@
 //! embedding (linear 64 → 64, no bias) read by an LSTM(64 → 256) from a zero
 //! state, and per-prefix scores s_{l,i} = ⟨h_l, f_i⟩ [G, 10, K+1]; the
 //! descriptive variant appends a learnable no-target logit ν (init 1.0).
+//! With `listener_shares_encoder` the CNN is the shared encoder E (passed to
+//! [`Listener::forward_with`]) and the converter starts at its flattened
+//! features with the last two widths (spec §4.4).
 //!
 //! Parameters under `<prefix>.`: `conv{i}.weight`, `bn{i}.*`,
 //! `convert{i}.{weight,bias}`, `convert_bn{0,1}.*`, `msg_emb.weight`,
 //! `lstm.*`, and `nu` (descriptive).
 
 use crate::env::tokenizer::{GOAL_LEN, VOCAB};
+use crate::nets::encoder::Encoder;
 use crate::rg::config::RgConfig;
 use autodiff::{ParamId, Params, Tape, Tensor, Var};
 use nn::{
@@ -29,10 +33,13 @@ pub struct Listener {
     pub lstm: Lstm,
     /// The descriptive variant's no-target logit ν [1].
     pub nu: Option<ParamId>,
+    /// Stimuli go through the shared encoder instead of `convs`.
+    pub shares_encoder: bool,
 }
 
 impl Listener {
-    /// Stimuli of `in_channels` planes and side `side` (56 → a 7×7 map).
+    /// Stimuli of `in_channels` planes and side `side` (56 → a 7×7 map),
+    /// with its own CNN (`listener_shares_encoder` off).
     pub fn new<R: Rng + ?Sized>(
         cfg: &RgConfig,
         in_channels: usize,
@@ -41,9 +48,59 @@ impl Listener {
         prefix: &str,
         rng: &mut R,
     ) -> Self {
+        Self::build(cfg, in_channels, side, None, params, prefix, rng)
+    }
+
+    /// Like [`Listener::new`]; with `listener_shares_encoder` on, the
+    /// converter is sized for `encoder`'s flattened output and no CNN is built.
+    pub fn new_with<R: Rng + ?Sized>(
+        cfg: &RgConfig,
+        in_channels: usize,
+        side: usize,
+        encoder: &Encoder,
+        params: &mut Params,
+        prefix: &str,
+        rng: &mut R,
+    ) -> Self {
+        let s = encoder.out_side(side);
+        let shared = cfg
+            .listener_shares_encoder
+            .then_some(encoder.out_channels * s * s);
+        Self::build(cfg, in_channels, side, shared, params, prefix, rng)
+    }
+
+    fn build<R: Rng + ?Sized>(
+        cfg: &RgConfig,
+        in_channels: usize,
+        side: usize,
+        shared_feat: Option<usize>,
+        params: &mut Params,
+        prefix: &str,
+        rng: &mut R,
+    ) -> Self {
         let p = |s: &str| format!("{prefix}.{s}");
         let mut convs = Vec::new();
         let mut bns = Vec::new();
+        if let Some(feat) = shared_feat {
+            let mut fin = feat;
+            let mut convert = Vec::new();
+            for (i, &w) in cfg.listener_converter[1..].iter().enumerate() {
+                let lc = LinearConfig::new(fin, w).with_init(Init::kaiming_relu());
+                convert.push(Linear::new(&lc, params, &p(&format!("convert{i}")), rng));
+                fin = w;
+            }
+            return Self::finish(
+                cfg,
+                Vec::new(),
+                Vec::new(),
+                convert,
+                fin,
+                true,
+                params,
+                prefix,
+                rng,
+            );
+        }
         let (mut cin, mut s) = (in_channels, side);
         for (i, (&c, k)) in cfg.listener_channels.iter().zip([7, 4, 3]).enumerate() {
             let cc = Conv2dConfig::new(cin, c, k)
@@ -71,6 +128,22 @@ impl Listener {
             convert.push(Linear::new(&lc, params, &p(&format!("convert{i}")), rng));
             fin = w;
         }
+        Self::finish(cfg, convs, bns, convert, fin, false, params, prefix, rng)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn finish<R: Rng + ?Sized>(
+        cfg: &RgConfig,
+        convs: Vec<Conv2d>,
+        bns: Vec<BatchNorm>,
+        convert: Vec<Linear>,
+        fin: usize,
+        shares_encoder: bool,
+        params: &mut Params,
+        prefix: &str,
+        rng: &mut R,
+    ) -> Self {
+        let p = |s: &str| format!("{prefix}.{s}");
         let convert_bns = [0, 1].map(|i| {
             BatchNorm::new(
                 &BatchNormConfig::new(fin),
@@ -97,12 +170,28 @@ impl Listener {
             msg_emb,
             lstm,
             nu,
+            shares_encoder,
         }
     }
 
     /// Features f [N, 256] of stimuli [N, C, H, W].
-    pub fn features(&self, tape: &mut Tape, params: &Params, x: Var, mode: Mode) -> Var {
+    ///
+    /// # Panics
+    /// If the listener shares the encoder and `encoder` is `None`.
+    #[track_caller]
+    pub fn features(
+        &self,
+        tape: &mut Tape,
+        params: &Params,
+        encoder: Option<&Encoder>,
+        x: Var,
+        mode: Mode,
+    ) -> Var {
         let mut h = x;
+        if self.shares_encoder {
+            let e = encoder.expect("Listener::features: listener_shares_encoder needs the encoder");
+            h = e.forward(tape, params, h, mode);
+        }
         for (conv, bn) in self.convs.iter().zip(&self.bns) {
             let c = conv.forward(tape, params, h);
             h = bn.forward_relu(tape, params, c, mode);
@@ -134,6 +223,21 @@ impl Listener {
         stimuli: Var,
         mode: Mode,
     ) -> Var {
+        self.forward_with(tape, params, None, message, stimuli, mode)
+    }
+
+    /// [`Listener::forward`] with the shared encoder (needed when the
+    /// listener shares it).
+    #[track_caller]
+    pub fn forward_with(
+        &self,
+        tape: &mut Tape,
+        params: &Params,
+        encoder: Option<&Encoder>,
+        message: Var,
+        stimuli: Var,
+        mode: Mode,
+    ) -> Var {
         let ms = tape.shape(message).to_vec();
         assert!(
             ms.len() == 3 && ms[1] == GOAL_LEN && ms[2] == VOCAB,
@@ -145,7 +249,7 @@ impl Listener {
             n % g == 0 && n > 0,
             "Listener::forward: {n} stimuli do not split into {g} games"
         );
-        let f = self.features(tape, params, stimuli, mode);
+        let f = self.features(tape, params, encoder, stimuli, mode);
         let d = tape.shape(f)[1];
         let f = tape.reshape(f, &[g, n / g, d]);
         let flat = tape.reshape(message, &[g * GOAL_LEN, VOCAB]);
