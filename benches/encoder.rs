@@ -10,6 +10,10 @@ mod common;
 use autodiff::{Params, Tape};
 use common::*;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use ether::config::NetConfig;
+use ether::nets::Encoder;
+use ether::r2d2::network::{coord_maps, AgentNet};
+use nn::Mode;
 use std::time::Duration;
 
 fn gflop(x: f64) -> Throughput {
@@ -18,7 +22,7 @@ fn gflop(x: f64) -> Throughput {
 
 fn encoder(c: &mut Criterion) {
     let mut p = Params::new();
-    let enc = Encoder::new(&mut p);
+    let enc = Encoder::new(12, [32, 32, 64], &mut p, "enc", &mut rng(100));
     let mut g = c.benchmark_group("encoder");
     g.sample_size(10).measurement_time(Duration::from_secs(5));
     for b in [32usize, 64] {
@@ -29,7 +33,7 @@ fn encoder(c: &mut Criterion) {
             bench.iter(|| {
                 tape.clear();
                 let xv = tape.input(x.clone());
-                enc.forward(&mut tape, &p, xv)
+                enc.forward(&mut tape, &p, xv, Mode::Train)
             })
         });
     }
@@ -42,7 +46,7 @@ fn encoder(c: &mut Criterion) {
             bench.iter(|| {
                 tape.clear();
                 let xv = tape.input(x.clone());
-                let y = enc.forward(&mut tape, &p, xv);
+                let y = enc.forward(&mut tape, &p, xv, Mode::Train);
                 tape.backward_with(y, gy.clone())
             })
         });
@@ -85,15 +89,15 @@ fn convs(c: &mut Criterion) {
 
 fn film(c: &mut Criterion) {
     let b = 1280;
+    // The agent's two FiLM blocks (spec §4.2), as the R2D2 network builds them.
     let mut p = Params::new();
-    let blocks = [
-        FilmBlock::new(&mut p, "film0", 10),
-        FilmBlock::new(&mut p, "film1", 20),
-    ];
+    let net = AgentNet::new(&NetConfig::default(), 12, 56, &mut p, "r2d2", &mut rng(10));
     let x = normal(&[b, 64, 7, 7], 7);
     let e = normal(&[b, 256], 8);
     let gy = normal(&[b, 64, 7, 7], 9);
-    let coords = coord_maps(7, 7).broadcast_to(&[b, 4, 7, 7]);
+    let coords = coord_maps(7)
+        .reshape(&[1, 4, 7, 7])
+        .broadcast_to(&[b, 4, 7, 7]);
     let mut g = c.benchmark_group("film");
     g.sample_size(10).measurement_time(Duration::from_secs(5));
     g.throughput(gflop(film_gflop(b)));
@@ -105,8 +109,8 @@ fn film(c: &mut Criterion) {
             let ev = tape.input_with_grad(e.clone());
             let cv = tape.input(coords.clone());
             let mut h = xv;
-            for blk in &blocks {
-                h = blk.forward(&mut tape, &p, h, ev, cv);
+            for blk in &net.blocks {
+                h = blk.forward(&mut tape, &p, h, ev, cv, Mode::Train);
             }
             tape.backward_with(h, gy.clone())
         })

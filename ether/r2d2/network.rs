@@ -87,6 +87,28 @@ pub struct FilmBlock {
     pub bn2: BatchNorm,
 }
 
+impl FilmBlock {
+    /// x `[N, C, s, s]`, goal encoding e `[N, cond]`, coordinate maps `[N, 4, s, s]`
+    /// (already repeated over the batch) → `[N, C, s, s]`.
+    pub fn forward(
+        &self,
+        tape: &mut Tape,
+        params: &Params,
+        x: Var,
+        e: Var,
+        coords: Var,
+        mode: Mode,
+    ) -> Var {
+        let z = tape.concat(&[x, coords], 1);
+        let c1 = self.conv1.forward(tape, params, z);
+        let u = self.bn1.forward_relu(tape, params, c1, mode);
+        let v = self.conv2.forward(tape, params, u);
+        let f = self.film.forward(tape, params, v, e);
+        let r = self.bn2.forward_relu(tape, params, f, mode);
+        tape.add(r, u)
+    }
+}
+
 /// Inputs of an unroll over T steps of B sequences, time-major (row t·B + b).
 #[derive(Clone, Debug)]
 pub struct StepInputs {
@@ -286,13 +308,7 @@ impl AgentNet {
         }
         let coords = tape.input(coords);
         for b in &self.blocks {
-            let z = tape.concat(&[x, coords], 1);
-            let c1 = b.conv1.forward(tape, params, z);
-            let u = b.bn1.forward_relu(tape, params, c1, mode);
-            let v = b.conv2.forward(tape, params, u);
-            let f = b.film.forward(tape, params, v, e);
-            let r = b.bn2.forward_relu(tape, params, f, mode);
-            x = tape.add(r, u);
+            x = b.forward(tape, params, x, e, coords, mode);
         }
         let c = tape.shape(x)[1];
         let flat = tape.reshape(x, &[n, c * s * s]);
