@@ -386,24 +386,12 @@ impl Learner {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::config::{IsWeights, NetConfig};
+    use crate::config::IsWeights;
     use crate::r2d2::replay::{SequenceDeque, Transition};
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
-    pub(crate) fn tiny_net_cfg() -> NetConfig {
-        NetConfig {
-            goal_embed: 4,
-            goal_hidden: 6,
-            goal_out: 5,
-            encoder_channels: [3, 3, 4],
-            film_channels: 4,
-            film_blocks: 2,
-            mlp: vec![6, 5],
-            action_embed: 3,
-            lstm_hidden: 6,
-        }
-    }
+    pub(crate) use crate::r2d2::network::tests::tiny_cfg as tiny_net_cfg;
 
     /// A replay of random tiny sequences (3 planes of 16×16).
     fn tiny_replay(cfg: &R2d2Config, rng: &mut ChaCha8Rng) -> Replay {

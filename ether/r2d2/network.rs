@@ -479,7 +479,7 @@ impl AgentNet {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use autodiff::gradcheck::{check_directional, CheckOptions};
     use rand::SeedableRng;

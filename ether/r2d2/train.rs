@@ -666,7 +666,9 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
         }
 
         // A block of finished episodes: the paper's metric and the rest.
+        let mut block_done = false;
         for block in full_blocks {
+            block_done = true;
             block.record(&mut log, "train");
             if n_upd > 0 {
                 log.record("train/td_loss", loss_sum / n_upd as f64);
@@ -689,24 +691,14 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
             // Flushed per block so a killed run keeps its curve.
             log.flush()?;
             last_success = block.success as f64 / block.n as f64;
-            if !quiet {
-                progress(
-                    &state,
-                    cfg.budget_obs,
-                    learner.updates,
-                    last_success,
-                    start,
-                    start_obs,
-                );
-                last_print = Instant::now();
-            }
             loss_sum = 0.0;
             gn_sum = 0.0;
             n_upd = 0;
             update_secs = 0.0;
         }
 
-        if !quiet && last_print.elapsed().as_secs() >= 10 {
+        // Progress after every block, and at least every 10 s.
+        if !quiet && (block_done || last_print.elapsed().as_secs() >= 10) {
             progress(
                 &state,
                 cfg.budget_obs,
