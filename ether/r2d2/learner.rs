@@ -17,6 +17,11 @@
 //! share ids with the online ones, and a tape keeps one leaf per id, so
 //! mixing them (or grad and no-grad uses of one id) on one tape would be
 //! wrong. To add a variant of the update, add a config field and branch here.
+//!
+//! Every update records its per-phase wall times in [`Learner::phases`]
+//! (the phases of `../shared/peers/torch_peer.py`'s `r2d2_update/64x20`, so
+//! the two breakdowns compare line by line); `benches/r2d2.rs` prints their
+//! medians and the training loop logs their means to `timing.jsonl`.
 
 use super::loss::{sequence_loss, LossParams, SequenceBatch};
 use super::network::{distinct_goals, AgentNet, StepInputs, Unrolled, N_ACTIONS};
@@ -26,6 +31,7 @@ use autodiff::tape::BnUpdate;
 use autodiff::{Params, Tape, Tensor, Var};
 use nn::{Adam, AdamConfig, Buffers, Mode};
 use rand::Rng;
+use std::time::Instant;
 
 /// Diagnostics of one update.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -36,6 +42,61 @@ pub struct UpdateStats {
     pub mean_abs_td: f64,
 }
 
+/// Wall time of each phase of the last update, in milliseconds. The
+/// target net's burn-in counts under `target_fwd` (as in the peer, whose
+/// target runs over all steps at once).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct UpdatePhases {
+    /// Online and target goal encoders over the batch's distinct goals.
+    pub goal_enc: f64,
+    /// Online burn-in (no gradient).
+    pub burn_in: f64,
+    /// Online training window (recorded for BPTT).
+    pub online_fwd: f64,
+    /// Target burn-in and training window (no gradient).
+    pub target_fwd: f64,
+    /// Sequence loss, priorities and ∂loss/∂Q.
+    pub loss: f64,
+    /// Backward through the online training tape.
+    pub backward: f64,
+    /// Global-norm gradient clip.
+    pub clip: f64,
+    /// Adam step and the BatchNorm running-statistic folds.
+    pub adam: f64,
+    /// Polyak average (or hard copy) of the target, and the new priorities.
+    pub polyak: f64,
+}
+
+impl UpdatePhases {
+    /// `(name, ms)` in update order; the names are the peer's.
+    pub fn named(&self) -> [(&'static str, f64); 9] {
+        [
+            ("goal_enc", self.goal_enc),
+            ("burn_in", self.burn_in),
+            ("online_fwd", self.online_fwd),
+            ("target_fwd", self.target_fwd),
+            ("loss", self.loss),
+            ("backward", self.backward),
+            ("clip", self.clip),
+            ("adam", self.adam),
+            ("polyak", self.polyak),
+        ]
+    }
+
+    /// Sum of the phases.
+    pub fn total(&self) -> f64 {
+        self.named().iter().map(|(_, v)| v).sum()
+    }
+}
+
+/// Milliseconds since `*t`, and restart `*t`.
+fn lap(t: &mut Instant) -> f64 {
+    let now = Instant::now();
+    let ms = (now - *t).as_secs_f64() * 1e3;
+    *t = now;
+    ms
+}
+
 /// The learner: online and target parameters, the optimiser, reused tapes.
 pub struct Learner {
     pub net: AgentNet,
@@ -44,6 +105,8 @@ pub struct Learner {
     pub adam: Adam,
     pub updates: u64,
     pub cfg: R2d2Config,
+    /// Phase times of the last update (not deterministic: never a metric).
+    pub phases: UpdatePhases,
     burn_tape: Tape,
     train_tape: Tape,
     target_tape: Tape,
@@ -202,6 +265,7 @@ impl Learner {
             adam,
             updates: 0,
             cfg: cfg.clone(),
+            phases: UpdatePhases::default(),
             burn_tape: Tape::no_grad(),
             train_tape: Tape::new(),
             target_tape: Tape::no_grad(),
@@ -235,15 +299,14 @@ impl Learner {
             t.clear();
         }
 
+        let mut clock = Instant::now();
         // Goal encodings, once per distinct goal.
         let e_on = net.encode_goals(&mut self.train_tape, &self.online, &batch.goal_list);
         let e_tg = net.encode_goals(&mut self.target_tape, &self.target, &batch.goal_list);
+        self.phases.goal_enc = lap(&mut clock);
 
-        // Burn-in without gradient, both nets from the stored state.
+        // Online burn-in without gradient from the stored state.
         let (mut h_on, mut c_on) = (batch.h0.clone(), batch.c0.clone());
-        let tg_h0 = self.target_tape.input(batch.h0.clone());
-        let tg_c0 = self.target_tape.input(batch.c0.clone());
-        let (mut h_tg, mut c_tg) = (tg_h0, tg_c0);
         if burn > 0 {
             let bt_ = &mut self.burn_tape;
             let e = bt_.input(self.train_tape.value(e_on).clone());
@@ -252,6 +315,22 @@ impl Learner {
             let u = run_segment(bt_, net, &self.online, &seqs, &batch, e, 0, burn, h, c);
             h_on = bt_.value(u.h).clone();
             c_on = bt_.value(u.c).clone();
+        }
+        self.phases.burn_in = lap(&mut clock);
+
+        // Training window: online with BPTT.
+        let tt = &mut self.train_tape;
+        let h = tt.input(h_on);
+        let c = tt.input(c_on);
+        let on = run_segment(tt, net, &self.online, &seqs, &batch, e_on, burn, len, h, c);
+        self.phases.online_fwd = lap(&mut clock);
+
+        // Target without gradient: burn-in from the stored state, then the
+        // window (its own tape, so the order relative to the online passes
+        // changes nothing).
+        let mut h_tg = self.target_tape.input(batch.h0.clone());
+        let mut c_tg = self.target_tape.input(batch.c0.clone());
+        if burn > 0 {
             let u = run_segment(
                 &mut self.target_tape,
                 net,
@@ -267,12 +346,6 @@ impl Learner {
             h_tg = u.h;
             c_tg = u.c;
         }
-
-        // Training window: online with BPTT, target without gradient.
-        let tt = &mut self.train_tape;
-        let h = tt.input(h_on);
-        let c = tt.input(c_on);
-        let on = run_segment(tt, net, &self.online, &seqs, &batch, e_on, burn, len, h, c);
         let tg = run_segment(
             &mut self.target_tape,
             net,
@@ -285,6 +358,7 @@ impl Learner {
             h_tg,
             c_tg,
         );
+        self.phases.target_fwd = lap(&mut clock);
 
         let w = b * t_len;
         let r = burn * b..len * b;
@@ -325,6 +399,7 @@ impl Learner {
                 priority_exponent: self.cfg.priority_exponent,
             },
         );
+        self.phases.loss = lap(&mut clock);
         (loss, on.q, t_len, b)
     }
 
@@ -338,11 +413,14 @@ impl Learner {
     /// One full update on `sampled` (spec §5.1), then the new priorities.
     pub fn update(&mut self, replay: &mut Replay, sampled: &SampledBatch) -> UpdateStats {
         let (loss, q_var, t_len, b) = self.forward(replay, sampled);
+        let mut clock = Instant::now();
         let seed = transpose_bt(&loss.grad_q_online, t_len, b, N_ACTIONS, true);
         let mut grads = self
             .train_tape
             .backward_with(q_var, Tensor::from_vec(&[t_len * b, N_ACTIONS], seed));
+        self.phases.backward = lap(&mut clock);
         let grad_norm = nn::clip_grad_norm(&mut grads, self.cfg.grad_clip_norm as f32) as f64;
+        self.phases.clip = lap(&mut clock);
         // Take the BN statistics, then drop the tapes' shares of the
         // parameters so the in-place updates below do not copy them.
         let online_bn: Vec<BnUpdate> = std::mem::take(&mut self.burn_tape.bn_updates)
@@ -360,6 +438,7 @@ impl Learner {
         self.adam.step(&mut self.online, &grads);
         nn::fold_bn_updates(&mut self.online, &online_bn, nn::BN_MOMENTUM);
         nn::fold_bn_updates(&mut self.target, &target_bn, nn::BN_MOMENTUM);
+        self.phases.adam = lap(&mut clock);
         self.updates += 1;
         match self.cfg.target_update {
             TargetUpdate::Polyak => nn::soft_update(
@@ -375,6 +454,7 @@ impl Learner {
             }
         }
         replay.update_priorities(&sampled.slots, &loss.priorities);
+        self.phases.polyak = lap(&mut clock);
         UpdateStats {
             loss: loss.loss,
             grad_norm,

@@ -553,6 +553,8 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
     }
     let mut log = Logger::open(dir, cfg.log.tensorboard)?;
     let mut update_secs = 0.0f64;
+    // Per-phase update times summed since the last block (timing.jsonl only).
+    let (mut phase_sum, mut phase_n) = ([0.0f64; 9], 0usize);
     let start = Instant::now();
     let start_obs = state.observations;
     let mut last_print = Instant::now();
@@ -659,6 +661,10 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
                     loss_sum += s.loss;
                     gn_sum += s.grad_norm;
                     n_upd += 1;
+                    for (acc, (_, ms)) in phase_sum.iter_mut().zip(learner.phases.named()) {
+                        *acc += ms;
+                    }
+                    phase_n += 1;
                 }
                 cache.map.clear();
                 update_secs += t0.elapsed().as_secs_f64();
@@ -674,6 +680,12 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
                 log.record("train/td_loss", loss_sum / n_upd as f64);
                 log.record("train/grad_norm", gn_sum / n_upd as f64);
                 log.record("time/update_seconds", update_secs / n_upd as f64);
+            }
+            if phase_n > 0 {
+                for (acc, (name, _)) in phase_sum.iter().zip(learner.phases.named()) {
+                    log.record(&format!("time/update_{name}_ms"), acc / phase_n as f64);
+                }
+                (phase_sum, phase_n) = ([0.0; 9], 0);
             }
             log.record(
                 "train/epsilon_min",
