@@ -30,6 +30,12 @@ pub struct Config {
     pub log: LogConfig,
     /// The referential game (spec §3.4–3.5, §4.3–4.4).
     pub rg: crate::rg::RgConfig,
+    /// Agent this run trains (`ether train --agent`; informs `--resume`).
+    pub agent: crate::her::AgentKind,
+    /// Preset the agent's values came from (informative; the values are the keys themselves).
+    pub preset: crate::her::Preset,
+    /// Hindsight relabelling and the instruction generator / RG schedules (spec §3.3, §3.6, §7.3–7.9).
+    pub her: crate::her::HerConfig,
 }
 
 /// Environment and wrappers (spec §1).
@@ -174,6 +180,9 @@ impl Default for Config {
             feedback: FeedbackConfig::default(),
             log: LogConfig::default(),
             rg: crate::rg::RgConfig::default(),
+            agent: crate::her::AgentKind::R2d2,
+            preset: crate::her::Preset::Paper,
+            her: crate::her::HerConfig::default(),
         }
     }
 }
@@ -289,6 +298,24 @@ fn merge(dst: &mut toml::Table, src: &toml::Table, prefix: &str, origin: &str) -
     Ok(())
 }
 
+/// Merge one `key=value` (dotted key) into `tree`; `origin` names it in errors.
+fn apply_set(tree: &mut toml::Table, s: &str, origin: &str) -> Result<()> {
+    let (key, raw) = s
+        .split_once('=')
+        .ok_or_else(|| anyhow!("--set `{s}`: expected key=value"))?;
+    // Build the nested table {a: {b: value}} for key a.b.
+    let parts: Vec<&str> = key.trim().split('.').collect();
+    let mut v = parse_value(raw.trim());
+    for p in parts[1..].iter().rev() {
+        let mut inner = toml::Table::new();
+        inner.insert(p.to_string(), v);
+        v = toml::Value::Table(inner);
+    }
+    let mut t = toml::Table::new();
+    t.insert(parts[0].to_string(), v);
+    merge(tree, &t, "", origin)
+}
+
 impl Config {
     /// Defaults, then the file (if any), then each `key=value` override; then
     /// [`Config::validate`].
@@ -297,7 +324,23 @@ impl Config {
     /// A missing or malformed file, an unknown key, a value of the wrong type
     /// or out of range — each message names the file or key.
     pub fn load(file: Option<&Path>, sets: &[String]) -> Result<Self> {
+        Self::load_with_preset(&[], file, sets)
+    }
+
+    /// [`Config::load`] with `preset` overrides (`key=value`, e.g. from
+    /// [`crate::her::preset_sets`]) applied to the defaults before the file.
+    ///
+    /// # Errors
+    /// As [`Config::load`].
+    pub fn load_with_preset(
+        preset: &[String],
+        file: Option<&Path>,
+        sets: &[String],
+    ) -> Result<Self> {
         let mut tree = toml::Table::try_from(Config::default()).context("serialising defaults")?;
+        for s in preset {
+            apply_set(&mut tree, s, &format!("preset {s}"))?;
+        }
         if let Some(path) = file {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("cannot read config file {}", path.display()))?;
@@ -307,20 +350,7 @@ impl Config {
             merge(&mut tree, &t, "", &path.display().to_string())?;
         }
         for s in sets {
-            let (key, raw) = s
-                .split_once('=')
-                .ok_or_else(|| anyhow!("--set `{s}`: expected key=value"))?;
-            // Build the nested table {a: {b: value}} for key a.b.
-            let parts: Vec<&str> = key.trim().split('.').collect();
-            let mut v = parse_value(raw.trim());
-            for p in parts[1..].iter().rev() {
-                let mut inner = toml::Table::new();
-                inner.insert(p.to_string(), v);
-                v = toml::Value::Table(inner);
-            }
-            let mut t = toml::Table::new();
-            t.insert(parts[0].to_string(), v);
-            merge(&mut tree, &t, "", &format!("--set {s}"))?;
+            apply_set(&mut tree, s, &format!("--set {s}"))?;
         }
         let cfg: Config = toml::Value::Table(tree)
             .try_into()
@@ -431,7 +461,16 @@ impl Config {
                 bail!("invalid config: {msg}");
             }
         }
-        self.rg.validate()
+        self.rg.validate()?;
+        self.her.validate()?;
+        if self.her.rg_capacity > 0 && self.her.rg_capacity <= self.rg.k_train + 1 {
+            bail!(
+                "invalid config: her.rg_capacity ({}) must exceed rg.k_train + 1 = {} (or be 0 for rg.capacity)",
+                self.her.rg_capacity,
+                self.rg.k_train + 1
+            );
+        }
+        Ok(())
     }
 
     /// The config as TOML text (written into the run folder).

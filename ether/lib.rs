@@ -4,6 +4,7 @@
 
 pub mod config;
 pub mod env;
+pub mod her;
 pub mod logging;
 pub mod nets;
 pub mod r2d2;

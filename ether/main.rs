@@ -1,7 +1,7 @@
 //! The `ether` command line. Each area owns its subcommand enum and handler
 //! (`ether::env::cli` for `ether env ...`); this file only routes. To add a
 //! subcommand (`train`, `rg`, `cooccurrence`), add a [`Command`] variant and
-//! a line in `main`'s match, and drop it from [`NOT_YET`].
+//! a line in `main`'s match.
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -23,14 +23,12 @@ enum Command {
     Env(EnvCmd),
     /// Train the referential game on frames collected under a policy.
     Rg(ether::rg::cli::RgArgs),
-    /// Train an agent (R2D2 so far): `ether train --agent r2d2 --config configs/smoke.toml`.
+    /// Train an agent (r2d2, higher, higher+, higher++, ether, ether+):
+    /// `ether train --agent ether+ --config configs/smoke.toml`.
     Train(ether::r2d2::train::TrainArgs),
     /// Colours and shapes seen per goal over whole trajectories (paper §3.3).
     Cooccurrence(ether::rg::cli::CooccurrenceArgs),
 }
-
-/// Subcommands the paper needs that have not landed yet (shown honestly).
-const NOT_YET: &[&str] = &["train --agent higher/ether (only r2d2 so far)"];
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
@@ -40,13 +38,12 @@ fn main() -> Result<()> {
         Some(Command::Train(args)) => ether::r2d2::train::run(&args),
         Some(Command::Cooccurrence(args)) => ether::rg::cli::run_cooccurrence(args),
         None => {
-            // The main job: the paper's R2D2 preset (the config defaults equal
-            // configs/r2d2.toml) into a fresh run folder under runs/.
+            // The main job: ETHER+ with the paper preset into a fresh run
+            // folder under runs/.
             eprintln!(
-                "ether: no subcommand, so training the paper's R2D2 preset into runs/ \
-                 (`ether --help` lists the commands; implemented: env, rg, cooccurrence, train --agent r2d2; \
-                 not implemented yet: {}).",
-                NOT_YET.join(", ")
+                "ether: no subcommand, so training ETHER+ (paper preset) into runs/ \
+                 (`ether --help` lists the commands: env, rg, cooccurrence, \
+                 train --agent r2d2|higher|higher+|higher++|ether|ether+)."
             );
             ether::r2d2::train::run(&ether::r2d2::train::TrainArgs::paper_default())
         }

@@ -29,18 +29,18 @@ pub struct Snapshot {
     pub c: Vec<f32>,
 }
 
-fn put_u64(o: &mut Vec<u8>, v: u64) {
+pub(crate) fn put_u64(o: &mut Vec<u8>, v: u64) {
     o.extend_from_slice(&v.to_le_bytes());
 }
 
-fn put_f32s(o: &mut Vec<u8>, v: &[f32]) {
+pub(crate) fn put_f32s(o: &mut Vec<u8>, v: &[f32]) {
     put_u64(o, v.len() as u64);
     for x in v {
         o.extend_from_slice(&x.to_le_bytes());
     }
 }
 
-fn put_transition(o: &mut Vec<u8>, t: &Transition) {
+pub(crate) fn put_transition(o: &mut Vec<u8>, t: &Transition) {
     put_u64(o, t.obs.len() as u64);
     o.extend_from_slice(&t.obs);
     o.extend_from_slice(&t.goal);
@@ -53,7 +53,10 @@ fn put_transition(o: &mut Vec<u8>, t: &Transition) {
     put_f32s(o, &t.state_c);
 }
 
-fn put_transitions<'a>(o: &mut Vec<u8>, ts: impl ExactSizeIterator<Item = &'a Transition>) {
+pub(crate) fn put_transitions<'a>(
+    o: &mut Vec<u8>,
+    ts: impl ExactSizeIterator<Item = &'a Transition>,
+) {
     put_u64(o, ts.len() as u64);
     for t in ts {
         put_transition(o, t);
@@ -107,14 +110,28 @@ pub fn write_snapshot(
     Ok(())
 }
 
-/// A bounds-checked reader over the snapshot bytes.
-struct Reader<'a> {
+/// A bounds-checked reader over the snapshot bytes (also used by the
+/// hindsight agents' `her.bin`).
+pub(crate) struct Reader<'a> {
     b: &'a [u8],
     at: usize,
 }
 
+impl<'a> Reader<'a> {
+    pub(crate) fn new(b: &'a [u8]) -> Self {
+        Self { b, at: 0 }
+    }
+    /// An error unless every byte was read.
+    pub(crate) fn finish(&self) -> Result<()> {
+        if self.at != self.b.len() {
+            bail!("{} trailing bytes", self.b.len() - self.at);
+        }
+        Ok(())
+    }
+}
+
 impl Reader<'_> {
-    fn take(&mut self, n: usize) -> Result<&[u8]> {
+    pub(crate) fn take(&mut self, n: usize) -> Result<&[u8]> {
         if self.b.len() - self.at < n {
             bail!("truncated at byte {}", self.at);
         }
@@ -122,37 +139,37 @@ impl Reader<'_> {
         self.at += n;
         Ok(s)
     }
-    fn u8(&mut self) -> Result<u8> {
+    pub(crate) fn u8(&mut self) -> Result<u8> {
         Ok(self.take(1)?[0])
     }
-    fn u64(&mut self) -> Result<u64> {
+    pub(crate) fn u64(&mut self) -> Result<u64> {
         Ok(u64::from_le_bytes(
             self.take(8)?.try_into().expect("8 bytes"),
         ))
     }
-    fn f32(&mut self) -> Result<f32> {
+    pub(crate) fn f32(&mut self) -> Result<f32> {
         Ok(f32::from_le_bytes(
             self.take(4)?.try_into().expect("4 bytes"),
         ))
     }
-    fn f64(&mut self) -> Result<f64> {
+    pub(crate) fn f64(&mut self) -> Result<f64> {
         Ok(f64::from_le_bytes(
             self.take(8)?.try_into().expect("8 bytes"),
         ))
     }
     /// A count that must fit in the remaining bytes at `min_size` each.
-    fn count(&mut self, min_size: usize) -> Result<usize> {
+    pub(crate) fn count(&mut self, min_size: usize) -> Result<usize> {
         let n = self.u64()? as usize;
         if n.saturating_mul(min_size.max(1)) > self.b.len() - self.at {
             bail!("count {n} at byte {} exceeds the file", self.at - 8);
         }
         Ok(n)
     }
-    fn f32s(&mut self) -> Result<Vec<f32>> {
+    pub(crate) fn f32s(&mut self) -> Result<Vec<f32>> {
         let n = self.count(4)?;
         (0..n).map(|_| self.f32()).collect()
     }
-    fn transition(&mut self) -> Result<Transition> {
+    pub(crate) fn transition(&mut self) -> Result<Transition> {
         let n = self.count(1)?;
         let obs = self.take(n)?.to_vec();
         let mut goal = [0u8; GOAL_LEN];
@@ -169,7 +186,7 @@ impl Reader<'_> {
             state_c: self.f32s()?,
         })
     }
-    fn transitions(&mut self) -> Result<Vec<Transition>> {
+    pub(crate) fn transitions(&mut self) -> Result<Vec<Transition>> {
         let n = self.count(1)?;
         (0..n).map(|_| self.transition()).collect()
     }

@@ -20,8 +20,13 @@
 //! which a resume truncates back to). A run killed at any moment and resumed
 //! writes the same `metrics.jsonl` as an uninterrupted one.
 //!
-//! To add an agent hook (HIGhER, ETHER), add it at the `END_OF_EPISODE` /
-//! `AFTER_TRANSITION` comments.
+//! The hindsight agents (`--agent higher|higher+|higher++|ether|ether+`)
+//! run this same loop with a [`Hindsight`] attached: it records each step's
+//! successor info, builds the relabelled copies at `END_OF_EPISODE` (pushed
+//! after the original into the same deque), runs the supervised and RG
+//! schedules at `AFTER_TRANSITION`, adds `her/`, `rg/` and `rg_val/` metrics,
+//! and saves its own state into the checkpoint. With `--agent r2d2` there is
+//! no `Hindsight` and the loop is exactly the R2D2 baseline.
 
 use super::epsilon::epsilon;
 use super::feedback::feedbacks;
@@ -32,6 +37,7 @@ use super::snapshot::{read_snapshot, write_snapshot};
 use crate::config::Config;
 use crate::env::vec_env::{stream_seed, VecEnv};
 use crate::env::wrappers::{Outcome, PaperConfig};
+use crate::her::{preset_sets, AgentKind, Hindsight, Preset};
 use crate::logging::plot::{line_chart_svg, Series};
 use crate::logging::Logger;
 use anyhow::{bail, Context, Result};
@@ -47,9 +53,16 @@ use std::time::Instant;
 /// `ether train` arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct TrainArgs {
-    /// Agent to train (only `r2d2` so far).
+    /// Agent to train: r2d2, higher, higher+, higher++, ether, ether+.
     #[arg(long, default_value = "r2d2")]
     pub agent: String,
+    /// Agent preset: `paper` (the algorithm as the paper describes it, goal
+    /// bug fixed) or `repro` (what the original code ran).
+    #[arg(long, default_value = "paper")]
+    pub preset: String,
+    /// HIGhER++'s number of contrastive negatives n (default 1).
+    #[arg(long = "n-neg")]
+    pub n_neg: Option<usize>,
     /// TOML preset merged into the defaults (e.g. configs/r2d2.toml).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -74,11 +87,13 @@ pub struct TrainArgs {
 }
 
 impl TrainArgs {
-    /// What `ether` with no arguments runs: R2D2 with the paper's defaults
-    /// into `runs/r2d2-seed10-<unix time>`.
+    /// What `ether` with no arguments runs: ETHER+ with the paper preset
+    /// into `runs/ether+-seed10-<unix time>`.
     pub fn paper_default() -> Self {
         Self {
-            agent: "r2d2".into(),
+            agent: "ether+".into(),
+            preset: "paper".into(),
+            n_neg: None,
             config: None,
             sets: Vec::new(),
             seed: None,
@@ -304,6 +319,7 @@ fn save_checkpoint(
         &Tensor,
     ),
     action_log: &[u8],
+    her: Option<&Hindsight>,
 ) -> Result<()> {
     let (replay, deques, episodes, h, c) = actors;
     let ck = dir.join("checkpoint.new");
@@ -330,6 +346,9 @@ fn save_checkpoint(
         &meta,
     )?;
     nn::checkpoint::save(&ck.join("target.safetensors"), &learner.target, None, &meta)?;
+    if let Some(h) = her {
+        h.save(&ck)?;
+    }
     let tmp = ck.join("state.json.tmp");
     std::fs::write(&tmp, serde_json::to_string_pretty(state)?)
         .with_context(|| format!("cannot write {}", tmp.display()))?;
@@ -387,9 +406,8 @@ fn load_checkpoint(dir: &Path, learner: &mut Learner) -> Result<RunState> {
 /// Bad config or arguments, an existing or unwritable output folder, an
 /// unreadable or corrupt checkpoint, or an I/O failure while logging.
 pub fn run(args: &TrainArgs) -> Result<()> {
-    if args.agent != "r2d2" {
-        bail!("--agent {}: only `r2d2` is implemented", args.agent);
-    }
+    let agent = AgentKind::parse(&args.agent)?;
+    let preset = Preset::parse(&args.preset)?;
     if let Some(dir) = &args.resume {
         let cp = dir.join("config.toml");
         let mut cfg = Config::load(Some(&cp), &[])
@@ -400,7 +418,15 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         }
         return train(&cfg, dir, true, args.quiet);
     }
-    let mut cfg = Config::load(args.config.as_deref(), &args.sets)?;
+    let pre = preset_sets(agent, preset, args.n_neg)?;
+    let mut cfg = Config::load_with_preset(&pre, args.config.as_deref(), &args.sets)?;
+    if cfg.agent != agent {
+        bail!(
+            "--agent {} but the config sets agent = \"{}\"; drop one of them",
+            agent.name(),
+            cfg.agent.name()
+        );
+    }
     if let Some(s) = args.seed {
         cfg.seed = s;
     }
@@ -415,7 +441,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
                 .duration_since(std::time::UNIX_EPOCH)
                 .map(|d| d.as_secs())
                 .unwrap_or(0);
-            PathBuf::from("runs").join(format!("{}-seed{}-{secs}", args.agent, cfg.seed))
+            PathBuf::from("runs").join(format!("{}-seed{}-{secs}", agent.name(), cfg.seed))
         }
     };
     if out.exists() {
@@ -432,7 +458,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     train(&cfg, &out, false, args.quiet)
 }
 
-/// The actor loop of spec §7.1 for R2D2, writing into `dir`.
+/// The actor loop of spec §7.1 for `cfg.agent`, writing into `dir`.
 ///
 /// # Errors
 /// A corrupt checkpoint on resume, or an I/O failure.
@@ -454,6 +480,7 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
         &mut init_rng,
     );
     let mut learner = Learner::new(net, params, r);
+    let mut her = Hindsight::new(cfg, &learner.online, in_channels, n);
     let mut state = RunState {
         next_eval_obs: cfg.log.eval_every_obs,
         next_checkpoint_obs: cfg.log.checkpoint_every_obs,
@@ -498,6 +525,7 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
     };
     let ol = env.obs_len();
     let mut obs = vec![0.0f32; n * ol];
+    let mut final_obs = vec![0.0f32; ol];
     let (mut goals, mut pa, mut pr) = (vec![0u32; n * GOAL_LEN], vec![0u8; n], vec![0.0f32; n]);
     let mut block = Block::default();
     let (mut since_cycle, mut stored) = (0usize, 0usize);
@@ -540,6 +568,9 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
         episodes = snap.episodes;
         h = Tensor::from_vec(&[n, hsz], snap.h);
         c = Tensor::from_vec(&[n, hsz], snap.c);
+        if let Some(hs) = &mut her {
+            hs.load(&ck)?;
+        }
         block = state.block.clone();
         (since_cycle, stored) = (state.since_cycle, state.stored);
         (loss_sum, gn_sum, n_upd) = (state.loss_sum, state.gn_sum, state.n_upd);
@@ -618,13 +649,32 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
                 state_h: h.data()[i * hsz..(i + 1) * hsz].to_vec(),
                 state_c: c.data()[i * hsz..(i + 1) * hsz].to_vec(),
             });
+            if let Some(hs) = &mut her {
+                let view = if st.done[i] {
+                    env.final_symbolic(i)
+                } else {
+                    env.env(i).symbolic().as_slice()
+                };
+                hs.record_step(i, view, st.picked[i]);
+            }
             if st.done[i] {
-                // END_OF_EPISODE(i): success, feedbacks, (hooks), push to the deque.
-                let ep = std::mem::take(&mut episodes[i]);
+                // END_OF_EPISODE(i): success, feedbacks, hooks, push to the deque.
+                let mut ep = std::mem::take(&mut episodes[i]);
                 let success: Vec<bool> = ep.iter().map(|t| t.reward > 0.0).collect();
                 let fb = feedbacks(&success, &cfg.feedback, cfg.env.max_steps);
-                for (mut t, f) in ep.into_iter().zip(fb) {
+                for (t, f) in ep.iter_mut().zip(fb) {
                     t.reward = f;
+                }
+                // Hooks: D_RG, D_sup, relabelled copies (pushed after the original).
+                let copies = match &mut her {
+                    Some(hs) => {
+                        env.write_final_obs(i, &mut final_obs);
+                        let ok = success.last().copied().unwrap_or(false);
+                        hs.end_of_episode(i, &ep, &final_obs, ok, st.outcome[i], &learner.online)
+                    }
+                    None => Vec::new(),
+                };
+                for t in ep.into_iter().chain(copies.into_iter().flatten()) {
                     stored += 1;
                     if let Some(seq) = deques[i].push(t) {
                         replay.push(seq);
@@ -638,7 +688,12 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
                 state.episodes += 1;
                 since_cycle += 1;
             }
-            // AFTER_TRANSITION(i): no R2D2 hook.
+        }
+        // AFTER_TRANSITION: the hindsight agents' supervised / RG schedules
+        // (once per loop iteration, on the env transition count).
+        if let Some(hs) = &mut her {
+            let before = state.observations - n as u64;
+            hs.after_step(before, state.observations, &mut learner.online, &mut log)?;
         }
         h = h2;
         c = c2;
@@ -676,6 +731,9 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
         for block in full_blocks {
             block_done = true;
             block.record(&mut log, "train");
+            if let Some(hs) = &mut her {
+                hs.record_block(&mut log);
+            }
             if n_upd > 0 {
                 log.record("train/td_loss", loss_sum / n_upd as f64);
                 log.record("train/grad_norm", gn_sum / n_upd as f64);
@@ -757,11 +815,12 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
                 &state,
                 (&replay, &deques, &episodes, &h, &c),
                 &action_log,
+                her.as_ref(),
             )?;
         }
     }
     log.flush()?;
-    write_plot(dir)?;
+    write_plot(dir, cfg.agent)?;
     if !quiet {
         eprintln!(
             "done: {} observations, {} updates; run folder {}",
@@ -795,7 +854,7 @@ fn progress(
 
 /// The learning curve (training and greedy success ratios against
 /// observations) from `metrics.jsonl`, as `learning_curve.svg`.
-fn write_plot(dir: &Path) -> Result<()> {
+fn write_plot(dir: &Path, agent: AgentKind) -> Result<()> {
     let text = std::fs::read_to_string(dir.join("metrics.jsonl"))?;
     let (mut train, mut eval) = (Vec::new(), Vec::new());
     for line in text.lines() {
@@ -808,8 +867,12 @@ fn write_plot(dir: &Path) -> Result<()> {
             eval.push((step, s));
         }
     }
+    let title = match agent {
+        AgentKind::R2d2 => "R2D2 success ratio".to_string(),
+        a => format!("{} success ratio", a.name()),
+    };
     let svg = line_chart_svg(
-        "R2D2 success ratio",
+        &title,
         "observations",
         "success ratio",
         &[

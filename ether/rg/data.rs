@@ -83,6 +83,62 @@ impl Stimuli {
         }
     }
 
+    /// [`Stimuli::push`] for a stimulus already in bytes (0–255).
+    ///
+    /// # Panics
+    /// If `obs.len() != obs_len`.
+    #[track_caller]
+    pub fn push_bytes(&mut self, obs: &[u8], goal: [u32; GOAL_LEN], view: [u8; VIEW_BYTES]) {
+        assert_eq!(
+            obs.len(),
+            self.obs_len,
+            "Stimuli::push_bytes: observation length"
+        );
+        if self.len() < self.capacity {
+            self.obs.extend_from_slice(obs);
+            self.goals.push(goal);
+            self.views.push(view);
+        } else {
+            let s = self.head;
+            self.obs[s * self.obs_len..(s + 1) * self.obs_len].copy_from_slice(obs);
+            self.goals[s] = goal;
+            self.views[s] = view;
+            self.head = (s + 1) % self.capacity;
+        }
+    }
+
+    /// Stored bytes, goals, views and the FIFO head (what a checkpoint saves).
+    pub fn parts(&self) -> (&[u8], &[[u32; GOAL_LEN]], &[[u8; VIEW_BYTES]], usize) {
+        (&self.obs, &self.goals, &self.views, self.head)
+    }
+
+    /// Restore what [`Stimuli::parts`] returned.
+    ///
+    /// # Panics
+    /// If the lengths disagree or exceed the capacity (callers check file data first).
+    #[track_caller]
+    pub fn restore(
+        &mut self,
+        obs: Vec<u8>,
+        goals: Vec<[u32; GOAL_LEN]>,
+        views: Vec<[u8; VIEW_BYTES]>,
+        head: usize,
+    ) {
+        assert!(
+            goals.len() == views.len()
+                && obs.len() == goals.len() * self.obs_len
+                && goals.len() <= self.capacity,
+            "Stimuli::restore: {} bytes, {} goals, {} views",
+            obs.len(),
+            goals.len(),
+            views.len()
+        );
+        self.obs = obs;
+        self.goals = goals;
+        self.views = views;
+        self.head = head;
+    }
+
     /// Slots `[0, n_train)` are the training split.
     pub fn n_train(&self) -> usize {
         ((self.len() as f64 * self.train_frac).floor() as usize).clamp(1, self.len().max(1))

@@ -1,0 +1,155 @@
+//! `ether train --agent A --config configs/smoke.toml` for every agent
+//! (r2d2, higher, higher+, higher++, ether, ether+): exit 0, metrics with the
+//! agent's own keys, a checkpoint with the hindsight state, and `--resume`
+//! continuing the run; for ETHER+ the resumed run's metrics equal an
+//! uninterrupted run's (exact resume of D_sup, D_RG, generator, optimisers,
+//! gate state and RNGs); bad agent arguments name the problem.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn ether() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_ether"))
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("ether-her-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&d).expect("temp dir");
+    let p = d.join(name);
+    let _ = std::fs::remove_dir_all(&p);
+    p
+}
+
+fn smoke(agent: &str, out: &Path, extra: &[&str]) -> Output {
+    let cfg = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/smoke.toml");
+    ether()
+        .args(["train", "--agent", agent, "--quiet", "--config"])
+        .arg(cfg)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .expect("runs")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn every_agent_smoke_runs_and_resumes() {
+    for agent in ["r2d2", "higher", "higher+", "higher++", "ether", "ether+"] {
+        let d = tmp(&format!("smoke-{agent}"));
+        let t0 = std::time::Instant::now();
+        let o = smoke(agent, &d, &[]);
+        assert!(o.status.success(), "{agent}: {}", stderr(&o));
+        eprintln!("smoke {agent}: {:.2} s", t0.elapsed().as_secs_f64());
+        let m = std::fs::read_to_string(d.join("metrics.jsonl")).unwrap();
+        assert!(m.contains("train/success_ratio"), "{agent}");
+        let cfg = std::fs::read_to_string(d.join("config.toml")).unwrap();
+        assert!(
+            cfg.contains(&format!("agent = \"{agent}\"")),
+            "{agent}: {cfg}"
+        );
+        if agent != "r2d2" {
+            for k in [
+                "her/relabelled_frac",
+                "her/predicate_agreement",
+                "her/sup_updates",
+            ] {
+                assert!(m.contains(k), "{agent}: no {k}");
+            }
+            for f in ["her.bin", "her.json", "generator.safetensors"] {
+                assert!(d.join("checkpoint").join(f).exists(), "{agent}: {f}");
+            }
+        }
+        if agent.starts_with("ether") {
+            for k in [
+                "rg/accuracy",
+                "rg_val/any_colour",
+                "her/drg_size",
+                "rg/mean_length",
+            ] {
+                assert!(m.contains(k), "{agent}: no {k}");
+            }
+        } else {
+            assert!(!m.contains("rg/accuracy"), "{agent} trained an RG");
+        }
+        let o = ether()
+            .args(["train", "--quiet", "--budget", "720", "--resume"])
+            .arg(&d)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{agent} resume: {}", stderr(&o));
+        let after = std::fs::read_to_string(d.join("metrics.jsonl")).unwrap();
+        assert!(after.starts_with(&m) && after.len() > m.len(), "{agent}");
+    }
+}
+
+#[test]
+fn ether_plus_resume_is_exact() {
+    let r = tmp("reference");
+    let o = smoke("ether+", &r, &["--budget", "720"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let want = std::fs::read_to_string(r.join("metrics.jsonl")).unwrap();
+    let a = tmp("exact");
+    assert!(smoke("ether+", &a, &["--budget", "480"]).status.success());
+    let o = ether()
+        .args(["train", "--quiet", "--budget", "720", "--resume"])
+        .arg(&a)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let got = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
+    assert!(want.contains("rg/accuracy") && want.contains("her/copies"));
+    assert_eq!(
+        got, want,
+        "resumed ETHER+ run differs from the uninterrupted one"
+    );
+}
+
+#[test]
+fn bad_agent_arguments_name_the_problem() {
+    let d = tmp("bad");
+    let o = smoke("ether++", &d, &[]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("unknown agent"), "{}", stderr(&o));
+    let o = smoke("ether", &d, &["--n-neg", "2"]);
+    assert!(
+        stderr(&o).contains("--n-neg is only for --agent higher++"),
+        "{}",
+        stderr(&o)
+    );
+    let o = smoke("higher", &d, &["--preset", "papers"]);
+    assert!(
+        stderr(&o).contains("expected `paper` or `repro`"),
+        "{}",
+        stderr(&o)
+    );
+    let o = smoke("ether", &d, &["--set", "her.predicate=\"psychic\""]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("invalid config"), "{}", stderr(&o));
+    assert!(!d.exists(), "a failed run created its folder");
+}
+
+#[test]
+fn presets_set_the_documented_differences() {
+    let d = tmp("preset");
+    let o = smoke(
+        "higher++",
+        &d,
+        &["--n-neg", "4", "--preset", "repro", "--budget", "120"],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let cfg = std::fs::read_to_string(d.join("config.toml")).unwrap();
+    for want in [
+        "n_neg = 4",
+        "predicate = \"final_only\"",
+        "truncate_last_goal_word = true",
+        "semantic_prior = false",
+        "share_encoder = false",
+        "preset = \"repro\"",
+    ] {
+        assert!(cfg.contains(want), "{want} missing: {cfg}");
+    }
+}
