@@ -21,6 +21,14 @@ pub enum Split {
     Validation,
 }
 
+/// Borrowed contents of [`Stimuli`]: bytes, goals, views, FIFO head.
+pub type StimuliParts<'a> = (
+    &'a [u8],
+    &'a [[u32; GOAL_LEN]],
+    &'a [[u8; VIEW_BYTES]],
+    usize,
+);
+
 /// The stimulus buffer.
 #[derive(Clone, Debug)]
 pub struct Stimuli {
@@ -108,7 +116,7 @@ impl Stimuli {
     }
 
     /// Stored bytes, goals, views and the FIFO head (what a checkpoint saves).
-    pub fn parts(&self) -> (&[u8], &[[u32; GOAL_LEN]], &[[u8; VIEW_BYTES]], usize) {
+    pub fn parts(&self) -> StimuliParts<'_> {
         (&self.obs, &self.goals, &self.views, self.head)
     }
 
