@@ -524,7 +524,20 @@ impl Hindsight {
         let (mut loss_sum, mut hit, mut n) = (0.0f64, 0usize, 0usize);
         for _ in 0..accum {
             let u: Vec<f64> = (0..batch).map(|_| self.sup_rng.random()).collect();
-            let (slots, w) = self.dsup.sample(&u);
+            let (slots, mut w) = self.dsup.sample(&u);
+            if self.cfg.rectify_contrastive {
+                // (1/N)Σ w'_i CE_i with w'_i = w_i·N/n_group(i) is the sum of
+                // the per-group means (spec §7.5).
+                let neg: Vec<bool> = slots
+                    .iter()
+                    .map(|&s| self.dsup.train_item(s).goal == [EOS; GOAL_LEN])
+                    .collect();
+                let nn_ = neg.iter().filter(|&&x| x).count();
+                let np = neg.len() - nn_;
+                for (wi, &isn) in w.iter_mut().zip(&neg) {
+                    *wi *= neg.len() as f32 / if isn { nn_ } else { np } as f32;
+                }
+            }
             let obs: Vec<&[u8]> = slots
                 .iter()
                 .map(|&s| self.dsup.train_item(s).obs.as_slice())

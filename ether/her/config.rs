@@ -165,6 +165,9 @@ pub struct HerConfig {
     pub gate_threshold: f64,
     /// HIGhER++: contrastive (s_{T−i}, all-EoS) pairs per success, i = 1..n.
     pub n_neg: usize,
+    /// HIGhER++: average the positive and the negative (all-EoS) CE terms
+    /// of a batch separately and sum them, instead of one mean.
+    pub rectify_contrastive: bool,
     /// The instruction generator reads observations through the RL agent's
     /// encoder (ETHER) instead of its own (HIGhER).
     pub share_encoder: bool,
@@ -224,6 +227,7 @@ impl Default for HerConfig {
             gate: Gate::RgValAcc,
             gate_threshold: 0.75,
             n_neg: 0,
+            rectify_contrastive: false,
             share_encoder: true,
             sup_train_capacity: 100,
             sup_val_capacity: 100,
