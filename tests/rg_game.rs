@@ -315,3 +315,139 @@ fn blur_matches_a_direct_2d_convolution_with_reflect_padding() {
         .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
     assert!(diff < 1e-6, "{diff}");
 }
+
+/// `n` stimuli in episodes of `len` frames; the first value of slot i is 7i/255.
+fn episodes(n: usize, len: usize, obs_len: usize) -> Stimuli {
+    let mut s = Stimuli::new(obs_len, n, 0.75);
+    for i in 0..n {
+        let obs: Vec<f32> = (0..obs_len)
+            .map(|j| ((i * 7 + j) % 256) as f32 / 255.0)
+            .collect();
+        s.push(&obs, [2 + (i % 40) as u32; GOAL_LEN], [0; VIEW_BYTES]);
+        if (i + 1) % len == 0 {
+            s.end_episode();
+        }
+    }
+    s
+}
+
+#[test]
+fn same_episode_copy_and_exclusions() {
+    let s = episodes(40, 4, 3);
+    assert_eq!(s.episode(0), 0);
+    assert_eq!(s.episode(3), 0);
+    assert_eq!(s.episode(4), 1);
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let mut copies = HashSet::new();
+    for _ in 0..100 {
+        let c = s.same_episode(Split::Train, 5, &mut rng);
+        assert!(c != 5 && s.episode(c) == s.episode(5) && c < 30);
+        copies.insert(c);
+        let d = s.distractors_excluding(Split::Train, &[5, c], 28, &mut rng);
+        assert_eq!(d.iter().collect::<HashSet<_>>().len(), 28);
+        assert!(d.iter().all(|&i| i < 30 && i != 5 && i != c));
+        let o = s.other_episodes(Split::Validation, 33, 3, &mut rng);
+        assert!(o.iter().all(|&i| s.episode(i) != s.episode(33)));
+    }
+    assert_eq!(
+        copies,
+        HashSet::from([4, 6, 7]),
+        "uniform over the other frames"
+    );
+    // episode 7 (slots 28..32) straddles the split: train copies stay in train
+    for _ in 0..20 {
+        let c = s.same_episode(Split::Train, 28, &mut rng);
+        assert!((28..30).contains(&c) && c != 28);
+    }
+    // a lone frame is its own copy
+    let mut lone = Stimuli::new(3, 8, 0.75);
+    for i in 0..8 {
+        lone.push(&[i as f32 / 255.0; 3], [0; GOAL_LEN], [0; VIEW_BYTES]);
+        lone.end_episode();
+    }
+    assert_eq!(lone.same_episode(Split::Train, 2, &mut rng), 2);
+}
+
+#[test]
+fn object_centric_game_shows_the_listener_another_frame_of_the_episode() {
+    let side = 16;
+    let obs_len = 12 * side * side;
+    let base = RgConfig {
+        speaker_mlp: vec![8, 6],
+        token_embed: 5,
+        speaker_hidden: 8,
+        listener_channels: [2, 3, 3],
+        listener_converter: [5, 4, 6],
+        listener_embed: 4,
+        k_train: 5,
+        k_val: 3,
+        batch_size: 4,
+        blur_p: 0.0,
+        ..RgConfig::default()
+    };
+    let data = episodes(32, 4, obs_len);
+    let slot_of = |x: &[f32]| -> usize {
+        let v = (x[0] * 255.0).round() as usize;
+        (0..32)
+            .find(|i| (i * 7) % 256 == v)
+            .expect("a stored frame")
+    };
+    for oc in [false, true] {
+        let cfg = RgConfig {
+            object_centric: oc,
+            ..base.clone()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        let m = RgModel::new(&cfg, 12, side, [2, 2, 3], &mut rng);
+        for rep in 0..10 {
+            let targets: Vec<usize> = (0..4).map(|i| (rep * 4 + i * 5) % 24).collect();
+            let b = m.assemble(&data, Split::Train, &targets, &mut rng);
+            let k1 = cfg.k_train + 1;
+            for (g, &t) in targets.iter().enumerate() {
+                let sp = slot_of(&b.speaker_x.data()[g * obs_len..]);
+                assert_eq!(sp, t, "the speaker sees the target itself");
+                let slots: Vec<usize> = (0..k1)
+                    .map(|j| slot_of(&b.stimuli.data()[(g * k1 + j) * obs_len..]))
+                    .collect();
+                assert_eq!(slots.iter().collect::<HashSet<_>>().len(), k1);
+                assert!(slots.iter().all(|&i| i < 24), "train pool");
+                let shown = slots[b.label[g]];
+                if oc {
+                    assert_ne!(shown, t, "object-centric: another frame");
+                    assert_eq!(data.episode(shown), data.episode(t));
+                    assert!(!slots.contains(&t));
+                } else {
+                    assert_eq!(shown, t);
+                }
+            }
+        }
+    }
+    // the descriptive object-centric game replaces the copy by another episode's frame
+    let cfg = RgConfig {
+        object_centric: true,
+        descriptive: true,
+        ..base
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let mut m = RgModel::new(&cfg, 12, side, [2, 2, 3], &mut rng);
+    let mut removed = 0;
+    for rep in 0..40 {
+        let targets: Vec<usize> = (0..4).map(|i| (rep + i * 6) % 24).collect();
+        let b = m.assemble(&data, Split::Train, &targets, &mut rng);
+        for (g, &t) in targets.iter().enumerate() {
+            if b.label[g] == cfg.k_train + 1 {
+                removed += 1;
+                let k1 = cfg.k_train + 1;
+                for j in 0..k1 {
+                    let i = slot_of(&b.stimuli.data()[(g * k1 + j) * obs_len..]);
+                    assert_ne!(i, t);
+                }
+            }
+        }
+    }
+    assert!(removed > 0, "w.p. 1/(K+2) per game");
+    let tok = Tokenizer::new(false);
+    let st = m.pass(&data, &tok, Split::Train, &mut rng);
+    assert_eq!(st.games, 24);
+    assert!(st.loss.is_finite());
+}

@@ -98,6 +98,9 @@ pub fn run(args: RgArgs) -> Result<()> {
     if args.episodes == 0 {
         bail!("--episodes must be > 0");
     }
+    if cfg.rg.object_centric && cfg.rg.descriptive && args.episodes < 2 {
+        bail!("the object-centric descriptive game needs --episodes >= 2 (its replacement comes from another episode)");
+    }
     let name = match args.stimuli {
         Policy::Expert => "expert",
         Policy::Random => "random",
@@ -119,17 +122,28 @@ pub fn run(args: RgArgs) -> Result<()> {
         args.episodes,
         pc.clone(),
         cfg.seed,
-        |env, _| {
+        |env, done| {
             env.write_obs(&mut buf);
             data.push(&buf, *env.goal(), *env.symbolic());
+            if done {
+                data.end_episode();
+            }
         },
     );
     let n_train = data.n_train();
     let n_val = data.len() - n_train;
-    if n_train <= cfg.rg.k_train || n_train < 2 || n_val < 2 || data.len() <= cfg.rg.k_val {
+    // the object-centric game also keeps the listener's copy and the
+    // descriptive replacement out of the distractors
+    let spare = if cfg.rg.object_centric { 2 } else { 0 };
+    if n_train <= cfg.rg.k_train + spare
+        || n_train < 2
+        || n_val < 2
+        || data.len() <= cfg.rg.k_val + spare
+    {
         bail!(
             "{} stimuli from {} episodes: the train split ({n_train}) must exceed rg.k_train = {} \
-             and the validation split ({n_val}) must hold 2; raise --episodes or lower rg.k_train",
+             (+ {spare} in the object-centric game) and the validation split ({n_val}) must hold 2; \
+             raise --episodes or lower rg.k_train",
             data.len(),
             args.episodes,
             cfg.rg.k_train

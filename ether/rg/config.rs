@@ -73,6 +73,35 @@ pub struct RgConfig {
     pub blur_sigma: [f64; 2],
     /// Side of the blur kernel (odd).
     pub blur_kernel: usize,
+    /// Random affine per stimulus (off, as the original's runs; applied
+    /// before the blur): angle ~ U[±affine_degrees], whole-pixel shifts ~
+    /// U[±affine_translate_px], bilinear, fill 0.
+    pub affine: bool,
+    /// Largest rotation of the random affine, degrees.
+    pub affine_degrees: f64,
+    /// Largest shift of the random affine along x and along y, pixels.
+    pub affine_translate_px: f64,
+    /// Colour jitter per stimulus (off, as the original's runs; applied
+    /// after the blur), factors drawn per 3-channel frame.
+    pub color_jitter: bool,
+    /// Probability of jittering a stimulus.
+    pub jitter_p: f64,
+    /// Brightness factor ~ U[max(0, 1 − s), 1 + s] (0 = no brightness change).
+    pub jitter_brightness: f64,
+    /// Contrast factor ~ U[max(0, 1 − s), 1 + s].
+    pub jitter_contrast: f64,
+    /// Saturation factor ~ U[max(0, 1 − s), 1 + s].
+    pub jitter_saturation: f64,
+    /// Hue shift ~ U[−h, h] turns of the colour wheel (h ≤ 0.5).
+    pub jitter_hue: f64,
+    /// Object-centric game: the listener's copy of the target is another
+    /// frame of the same episode (another viewpoint on the same scene) from
+    /// the same pool, not the speaker's frame; the descriptive replacement
+    /// and the distractors then avoid the speaker's frame and that copy, and
+    /// the replacement avoids the whole episode. Off (as the original's
+    /// runs): the listener gets an independently augmented copy of the
+    /// speaker's frame.
+    pub object_centric: bool,
     /// Co-occurrence loss mode (ETHER+).
     pub cooccurrence: CoMode,
     /// λ of the co-occurrence loss.
@@ -111,6 +140,16 @@ impl Default for RgConfig {
             blur_p: 0.5,
             blur_sigma: [0.1, 2.0],
             blur_kernel: 5,
+            affine: false,
+            affine_degrees: 15.0,
+            affine_translate_px: 10.0,
+            color_jitter: false,
+            jitter_p: 0.8,
+            jitter_brightness: 0.8,
+            jitter_contrast: 0.8,
+            jitter_saturation: 0.8,
+            jitter_hue: 0.1,
+            object_centric: false,
             cooccurrence: CoMode::Off,
             co_lambda: 100.0,
             co_eps_max: 0.2,
@@ -186,6 +225,28 @@ impl RgConfig {
             (
                 self.blur_kernel % 2 == 1,
                 format!("rg.blur_kernel must be odd, got {}", self.blur_kernel),
+            ),
+            (
+                (0.0..=180.0).contains(&self.affine_degrees)
+                    && (0.0..=1e4).contains(&self.affine_translate_px),
+                "rg.affine_degrees must be in [0, 180] and rg.affine_translate_px >= 0".into(),
+            ),
+            (
+                (0.0..=1.0).contains(&self.jitter_p),
+                "rg.jitter_p must be in [0, 1]".into(),
+            ),
+            (
+                [
+                    self.jitter_brightness,
+                    self.jitter_contrast,
+                    self.jitter_saturation,
+                ]
+                .iter()
+                .all(|s| (0.0..=1e3).contains(s))
+                    && (0.0..=0.5).contains(&self.jitter_hue),
+                "rg.jitter_brightness / _contrast / _saturation must be >= 0 and \
+                 rg.jitter_hue in [0, 0.5]"
+                    .into(),
             ),
             (self.co_lambda >= 0.0, "rg.co_lambda must be >= 0".into()),
             (

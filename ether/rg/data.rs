@@ -3,7 +3,11 @@
 //! same frame, FIFO over `capacity` slots, split by slot (first
 //! `train_frac` of the slots train, the rest validate), and the distractor
 //! sampler: K indices uniformly without replacement from the current split
-//! (validation draws from validation ∪ train), never the target.
+//! (validation draws from validation ∪ train), never the target. Every
+//! slot also records the episode it came from (pushes between two
+//! [`Stimuli::end_episode`] calls share one id) for the object-centric game,
+//! whose listener sees another frame of the target's episode
+//! ([`Stimuli::same_episode`]).
 
 use crate::env::tokenizer::GOAL_LEN;
 use crate::env::view::VIEW_BYTES;
@@ -40,6 +44,10 @@ pub struct Stimuli {
     obs: Vec<u8>,
     goals: Vec<[u32; GOAL_LEN]>,
     views: Vec<[u8; VIEW_BYTES]>,
+    /// Episode id of every slot.
+    episodes: Vec<u64>,
+    /// Id given to the next pushes.
+    episode: u64,
     /// Next slot written once full (FIFO overwrite).
     head: usize,
 }
@@ -53,6 +61,8 @@ impl Stimuli {
             obs: Vec::new(),
             goals: Vec::new(),
             views: Vec::new(),
+            episodes: Vec::new(),
+            episode: 0,
             head: 0,
         }
     }
@@ -77,6 +87,7 @@ impl Stimuli {
             self.obs.extend(obs.iter().map(|&v| to_byte(v)));
             self.goals.push(goal);
             self.views.push(view);
+            self.episodes.push(self.episode);
         } else {
             let s = self.head;
             for (d, &v) in self.obs[s * self.obs_len..(s + 1) * self.obs_len]
@@ -87,6 +98,7 @@ impl Stimuli {
             }
             self.goals[s] = goal;
             self.views[s] = view;
+            self.episodes[s] = self.episode;
             self.head = (s + 1) % self.capacity;
         }
     }
@@ -106,11 +118,13 @@ impl Stimuli {
             self.obs.extend_from_slice(obs);
             self.goals.push(goal);
             self.views.push(view);
+            self.episodes.push(self.episode);
         } else {
             let s = self.head;
             self.obs[s * self.obs_len..(s + 1) * self.obs_len].copy_from_slice(obs);
             self.goals[s] = goal;
             self.views[s] = view;
+            self.episodes[s] = self.episode;
             self.head = (s + 1) % self.capacity;
         }
     }
@@ -120,7 +134,9 @@ impl Stimuli {
         (&self.obs, &self.goals, &self.views, self.head)
     }
 
-    /// Restore what [`Stimuli::parts`] returned.
+    /// Restore what [`Stimuli::parts`] returned. Episode ids are not part of
+    /// it: every restored slot gets its own (no object-centric pairs until
+    /// [`Stimuli::restore_episodes`] or new pushes).
     ///
     /// # Panics
     /// If the lengths disagree or exceed the capacity (callers check file data first).
@@ -143,8 +159,41 @@ impl Stimuli {
         );
         self.obs = obs;
         self.goals = goals;
+        self.episodes = (0..self.goals.len() as u64).collect();
+        self.episode = self.goals.len() as u64;
         self.views = views;
         self.head = head;
+    }
+
+    /// Episode ids of the slots and the id of the next pushes (what a
+    /// checkpoint adds to [`Stimuli::parts`] to keep object-centric pairs).
+    pub fn episode_ids(&self) -> (&[u64], u64) {
+        (&self.episodes, self.episode)
+    }
+
+    /// Restore what [`Stimuli::episode_ids`] returned (after [`Stimuli::restore`]).
+    ///
+    /// # Panics
+    /// If `ids` does not hold one id per stored slot.
+    #[track_caller]
+    pub fn restore_episodes(&mut self, ids: Vec<u64>, next: u64) {
+        assert_eq!(
+            ids.len(),
+            self.len(),
+            "Stimuli::restore_episodes: one id per slot"
+        );
+        self.episodes = ids;
+        self.episode = next;
+    }
+
+    /// Close the current episode: later pushes get a new episode id.
+    pub fn end_episode(&mut self) {
+        self.episode += 1;
+    }
+
+    /// Episode id of slot `i`.
+    pub fn episode(&self, i: usize) -> u64 {
+        self.episodes[i]
     }
 
     /// Slots `[0, n_train)` are the training split.
@@ -214,6 +263,77 @@ impl Stimuli {
                     s
                 }
             })
+            .collect()
+    }
+
+    /// `k` distinct slots of `split`'s pool, none of them in `excluded`
+    /// (the object-centric game excludes the target and the listener's copy).
+    ///
+    /// # Panics
+    /// If the pool holds fewer than `k` slots outside `excluded`.
+    #[track_caller]
+    pub fn distractors_excluding<R: Rng + ?Sized>(
+        &self,
+        split: Split,
+        excluded: &[usize],
+        k: usize,
+        rng: &mut R,
+    ) -> Vec<usize> {
+        let pool: Vec<usize> = self.pool(split).filter(|i| !excluded.contains(i)).collect();
+        assert!(
+            pool.len() >= k,
+            "Stimuli::distractors_excluding: {k} distractors from {} slots outside {excluded:?}",
+            pool.len()
+        );
+        sample(rng, pool.len(), k)
+            .into_iter()
+            .map(|j| pool[j])
+            .collect()
+    }
+
+    /// The listener's copy of `target` in the object-centric game: a slot of
+    /// `split`'s pool from the same episode, uniformly among those other than
+    /// `target`; `target` itself when its episode has no other frame there.
+    /// Draws one index only when there is a choice.
+    pub fn same_episode<R: Rng + ?Sized>(&self, split: Split, target: usize, rng: &mut R) -> usize {
+        let ep = self.episodes[target];
+        let others: Vec<usize> = self
+            .pool(split)
+            .filter(|&i| i != target && self.episodes[i] == ep)
+            .collect();
+        match others.len() {
+            0 => target,
+            1 => others[0],
+            n => others[rng.random_range(0..n)],
+        }
+    }
+
+    /// `k` distinct slots of `split`'s pool from episodes other than `target`'s
+    /// (the object-centric descriptive replacement).
+    ///
+    /// # Panics
+    /// If fewer than `k` such slots exist.
+    #[track_caller]
+    pub fn other_episodes<R: Rng + ?Sized>(
+        &self,
+        split: Split,
+        target: usize,
+        k: usize,
+        rng: &mut R,
+    ) -> Vec<usize> {
+        let ep = self.episodes[target];
+        let pool: Vec<usize> = self
+            .pool(split)
+            .filter(|&i| self.episodes[i] != ep)
+            .collect();
+        assert!(
+            pool.len() >= k,
+            "Stimuli::other_episodes: {k} slots outside episode {ep}, only {} there",
+            pool.len()
+        );
+        sample(rng, pool.len(), k)
+            .into_iter()
+            .map(|j| pool[j])
             .collect()
     }
 }

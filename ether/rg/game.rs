@@ -1,9 +1,10 @@
 //! One referential game: the model (shared encoder, speaker, listener and
 //! one Adam over all of them), batch assembly (speaker's target, the
 //! listener's independently augmented copy at a random position among K
-//! distractors; descriptive variant: target replaced w.p. 1/(K+2), label
-//! K+1), the total loss of spec §5.7 and train / validation passes with
-//! their metrics. To add a loss term: compute it in [`RgModel::batch`] and
+//! distractors — in the object-centric mode another frame of the target's
+//! episode; descriptive variant: target replaced w.p. 1/(K+2), label K+1),
+//! the total loss of spec §5.7 and train / validation passes with their
+//! metrics. To add a loss term: compute it in [`RgModel::batch`] and
 //! add it to the total and to [`PassStats`].
 
 use crate::env::tokenizer::{Tokenizer, GOAL_LEN};
@@ -179,22 +180,28 @@ impl RgModel {
             let s = &mut sx[gi * n..(gi + 1) * n];
             data.write_obs(t, s);
             augment(s, self.side, &self.cfg, rng);
-            let mut others = data.distractors(split, t, k + usize::from(self.cfg.descriptive), rng);
-            let pos = rng.random_range(0..=k);
-            // descriptive: w.p. 1/(K+2) the listener's target is a different stimulus
-            let removed = self.cfg.descriptive && rng.random_range(0..k + 2) == 0;
-            let spare = if self.cfg.descriptive {
-                others.pop()
+            let (slots, removed, pos) = if self.cfg.object_centric {
+                self.object_centric_slots(data, split, t, k, rng)
             } else {
-                None
+                let mut others =
+                    data.distractors(split, t, k + usize::from(self.cfg.descriptive), rng);
+                let pos = rng.random_range(0..=k);
+                // descriptive: w.p. 1/(K+2) the listener's target is a different stimulus
+                let removed = self.cfg.descriptive && rng.random_range(0..k + 2) == 0;
+                let spare = if self.cfg.descriptive {
+                    others.pop()
+                } else {
+                    None
+                };
+                let mut slots = others;
+                let first = if removed {
+                    spare.expect("descriptive draws a spare")
+                } else {
+                    t
+                };
+                slots.insert(pos, first);
+                (slots, removed, pos)
             };
-            let mut slots = others;
-            let first = if removed {
-                spare.expect("descriptive draws a spare")
-            } else {
-                t
-            };
-            slots.insert(pos, first);
             label.push(if removed { k + 1 } else { pos });
             for (j, &slot) in slots.iter().enumerate() {
                 let o = &mut st[(gi * (k + 1) + j) * n..][..n];
@@ -209,6 +216,32 @@ impl RgModel {
             label,
             targets: targets.to_vec(),
         }
+    }
+
+    /// The listener's K + 1 slots of one object-centric game for `target`:
+    /// its copy is another frame of the same episode ([`Stimuli::same_episode`]),
+    /// at a uniform position; descriptive: w.p. 1/(K+2) replaced by a frame of
+    /// another episode; the K distractors avoid the target, the copy and the
+    /// replacement. Returns the slots, whether the target was removed, and its position.
+    fn object_centric_slots<R: Rng + ?Sized>(
+        &self,
+        data: &Stimuli,
+        split: Split,
+        target: usize,
+        k: usize,
+        rng: &mut R,
+    ) -> (Vec<usize>, bool, usize) {
+        let copy = data.same_episode(split, target, rng);
+        let pos = rng.random_range(0..=k);
+        let removed = self.cfg.descriptive && rng.random_range(0..k + 2) == 0;
+        let first = if removed {
+            data.other_episodes(split, target, 1, rng)[0]
+        } else {
+            copy
+        };
+        let mut slots = data.distractors_excluding(split, &[target, copy, first], k, rng);
+        slots.insert(pos, first);
+        (slots, removed, pos)
     }
 
     /// Forward one batch (and, when `train`, backward + one Adam step + BN fold);
