@@ -366,6 +366,17 @@ fn same_episode_copy_and_exclusions() {
         lone.end_episode();
     }
     assert_eq!(lone.same_episode(Split::Train, 2, &mut rng), 2);
+    // a checkpoint round trip: parts alone give every slot its own episode,
+    // episode_ids restore the pairs
+    let (obs, goals, views, head) = s.parts();
+    let (ids, next) = s.episode_ids();
+    let (ids, next) = (ids.to_vec(), next);
+    let mut r = Stimuli::new(3, 40, 0.75);
+    r.restore(obs.to_vec(), goals.to_vec(), views.to_vec(), head);
+    assert_eq!(r.same_episode(Split::Train, 5, &mut rng), 5);
+    r.restore_episodes(ids, next);
+    assert_eq!(r.episode(5), s.episode(5));
+    assert_ne!(r.same_episode(Split::Train, 5, &mut rng), 5);
 }
 
 #[test]
