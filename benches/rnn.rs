@@ -2,8 +2,10 @@
 //! backward, one acting step) and the GRU goal encoder, with the ids of
 //! `../shared/peers/torch_peer.py`.
 //!
-//! The sequence forms do the input projection for all steps as one GEMM and
-//! one recurrent GEMM per step (fused gates), the structure R2D2's unroll uses.
+//! The sequence forms do the input projection for all steps as one GEMM, then
+//! the whole recurrence in one sequence node (`Tape::lstm_seq` /
+//! `Tape::gru_seq`: one recurrent GEMM and one fused SIMD gate pass per step,
+//! BPTT with ∂W_hh as one GEMM), the structure R2D2's unroll uses.
 //!
 //! Run: `cargo bench --bench rnn`.
 
@@ -39,29 +41,12 @@ fn lstm_params(p: &mut Params, i: usize, h: usize) -> LstmP {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-/// Unroll from (h0, c0) over x [T·B, I] (time-major rows); returns the hidden states.
-fn unroll(
-    t: &mut Tape,
-    p: &Params,
-    l: &LstmP,
-    x: Var,
-    h0: Var,
-    c0: Var,
-    steps: usize,
-    b: usize,
-) -> Vec<Var> {
+/// Unroll from (h0, c0) over x [T·B, I] (time-major rows); returns all
+/// hidden states [T·B, H].
+fn unroll(t: &mut Tape, p: &Params, l: &LstmP, x: Var, h0: Var, c0: Var) -> Var {
     let (w_ih, w_hh, bias) = (t.param(p, l.w_ih), t.param(p, l.w_hh), t.param(p, l.bias));
     let gi = t.linear(x, w_ih, Some(bias));
-    let (mut h, mut c) = (h0, c0);
-    let mut hs = Vec::with_capacity(steps);
-    for s in 0..steps {
-        let gi_s = t.narrow(gi, 0, s * b, b);
-        let gh = t.linear(h, w_hh, None);
-        (h, c) = t.lstm_gates_split(gi_s, gh, c);
-        hs.push(h);
-    }
-    hs
+    t.lstm_seq(gi, w_hh, None, h0, c0, None).0
 }
 
 fn lstm(c: &mut Criterion) {
@@ -86,7 +71,7 @@ fn lstm(c: &mut Criterion) {
                     tape.input(h0.clone()),
                     tape.input(c0.clone()),
                 );
-                unroll(&mut tape, &p, &l, xv, hv, cv, steps, b)
+                unroll(&mut tape, &p, &l, xv, hv, cv)
             })
         },
     );
@@ -100,9 +85,8 @@ fn lstm(c: &mut Criterion) {
                 let xv = tape.input_with_grad(x.clone());
                 let hv = tape.input_with_grad(h0.clone());
                 let cv = tape.input_with_grad(c0.clone());
-                let hs = unroll(&mut tape, &p, &l, xv, hv, cv, steps, b);
-                let all = tape.concat(&hs, 0);
-                tape.backward_with(all, gy.clone())
+                let hs = unroll(&mut tape, &p, &l, xv, hv, cv);
+                tape.backward_with(hs, gy.clone())
             })
         },
     );
@@ -120,7 +104,7 @@ fn lstm(c: &mut Criterion) {
                 tape.input(hs0.clone()),
                 tape.input(cs0.clone()),
             );
-            unroll(&mut tape, &p, &l, xv, hv, cv, 1, bs)
+            unroll(&mut tape, &p, &l, xv, hv, cv)
         })
     });
     g.finish();
@@ -184,12 +168,8 @@ fn gru_goal(c: &mut Criterion) {
                     tape.param(&p, b_hh),
                 );
                 let gi = tape.linear(x, wi, Some(bi));
-                let mut h = tape.input(autodiff::Tensor::zeros(&[b, hd]));
-                for s in 0..steps {
-                    let gi_s = tape.narrow(gi, 0, s * b, b);
-                    let gh = tape.linear(h, wh, Some(bh));
-                    h = tape.gru_gates(gi_s, gh, h);
-                }
+                let h0 = tape.input(autodiff::Tensor::zeros(&[b, hd]));
+                let (_, h) = tape.gru_seq(gi, wh, Some(bh), h0);
                 let (w, bb) = (tape.param(&p, ow), tape.param(&p, ob));
                 let e = tape.linear(h, w, Some(bb));
                 tape.backward_with(e, gy.clone())

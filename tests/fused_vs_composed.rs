@@ -133,8 +133,9 @@ fn unroll_inputs(with_c: bool) -> Vec<Tensor> {
 }
 
 /// Gate block `k` (of width H) of a `[B, nH]` pre-activation.
-fn block(t: &mut Tape, pre: Var, k: usize) -> Var {
-    t.narrow(pre, 1, k * H, H)
+fn block(t: &mut Tape, pre: Var, k: usize, blocks: usize) -> Var {
+    let w = t.shape(pre)[1] / blocks;
+    t.narrow(pre, 1, k * w, w)
 }
 
 fn lstm_composed(t: &mut Tape, w: [Var; 4], x: Var, h: Var, c: Var) -> (Var, Var) {
@@ -142,10 +143,10 @@ fn lstm_composed(t: &mut Tape, w: [Var; 4], x: Var, h: Var, c: Var) -> (Var, Var
     let gh = t.linear(h, w[1], Some(w[3]));
     let pre = t.add(gi, gh);
     let (i, f, g, o) = (
-        block(t, pre, 0),
-        block(t, pre, 1),
-        block(t, pre, 2),
-        block(t, pre, 3),
+        block(t, pre, 0, 4),
+        block(t, pre, 1, 4),
+        block(t, pre, 2, 4),
+        block(t, pre, 3, 4),
     );
     let (i, f, g, o) = (t.sigmoid(i), t.sigmoid(f), t.tanh(g), t.sigmoid(o));
     let fc = t.mul(f, c);
@@ -158,8 +159,8 @@ fn lstm_composed(t: &mut Tape, w: [Var; 4], x: Var, h: Var, c: Var) -> (Var, Var
 fn gru_composed(t: &mut Tape, w: [Var; 4], x: Var, h: Var) -> Var {
     let gi = t.linear(x, w[0], Some(w[2]));
     let gh = t.linear(h, w[1], Some(w[3]));
-    let (ir, iz, inn) = (block(t, gi, 0), block(t, gi, 1), block(t, gi, 2));
-    let (hr, hz, hn) = (block(t, gh, 0), block(t, gh, 1), block(t, gh, 2));
+    let (ir, iz, inn) = (block(t, gi, 0, 3), block(t, gi, 1, 3), block(t, gi, 2, 3));
+    let (hr, hz, hn) = (block(t, gh, 0, 3), block(t, gh, 1, 3), block(t, gh, 2, 3));
     let r = t.add(ir, hr);
     let r = t.sigmoid(r);
     let z = t.add(iz, hz);
@@ -209,10 +210,10 @@ fn lstm_gates_match_composed() {
     let c = rnd(&[B, H], -1.0, 1.0, 42);
     let composed = |t: &mut Tape, v: &[Var], pre: Var| {
         let (i, f, g, o) = (
-            block(t, pre, 0),
-            block(t, pre, 1),
-            block(t, pre, 2),
-            block(t, pre, 3),
+            block(t, pre, 0, 4),
+            block(t, pre, 1, 4),
+            block(t, pre, 2, 4),
+            block(t, pre, 3, 4),
         );
         let (i, f, g, o) = (t.sigmoid(i), t.sigmoid(f), t.tanh(g), t.sigmoid(o));
         let fc = t.mul(f, v[v.len() - 1]);
@@ -346,4 +347,89 @@ fn gumbel_st_matches_composed_soft_path() {
     // the ST run projects its one output with the weights the soft one got.
     agree("gumbel_softmax_st d logits", &gf[0], &gc[0]);
     agree("gumbel_softmax_st d tau", &gf[1], &gc[1]);
+}
+
+/// The whole-sequence LSTM (`lstm_seq`, BPTT inside one node) against the
+/// composed per-step cell, over 4 steps of B = 3 with resets (keep = 0) at
+/// two rows: every h_t, the final (h, c), and all gradients. H = 12 covers
+/// one full SIMD vector and a tail.
+#[test]
+fn lstm_seq_matches_composed_steps_with_resets() {
+    let (b, i, h, steps) = (3, 5, 12, 4);
+    let mut p = Params::new();
+    let ids = [
+        p.add("seq.w_ih", rnd(&[4 * h, i], -0.6, 0.6, 61)),
+        p.add("seq.w_hh", rnd(&[4 * h, h], -0.6, 0.6, 62)),
+        p.add("seq.b_ih", rnd(&[4 * h], -0.6, 0.6, 63)),
+        p.add("seq.b_hh", rnd(&[4 * h], -0.6, 0.6, 64)),
+    ];
+    let inputs = vec![
+        rnd(&[steps * b, i], -1.0, 1.0, 65),
+        rnd(&[b, h], -1.0, 1.0, 66),
+        rnd(&[b, h], -1.0, 1.0, 67),
+    ];
+    let mut keep = vec![1.0f32; steps * b];
+    keep[b + 1] = 0.0; // row 1 resets before step 1
+    keep[3 * b] = 0.0; // row 0 resets before step 3
+    let keep2 = keep.clone();
+    let fused = move |t: &mut Tape, p: &Params, v: &[Var]| {
+        let [wi, wh, bi, bh] = ids.map(|id| t.param(p, id));
+        let gi = t.linear(v[0], wi, Some(bi));
+        let (hs, h_t, c_t) = t.lstm_seq(gi, wh, Some(bh), v[1], v[2], Some(&keep));
+        vec![hs, h_t, c_t]
+    };
+    let composed = move |t: &mut Tape, p: &Params, v: &[Var]| {
+        let w = ids.map(|id| t.param(p, id));
+        let (mut hh, mut c) = (v[1], v[2]);
+        let mut hs = vec![];
+        for s in 0..steps {
+            let mut k = t.alloc(&[b, 1]);
+            k.data_mut().copy_from_slice(&keep2[s * b..(s + 1) * b]);
+            let k = t.input(k);
+            hh = t.broadcast_mul(hh, k);
+            c = t.broadcast_mul(c, k);
+            let x = t.narrow(v[0], 0, s * b, b);
+            (hh, c) = lstm_composed(t, w, x, hh, c);
+            hs.push(hh);
+        }
+        let all = t.concat(&hs, 0);
+        vec![all, hh, c]
+    };
+    compare("lstm_seq", &p, &inputs, fused, composed);
+}
+
+/// The whole-sequence GRU (`gru_seq`) against the composed per-step cell.
+#[test]
+fn gru_seq_matches_composed_steps() {
+    let (b, i, h, steps) = (3, 5, 12, 4);
+    let mut p = Params::new();
+    let ids = [
+        p.add("seq.w_ih", rnd(&[3 * h, i], -0.6, 0.6, 71)),
+        p.add("seq.w_hh", rnd(&[3 * h, h], -0.6, 0.6, 72)),
+        p.add("seq.b_ih", rnd(&[3 * h], -0.6, 0.6, 73)),
+        p.add("seq.b_hh", rnd(&[3 * h], -0.6, 0.6, 74)),
+    ];
+    let inputs = vec![
+        rnd(&[steps * b, i], -1.0, 1.0, 75),
+        rnd(&[b, h], -1.0, 1.0, 76),
+    ];
+    let fused = move |t: &mut Tape, p: &Params, v: &[Var]| {
+        let [wi, wh, bi, bh] = ids.map(|id| t.param(p, id));
+        let gi = t.linear(v[0], wi, Some(bi));
+        let (hs, h_t) = t.gru_seq(gi, wh, Some(bh), v[1]);
+        vec![hs, h_t]
+    };
+    let composed = move |t: &mut Tape, p: &Params, v: &[Var]| {
+        let w = ids.map(|id| t.param(p, id));
+        let mut hh = v[1];
+        let mut hs = vec![];
+        for s in 0..steps {
+            let x = t.narrow(v[0], 0, s * b, b);
+            hh = gru_composed(t, w, x, hh);
+            hs.push(hh);
+        }
+        let all = t.concat(&hs, 0);
+        vec![all, hh]
+    };
+    compare("gru_seq", &p, &inputs, fused, composed);
 }

@@ -112,6 +112,41 @@ fn gru_gates_all_inputs() {
     check(&Params::new(), &[gi, gh, h], f, &CheckOptions::default()).assert_ok("gru_gates");
 }
 
+/// `lstm_seq` over 3 steps with a reset of row 1 before step 2: every
+/// weight, bias, input and initial state, through all hidden states and
+/// (separately) the final cell state.
+#[test]
+fn lstm_seq_three_steps_with_a_reset() {
+    let (p, ids) = cell_params(4);
+    let inputs = vec![rnd(&[STEPS * B, I], 60), rnd(&[B, H], 61), rnd(&[B, H], 62)];
+    let mut keep = vec![1.0f32; STEPS * B];
+    keep[2 * B + 1] = 0.0;
+    for out in [0, 2] {
+        let keep = keep.clone();
+        let f = move |t: &mut Tape, p: &Params, v: &[Var]| {
+            let [wi, wh, bi, bh] = ids.map(|id| t.param(p, id));
+            let gi = t.linear(v[0], wi, Some(bi));
+            let (hs, h_t, c_t) = t.lstm_seq(gi, wh, Some(bh), v[1], v[2], Some(&keep));
+            [hs, h_t, c_t][out]
+        };
+        check(&p, &inputs, f, &CheckOptions::default())
+            .assert_ok(&format!("lstm_seq {}", ["hs", "h_T", "c_T"][out]));
+    }
+}
+
+/// `gru_seq` over 3 steps: every weight, bias, input and the initial state.
+#[test]
+fn gru_seq_three_steps() {
+    let (p, ids) = cell_params(3);
+    let inputs = vec![rnd(&[STEPS * B, I], 70), rnd(&[B, H], 71)];
+    let f = move |t: &mut Tape, p: &Params, v: &[Var]| {
+        let [wi, wh, bi, bh] = ids.map(|id| t.param(p, id));
+        let gi = t.linear(v[0], wi, Some(bi));
+        t.gru_seq(gi, wh, Some(bh), v[1]).0
+    };
+    check(&p, &inputs, f, &CheckOptions::default()).assert_ok("gru_seq hs");
+}
+
 #[test]
 #[should_panic(expected = "lstm_cell: shapes do not fit")]
 fn lstm_cell_names_every_shape_on_mismatch() {

@@ -289,10 +289,14 @@ impl AgentNet {
     /// Encode `goals` (ids < 65): embed → GRU over all 10 positions → the
     /// last output → linear; `[G, goal_out]`.
     pub fn encode_goals(&self, tape: &mut Tape, params: &Params, goals: &[[u8; GOAL_LEN]]) -> Var {
-        let ids: Vec<usize> = goals.iter().flatten().map(|&t| t as usize).collect();
-        let e = self.goal_embed.forward(tape, params, &ids);
-        let x = tape.reshape(e, &[goals.len(), GOAL_LEN, self.cfg.goal_embed]);
-        let (_, h) = self.goal_gru.forward(tape, params, x, None);
+        // Token ids time-major (row t·G + g), the GRU kernels' layout.
+        let ids: Vec<usize> = (0..GOAL_LEN)
+            .flat_map(|t| goals.iter().map(move |g| g[t] as usize))
+            .collect();
+        let x = self.goal_embed.forward(tape, params, &ids);
+        let (_, h) = self
+            .goal_gru
+            .forward_time_major(tape, params, x, goals.len(), None);
         self.goal_out.forward(tape, params, h)
     }
 
@@ -390,40 +394,19 @@ impl AgentNet {
         pr.data_mut().copy_from_slice(&inp.prev_rewards);
         let pr = tape.input(pr);
         let x = self.core_inputs(tape, params, m, &inp.prev_actions, pr);
-        // The input projection of all T·B rows in one GEMM, then per step.
-        let w = &self.core.weights;
-        let (w_ih, w_hh, b_ih, b_hh) = (
-            tape.param(params, w.w_ih),
-            tape.param(params, w.w_hh),
-            tape.param(params, w.b_ih),
-            tape.param(params, w.b_hh),
-        );
-        let gi_all = tape.linear(x, w_ih, Some(b_ih));
-        let (mut h, mut c) = (h0, c0);
-        let mut hs = Vec::with_capacity(t_len);
-        for t in 0..t_len {
-            let resets = &inp.reset[t * b..(t + 1) * b];
-            if resets.iter().any(|&r| r) {
-                let mut keep = tape.alloc(&[b, 1]);
-                for (k, &r) in keep.data_mut().iter_mut().zip(resets) {
-                    *k = if r { 0.0 } else { 1.0 };
-                }
-                let keep = tape.input(keep);
-                h = tape.broadcast_mul(h, keep);
-                c = tape.broadcast_mul(c, keep);
-            }
-            let gi = tape.narrow(gi_all, 0, t * b, b);
-            let gh = tape.linear(h, w_hh, Some(b_hh));
-            let (h2, c2) = tape.lstm_gates_split(gi, gh, c);
-            h = h2;
-            c = c2;
-            hs.push(h);
-        }
-        let hs_all = if hs.len() == 1 {
-            hs[0]
-        } else {
-            tape.concat(&hs, 0)
-        };
+        // The input projection of all T·B rows in one GEMM, then all steps in
+        // one sequence node; a reset zeroes the row's state before its step.
+        let keep: Option<Vec<f32>> = inp.reset.iter().any(|&r| r).then(|| {
+            inp.reset
+                .iter()
+                .map(|&r| if r { 0.0 } else { 1.0 })
+                .collect()
+        });
+        let state = nn::LstmState { h: h0, c: c0 };
+        let (hs_all, st) = self
+            .core
+            .forward_time_major(tape, params, x, state, keep.as_deref());
+        let (h, c) = (st.h, st.c);
         let q = self.head(tape, params, hs_all, &inp.prev_actions, pr);
         Unrolled { q, h, c }
     }

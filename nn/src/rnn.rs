@@ -8,8 +8,11 @@
 //! U(−1/√H, 1/√H), PyTorch's default.
 //!
 //! The unroll computes the input projection x·W_ihᵀ + b_ih for all T steps in
-//! one GEMM over B·T rows (the cuDNN trick), then runs the recurrent product
-//! and the fused gate op per step.
+//! one GEMM over B·T rows (the cuDNN trick), then runs all steps in one
+//! sequence node (`Tape::lstm_seq` / `Tape::gru_seq`: one recurrent GEMM and
+//! one fused gate pass per step, BPTT inside the node). The sequence kernels
+//! are time-major (row t·B + b); `forward_time_major` takes and returns that
+//! layout directly, `forward` wraps it for batch-first [B, T, ·] tensors.
 
 use crate::init::{join, uniform_sym};
 use autodiff::{ParamId, Params, Tape, Var};
@@ -78,40 +81,24 @@ impl RnnWeights {
     }
 }
 
-/// x [B, T, I] → the input projections x_t·W_ihᵀ + b_ih, one [B, G·H] per step.
+/// Batch-first x [B, T, I] → time-major [T·B, I].
 #[track_caller]
-fn project_inputs(
-    tape: &mut Tape,
-    what: &str,
-    x: Var,
-    w_ih: Var,
-    b_ih: Var,
-    input: usize,
-) -> Vec<Var> {
+fn to_time_major(tape: &mut Tape, what: &str, x: Var, input: usize) -> (Var, usize, usize) {
     let s = tape.shape(x).to_vec();
     assert!(
-        s.len() == 3 && s[2] == input,
-        "{what}: input {s:?} must be [B, T, {input}]"
+        s.len() == 3 && s[2] == input && s[1] > 0,
+        "{what}: input {s:?} must be [B, T, {input}] with T ≥ 1"
     );
     let (b, t) = (s[0], s[1]);
-    let flat = tape.reshape(x, &[b * t, input]);
-    let gi = tape.linear(flat, w_ih, Some(b_ih));
-    let g = tape.shape(gi)[1];
-    let gi = tape.reshape(gi, &[b, t, g]);
-    (0..t)
-        .map(|k| {
-            let step = tape.narrow(gi, 1, k, 1);
-            tape.reshape(step, &[b, g])
-        })
-        .collect()
+    let xt = tape.permute(x, &[1, 0, 2]);
+    (tape.reshape(xt, &[t * b, input]), b, t)
 }
 
-/// Stack per-step [B, H] states into [B, T, H].
-fn stack_steps(tape: &mut Tape, hs: &[Var]) -> Var {
-    let s = tape.shape(hs[0]).to_vec();
-    let (b, h) = (s[0], s[1]);
-    let parts: Vec<Var> = hs.iter().map(|&v| tape.reshape(v, &[b, 1, h])).collect();
-    tape.concat(&parts, 1)
+/// Time-major hs [T·B, H] → batch-first [B, T, H].
+fn to_batch_first(tape: &mut Tape, hs: Var, b: usize, t: usize) -> Var {
+    let h = tape.shape(hs)[1];
+    let hs = tape.reshape(hs, &[t, b, h]);
+    tape.permute(hs, &[1, 0, 2])
 }
 
 /// Hidden and cell state of an [`Lstm`], both [B, H].
@@ -178,19 +165,32 @@ impl Lstm {
         x: Var,
         state: Option<LstmState>,
     ) -> (Var, LstmState) {
+        let (xt, b, t) = to_time_major(tape, "Lstm::forward", x, self.cfg.input_size);
+        let st = state.unwrap_or_else(|| self.zero_state(tape, b));
+        let (hs, st) = self.forward_time_major(tape, params, xt, st, None);
+        (to_batch_first(tape, hs, b, t), st)
+    }
+
+    /// Unroll over time-major x [T·B, I] (row t·B + b) from `state` [B, H]
+    /// → (all hidden states [T·B, H], final state). With `keep` [T·B] (0 or
+    /// 1), row b's state is multiplied by `keep[t·B + b]` before step t
+    /// (0 = reset to zero, e.g. after an episode end).
+    ///
+    /// # Panics
+    /// If x is not [T·B, input_size] for the state's B, or `keep` has another length.
+    #[track_caller]
+    pub fn forward_time_major(
+        &self,
+        tape: &mut Tape,
+        params: &Params,
+        x: Var,
+        state: LstmState,
+        keep: Option<&[f32]>,
+    ) -> (Var, LstmState) {
         let [w_ih, w_hh, b_ih, b_hh] = self.weights.vars(tape, params);
-        let gis = project_inputs(tape, "Lstm::forward", x, w_ih, b_ih, self.cfg.input_size);
-        assert!(!gis.is_empty(), "Lstm::forward: empty sequence");
-        let b = tape.shape(x)[0];
-        let mut st = state.unwrap_or_else(|| self.zero_state(tape, b));
-        let mut hs = Vec::with_capacity(gis.len());
-        for gi in gis {
-            let gh = tape.linear(st.h, w_hh, Some(b_hh));
-            let (h, c) = tape.lstm_gates_split(gi, gh, st.c);
-            st = LstmState { h, c };
-            hs.push(h);
-        }
-        (stack_steps(tape, &hs), st)
+        let gi = tape.linear(x, w_ih, Some(b_ih));
+        let (hs, h, c) = tape.lstm_seq(gi, w_hh, Some(b_hh), state.h, state.c, keep);
+        (hs, LstmState { h, c })
     }
 }
 
@@ -239,17 +239,28 @@ impl Gru {
     /// If x is not [B, T, input_size] with T ≥ 1, or `h0` is not [B, H].
     #[track_caller]
     pub fn forward(&self, tape: &mut Tape, params: &Params, x: Var, h0: Option<Var>) -> (Var, Var) {
+        let (xt, b, t) = to_time_major(tape, "Gru::forward", x, self.cfg.input_size);
+        let (hs, h) = self.forward_time_major(tape, params, xt, b, h0);
+        (to_batch_first(tape, hs, b, t), h)
+    }
+
+    /// Unroll over time-major x [T·B, I] (row t·B + b) of `batch` sequences
+    /// from `h0` (zeros if `None`) → (all hidden states [T·B, H], final h).
+    ///
+    /// # Panics
+    /// If x is not [T·batch, input_size] or `h0` is not [batch, H].
+    #[track_caller]
+    pub fn forward_time_major(
+        &self,
+        tape: &mut Tape,
+        params: &Params,
+        x: Var,
+        batch: usize,
+        h0: Option<Var>,
+    ) -> (Var, Var) {
         let [w_ih, w_hh, b_ih, b_hh] = self.weights.vars(tape, params);
-        let gis = project_inputs(tape, "Gru::forward", x, w_ih, b_ih, self.cfg.input_size);
-        assert!(!gis.is_empty(), "Gru::forward: empty sequence");
-        let b = tape.shape(x)[0];
-        let mut h = h0.unwrap_or_else(|| self.zero_state(tape, b));
-        let mut hs = Vec::with_capacity(gis.len());
-        for gi in gis {
-            let gh = tape.linear(h, w_hh, Some(b_hh));
-            h = tape.gru_gates(gi, gh, h);
-            hs.push(h);
-        }
-        (stack_steps(tape, &hs), h)
+        let gi = tape.linear(x, w_ih, Some(b_ih));
+        let h0 = h0.unwrap_or_else(|| self.zero_state(tape, batch));
+        tape.gru_seq(gi, w_hh, Some(b_hh), h0)
     }
 }

@@ -21,7 +21,7 @@
 //!
 //! To add a kernel: write it as a closure over `f32x8` passed to a driver;
 //! a transcendental without an exact-enough SIMD version maps lanes through
-//! the scalar std function (see [`tanh`]), correctness first.
+//! the scalar std function (see [`softplus`]), correctness first.
 
 use crate::par::{CHUNK, ELEMENTWISE_MIN};
 use rayon::prelude::*;
@@ -204,11 +204,31 @@ pub fn sigmoid8(x: f32x8) -> f32x8 {
     f32x8::ONE / (f32x8::ONE + exp8(-x))
 }
 
-/// `tanh x` per lane through `f32::tanh`: `1 − 2/(e^{2x}+1)` loses relative
-/// precision near 0, and a dedicated polynomial could be faster.
+/// `tanh x` per lane, within ~3e-7 relative of `f32::tanh` (tested).
+///
+/// `1 − 2/(e^{2|x|}+1)` loses relative precision near 0, so |x| < 0.4 uses
+/// the odd Taylor series to x¹³ (the next term is below 2e-9 there); above,
+/// the absolute error of the exp form is a few ulp of 1, under 3e-7
+/// relative. |x| is capped at 9, where tanh rounds to ±1 in f32. NaN lanes
+/// stay NaN.
 #[inline(always)]
 pub fn tanh8(x: f32x8) -> f32x8 {
-    lanes(x, f32::tanh)
+    let a = x.abs();
+    let e = exp8((a + a).fast_min(f32x8::splat(18.0)));
+    let large = f32x8::ONE - f32x8::splat(2.0) / (e + f32x8::ONE);
+    let a2 = a * a;
+    // tanh a = a (1 − a²/3 + 2a⁴/15 − 17a⁶/315 + 62a⁸/2835 − 1382a¹⁰/155925
+    // + 21844a¹²/6081075).
+    let p = f32x8::splat(21844.0 / 6081075.0)
+        .mul_add(a2, f32x8::splat(-1382.0 / 155925.0))
+        .mul_add(a2, f32x8::splat(62.0 / 2835.0))
+        .mul_add(a2, f32x8::splat(-17.0 / 315.0))
+        .mul_add(a2, f32x8::splat(2.0 / 15.0))
+        .mul_add(a2, f32x8::splat(-1.0 / 3.0))
+        .mul_add(a2, f32x8::ONE);
+    let small = a * p;
+    let t = a.cmp_lt(f32x8::splat(0.4)).blend(small, large);
+    x.is_nan().blend(x, t.copysign(x))
 }
 
 /// Stable `ln(1 + e^x) = max(x, 0) + ln1p(e^−|x|)` per lane (scalar `ln_1p`:
@@ -660,7 +680,7 @@ mod tests {
             f32,
             f64,
         );
-        let cases: [Case; 11] = [
+        let cases: [Case; 13] = [
             ("exp", exp, f64::exp, -80.0, 80.0, 3e-7),
             ("exp small", exp, f64::exp, -1.0, 1.0, 3e-7),
             ("log", log, f64::ln, 1e-3, 1e3, 3e-7),
@@ -668,6 +688,8 @@ mod tests {
             ("sigmoid", sigmoid, sig, -30.0, 30.0, 5e-7),
             ("tanh", tanh, f64::tanh, -5.0, 5.0, 3e-7),
             ("tanh small", tanh, f64::tanh, -1e-3, 1e-3, 3e-7),
+            ("tanh near the branch", tanh, f64::tanh, -0.6, 0.6, 3e-7),
+            ("tanh saturated", tanh, f64::tanh, -30.0, 30.0, 3e-7),
             ("softplus", softplus, sp, -30.0, 30.0, 5e-7),
             ("sqrt", sqrt, f64::sqrt, 0.0, 100.0, 1e-7),
             ("neg", neg, |x| -x, -3.0, 3.0, 0.0),

@@ -18,7 +18,9 @@
 //! Rows are independent, so kernels go parallel over the batch above
 //! [`crate::par::ELEMENTWISE_MIN`] elements (no reduction: exact for any split).
 
+use crate::elementwise::{sigmoid8, tanh8};
 use rayon::prelude::*;
+use wide::f32x8;
 
 #[inline]
 fn sigmoid(x: f32) -> f32 {
@@ -307,6 +309,566 @@ pub fn add_cols(dst: &mut [f32], cols: usize, off: usize, src: &[f32], w: usize)
         for (a, &b) in d[off..off + w].iter_mut().zip(s) {
             *a += b;
         }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Whole-sequence kernels: T steps of B rows, time-major (row t·B + b).
+//
+// The forward runs one recurrent GEMM per step straight into the step's
+// pre-activation rows (faer-parallel at these sizes), then the fused SIMD
+// gate pass in place, keeping the gate *activations* for the backward (so
+// the backward evaluates no transcendental but tanh(c)). The previous hidden
+// state of every step is kept too (`hprev`, with the resets applied): the
+// backward then gets ∂W_hh as ONE GEMM `dgatesᵀ · hprev` over all T·B rows
+// instead of T thin ones, and ∂b_hh as one column sum.
+
+/// Sizes of a sequence kernel: `steps` T, `batch` B, `hidden` H.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SeqDims {
+    pub steps: usize,
+    pub batch: usize,
+    pub hidden: usize,
+}
+
+const L: usize = 8;
+
+/// Lanes `j..j+n` of `s` (n ≤ 8), zero-padded: tails run the same SIMD code
+/// as full vectors, so a tiny test shape checks the fast path too.
+#[inline(always)]
+fn ld(s: &[f32], j: usize, n: usize) -> f32x8 {
+    if n == L {
+        f32x8::from(<[f32; L]>::try_from(&s[j..j + L]).expect("8 lanes"))
+    } else {
+        let mut a = [0.0f32; L];
+        a[..n].copy_from_slice(&s[j..j + n]);
+        f32x8::from(a)
+    }
+}
+
+#[inline(always)]
+fn st(d: &mut [f32], j: usize, n: usize, v: f32x8) {
+    d[j..j + n].copy_from_slice(&v.to_array()[..n]);
+}
+
+/// Run `f(r, rows...)` over rows `0..b` of per-row chunks, in parallel when
+/// big enough (rows are independent: exact for any split).
+#[allow(clippy::too_many_arguments)]
+fn for_rows<A, B2, C, F>(
+    b: usize,
+    work: usize,
+    a: &mut [A],
+    wa: usize,
+    bb: &mut [B2],
+    wb: usize,
+    c: &mut [C],
+    wc: usize,
+    f: F,
+) where
+    A: Send,
+    B2: Send,
+    C: Send,
+    F: Fn(usize, &mut [A], &mut [B2], &mut [C]) + Sync,
+{
+    if parallel(b, work) {
+        a.par_chunks_mut(wa)
+            .zip(bb.par_chunks_mut(wb))
+            .zip(c.par_chunks_mut(wc))
+            .enumerate()
+            .for_each(|(r, ((x, y), z))| f(r, x, y, z));
+    } else {
+        for (r, ((x, y), z)) in a
+            .chunks_mut(wa)
+            .zip(bb.chunks_mut(wb))
+            .zip(c.chunks_mut(wc))
+            .enumerate()
+        {
+            f(r, x, y, z);
+        }
+    }
+}
+
+/// Keep factor of row `r` of step `t` (1 without resets).
+#[inline]
+fn keep_at(keep: Option<&[f32]>, t: usize, b: usize, r: usize) -> f32 {
+    keep.map_or(1.0, |k| k[t * b + r])
+}
+
+#[track_caller]
+fn check_seq(op: &str, d: SeqDims, bufs: &[(&str, usize, usize)]) {
+    for &(name, len, want) in bufs {
+        assert_eq!(
+            len, want,
+            "{op}: {name} has {len} elements, {want} expected for T {} · B {} · H {}",
+            d.steps, d.batch, d.hidden
+        );
+    }
+}
+
+/// `dst[j] += Σ_r src[r, j]` over the rows of `src` `[rows, cols]`, each
+/// column summed in row order (parallel over column blocks: exact for any split).
+pub fn col_sums_add(dst: &mut [f32], src: &[f32], cols: usize) {
+    assert!(
+        cols > 0 && dst.len() == cols && src.len().is_multiple_of(cols),
+        "col_sums_add: [{}] from {} elements in rows of {cols}",
+        dst.len(),
+        src.len()
+    );
+    const BLOCK: usize = 256;
+    let block = |j0: usize, d: &mut [f32]| {
+        let w = d.len();
+        for row in src.chunks_exact(cols) {
+            for (a, &v) in d.iter_mut().zip(&row[j0..j0 + w]) {
+                *a += v;
+            }
+        }
+    };
+    if parallel(src.len() / cols, cols) && cols > BLOCK {
+        dst.par_chunks_mut(BLOCK)
+            .enumerate()
+            .for_each(|(i, d)| block(i * BLOCK, d));
+    } else {
+        block(0, dst);
+    }
+}
+
+/// LSTM forward over a whole sequence.
+///
+/// Inputs: `gi` `[T·B, 4H]` (input projection with its bias), `w_hh`
+/// `[4H, H]`, `b_hh` `[4H]`, `h0`, `c0` `[B, H]`, optional `keep` `[T·B]`
+/// (0 resets row b's state to zero before step t, 1 keeps it).
+/// Outputs: `hs`, `cs` `[T·B, H]` (h_t, c_t), `act` `[T·B, 4H]` (σ(i), σ(f),
+/// tanh(g), σ(o)), `hprev` `[T·B, H]` (keep ⊙ h_{t−1}, the GEMM's left operand).
+///
+/// # Panics
+/// If a buffer length disagrees with the dims.
+#[allow(clippy::too_many_arguments)]
+#[track_caller]
+pub fn lstm_seq_fwd(
+    hs: &mut [f32],
+    cs: &mut [f32],
+    act: &mut [f32],
+    hprev: &mut [f32],
+    gi: &[f32],
+    w_hh: &[f32],
+    b_hh: Option<&[f32]>,
+    h0: &[f32],
+    c0: &[f32],
+    keep: Option<&[f32]>,
+    d: SeqDims,
+) {
+    let SeqDims {
+        steps: t_len,
+        batch: b,
+        hidden: h,
+    } = d;
+    let (g, bh, rows) = (4 * h, b * h, t_len * b);
+    check_seq(
+        "lstm_seq",
+        d,
+        &[
+            ("hs", hs.len(), rows * h),
+            ("cs", cs.len(), rows * h),
+            ("act", act.len(), rows * g),
+            ("hprev", hprev.len(), rows * h),
+            ("gi", gi.len(), rows * g),
+            ("w_hh", w_hh.len(), g * h),
+            ("b_hh", b_hh.map_or(g, <[f32]>::len), g),
+            ("h0", h0.len(), bh),
+            ("c0", c0.len(), bh),
+            ("keep", keep.map_or(rows, <[f32]>::len), rows),
+        ],
+    );
+    if rows == 0 || h == 0 {
+        return;
+    }
+    act.copy_from_slice(gi);
+    if let Some(bias) = b_hh {
+        for row in act.chunks_exact_mut(g) {
+            for (a, &v) in row.iter_mut().zip(bias) {
+                *a += v;
+            }
+        }
+    }
+    let par = crate::par::faer_par(b * h * g);
+    for t in 0..t_len {
+        let (done_h, cur_h) = hs.split_at_mut(t * bh);
+        let (done_c, cur_c) = cs.split_at_mut(t * bh);
+        let h_last = if t == 0 { h0 } else { &done_h[(t - 1) * bh..] };
+        let c_last = if t == 0 { c0 } else { &done_c[(t - 1) * bh..] };
+        let hp = &mut hprev[t * bh..(t + 1) * bh];
+        for (r, (dst, src)) in hp
+            .chunks_exact_mut(h)
+            .zip(h_last.chunks_exact(h))
+            .enumerate()
+        {
+            let k = keep_at(keep, t, b, r);
+            for (x, &y) in dst.iter_mut().zip(src) {
+                *x = k * y;
+            }
+        }
+        let a_t = &mut act[t * b * g..(t + 1) * b * g];
+        crate::matmul::gemm(
+            a_t,
+            crate::matmul::Acc::Add,
+            hp,
+            false,
+            w_hh,
+            true,
+            b,
+            h,
+            g,
+            1.0,
+            par,
+        );
+        for_rows(
+            b,
+            g,
+            a_t,
+            g,
+            &mut cur_c[..bh],
+            h,
+            &mut cur_h[..bh],
+            h,
+            |r, a, c, ho| {
+                let k = f32x8::splat(keep_at(keep, t, b, r));
+                let cp = &c_last[r * h..(r + 1) * h];
+                for j in (0..h).step_by(L) {
+                    let n = L.min(h - j);
+                    let i = sigmoid8(ld(a, j, n));
+                    let f = sigmoid8(ld(a, h + j, n));
+                    let gg = tanh8(ld(a, 2 * h + j, n));
+                    let o = sigmoid8(ld(a, 3 * h + j, n));
+                    let cn = f * (k * ld(cp, j, n)) + i * gg;
+                    st(a, j, n, i);
+                    st(a, h + j, n, f);
+                    st(a, 2 * h + j, n, gg);
+                    st(a, 3 * h + j, n, o);
+                    st(c, j, n, cn);
+                    st(ho, j, n, o * tanh8(cn));
+                }
+            },
+        );
+    }
+}
+
+/// Backward of [`lstm_seq_fwd`] through time, given `ghs = ∂L/∂hs`
+/// `[T·B, H]` and/or `gc_last = ∂L/∂c_T` `[B, H]` (absent = 0).
+///
+/// Writes (replace) `dgates` `[T·B, 4H]` = ∂L/∂(pre-activations) (which is
+/// ∂L/∂gi, and ∂L/∂b_hh / ∂L/∂W_hh after [`col_sums_add`] / one GEMM with
+/// `hprev`), `dh0`, `dc0` `[B, H]`. `carry` `[B, H]` is scratch.
+/// Per step: `dc = dc⁺ + dh·o·(1−tanh²c)`, `dpre_o = dh·tanh c·o(1−o)`,
+/// `dpre_i = dc·g·i(1−i)`, `dpre_f = dc·c_{t−1}·f(1−f)`, `dpre_g = dc·i(1−g²)`;
+/// `dc⁺ ← keep·dc·f`, `dh⁺ ← keep·dpre·W_hh`.
+#[allow(clippy::too_many_arguments)]
+#[track_caller]
+pub fn lstm_seq_bwd(
+    dgates: &mut [f32],
+    dh0: &mut [f32],
+    dc0: &mut [f32],
+    carry: &mut [f32],
+    ghs: Option<&[f32]>,
+    gc_last: Option<&[f32]>,
+    act: &[f32],
+    cs: &[f32],
+    c0: &[f32],
+    w_hh: &[f32],
+    keep: Option<&[f32]>,
+    d: SeqDims,
+) {
+    let SeqDims {
+        steps: t_len,
+        batch: b,
+        hidden: h,
+    } = d;
+    let (g, bh, rows) = (4 * h, b * h, t_len * b);
+    check_seq(
+        "lstm_seq backward",
+        d,
+        &[
+            ("dgates", dgates.len(), rows * g),
+            ("dh0", dh0.len(), bh),
+            ("dc0", dc0.len(), bh),
+            ("carry", carry.len(), bh),
+            ("ghs", ghs.map_or(rows * h, <[f32]>::len), rows * h),
+            ("gc_last", gc_last.map_or(bh, <[f32]>::len), bh),
+            ("act", act.len(), rows * g),
+            ("cs", cs.len(), rows * h),
+            ("c0", c0.len(), bh),
+            ("w_hh", w_hh.len(), g * h),
+        ],
+    );
+    // dc0 holds the running ∂L/∂c carry, carry the GEMM's ∂L/∂hprev.
+    match gc_last {
+        Some(gc) => dc0.copy_from_slice(gc),
+        None => dc0.fill(0.0),
+    }
+    carry.fill(0.0);
+    if rows == 0 || h == 0 {
+        dh0.fill(0.0);
+        return;
+    }
+    let par = crate::par::faer_par(b * h * g);
+    for t in (0..t_len).rev() {
+        let c_last = if t == 0 {
+            c0
+        } else {
+            &cs[(t - 1) * bh..t * bh]
+        };
+        let c_t = &cs[t * bh..(t + 1) * bh];
+        let a_t = &act[t * b * g..(t + 1) * b * g];
+        let dg = &mut dgates[t * b * g..(t + 1) * b * g];
+        let carry_ro: &[f32] = carry;
+        // Scratch of no width: for_rows zips three row-chunked buffers.
+        let mut unit = vec![(); b];
+        for_rows(b, g, dg, g, dc0, h, &mut unit, 1, |r, dgr, dcr, _| {
+            let k = f32x8::splat(keep_at(keep, t, b, r));
+            let k_next = if t + 1 < t_len {
+                keep_at(keep, t + 1, b, r)
+            } else {
+                0.0
+            };
+            let k_next = f32x8::splat(k_next);
+            let a = &a_t[r * g..(r + 1) * g];
+            let (c, cp) = (&c_t[r * h..(r + 1) * h], &c_last[r * h..(r + 1) * h]);
+            let cr = &carry_ro[r * h..(r + 1) * h];
+            let one = f32x8::ONE;
+            for j in (0..h).step_by(L) {
+                let n = L.min(h - j);
+                let mut dh = k_next * ld(cr, j, n);
+                if let Some(gh) = ghs {
+                    dh += ld(&gh[(t * b + r) * h..], j, n);
+                }
+                let (i, f) = (ld(a, j, n), ld(a, h + j, n));
+                let (gg, o) = (ld(a, 2 * h + j, n), ld(a, 3 * h + j, n));
+                let tc = tanh8(ld(c, j, n));
+                let dc = ld(dcr, j, n) + dh * o * (one - tc * tc);
+                st(dgr, 3 * h + j, n, dh * tc * o * (one - o));
+                st(dgr, j, n, dc * gg * i * (one - i));
+                st(dgr, h + j, n, dc * (k * ld(cp, j, n)) * f * (one - f));
+                st(dgr, 2 * h + j, n, dc * i * (one - gg * gg));
+                st(dcr, j, n, k * dc * f);
+            }
+        });
+        crate::matmul::gemm(
+            carry,
+            crate::matmul::Acc::Replace,
+            dg,
+            false,
+            w_hh,
+            false,
+            b,
+            g,
+            h,
+            1.0,
+            par,
+        );
+    }
+    for (r, (dst, src)) in dh0
+        .chunks_exact_mut(h)
+        .zip(carry.chunks_exact(h))
+        .enumerate()
+    {
+        let k = keep_at(keep, 0, b, r);
+        for (x, &y) in dst.iter_mut().zip(src) {
+            *x = k * y;
+        }
+    }
+}
+
+/// GRU forward over a whole sequence (no resets).
+///
+/// Inputs: `gi` `[T·B, 3H]` (with b_ih), `w_hh` `[3H, H]`, `b_hh` `[3H]`,
+/// `h0` `[B, H]`. Outputs: `hs` `[T·B, H]`, `act` `[T·B, 3H]` (r, z, n),
+/// `ghn` `[T·B, H]` (the n block of h W_hhᵀ + b_hh, which r multiplies),
+/// `hprev` `[T·B, H]` (h_{t−1}). `gh` `[B, 3H]` is scratch.
+#[allow(clippy::too_many_arguments)]
+#[track_caller]
+pub fn gru_seq_fwd(
+    hs: &mut [f32],
+    act: &mut [f32],
+    ghn: &mut [f32],
+    hprev: &mut [f32],
+    gh: &mut [f32],
+    gi: &[f32],
+    w_hh: &[f32],
+    b_hh: Option<&[f32]>,
+    h0: &[f32],
+    d: SeqDims,
+) {
+    let SeqDims {
+        steps: t_len,
+        batch: b,
+        hidden: h,
+    } = d;
+    let (g, bh, rows) = (3 * h, b * h, t_len * b);
+    check_seq(
+        "gru_seq",
+        d,
+        &[
+            ("hs", hs.len(), rows * h),
+            ("act", act.len(), rows * g),
+            ("ghn", ghn.len(), rows * h),
+            ("hprev", hprev.len(), rows * h),
+            ("gh", gh.len(), b * g),
+            ("gi", gi.len(), rows * g),
+            ("w_hh", w_hh.len(), g * h),
+            ("b_hh", b_hh.map_or(g, <[f32]>::len), g),
+            ("h0", h0.len(), bh),
+        ],
+    );
+    if rows == 0 || h == 0 {
+        return;
+    }
+    let zero_bias = vec![0.0f32; if b_hh.is_some() { 0 } else { g }];
+    let bias = b_hh.unwrap_or(&zero_bias);
+    let par = crate::par::faer_par(b * h * g);
+    for t in 0..t_len {
+        let (done_h, cur_h) = hs.split_at_mut(t * bh);
+        let h_last = if t == 0 { h0 } else { &done_h[(t - 1) * bh..] };
+        let hp = &mut hprev[t * bh..(t + 1) * bh];
+        hp.copy_from_slice(&h_last[..bh]);
+        crate::matmul::gemm(
+            gh,
+            crate::matmul::Acc::Replace,
+            hp,
+            false,
+            w_hh,
+            true,
+            b,
+            h,
+            g,
+            1.0,
+            par,
+        );
+        let (gh_ro, hp_ro): (&[f32], &[f32]) = (gh, hp);
+        let gi_t = &gi[t * b * g..(t + 1) * b * g];
+        for_rows(
+            b,
+            g,
+            &mut act[t * b * g..(t + 1) * b * g],
+            g,
+            &mut ghn[t * bh..(t + 1) * bh],
+            h,
+            &mut cur_h[..bh],
+            h,
+            |r, a, gn, ho| {
+                let (x, y) = (&gi_t[r * g..(r + 1) * g], &gh_ro[r * g..(r + 1) * g]);
+                let hr = &hp_ro[r * h..(r + 1) * h];
+                for j in (0..h).step_by(L) {
+                    let n = L.min(h - j);
+                    let rg = sigmoid8(ld(x, j, n) + ld(y, j, n) + ld(bias, j, n));
+                    let z = sigmoid8(ld(x, h + j, n) + ld(y, h + j, n) + ld(bias, h + j, n));
+                    let hn = ld(y, 2 * h + j, n) + ld(bias, 2 * h + j, n);
+                    let nn = tanh8(ld(x, 2 * h + j, n) + rg * hn);
+                    st(a, j, n, rg);
+                    st(a, h + j, n, z);
+                    st(a, 2 * h + j, n, nn);
+                    st(gn, j, n, hn);
+                    st(ho, j, n, nn + z * (ld(hr, j, n) - nn));
+                }
+            },
+        );
+    }
+}
+
+/// Backward of [`gru_seq_fwd`] through time, given `ghs = ∂L/∂hs` `[T·B, H]`.
+///
+/// Writes (replace) `dgi` `[T·B, 3H]` (= ∂L/∂gi), `dgh` `[T·B, 3H]`
+/// (∂L/∂(h W_hhᵀ + b_hh): one GEMM with `hprev` gives ∂W_hh, a column sum
+/// ∂b_hh) and `dh0` `[B, H]`. Per step, with `dh = ghs_t + dh⁺`:
+/// `dn = dh(1−z)(1−n²)`, `dz = dh(h_{t−1}−n)z(1−z)`, `dr = dn·ghn·r(1−r)`;
+/// `dgi = (dr, dz, dn)`, `dgh = (dr, dz, dn·r)`, `dh⁺ = dh·z + dgh·W_hh`.
+#[allow(clippy::too_many_arguments)]
+#[track_caller]
+pub fn gru_seq_bwd(
+    dgi: &mut [f32],
+    dgh: &mut [f32],
+    dh0: &mut [f32],
+    ghs: &[f32],
+    act: &[f32],
+    ghn: &[f32],
+    hprev: &[f32],
+    w_hh: &[f32],
+    d: SeqDims,
+) {
+    let SeqDims {
+        steps: t_len,
+        batch: b,
+        hidden: h,
+    } = d;
+    let (g, bh, rows) = (3 * h, b * h, t_len * b);
+    check_seq(
+        "gru_seq backward",
+        d,
+        &[
+            ("dgi", dgi.len(), rows * g),
+            ("dgh", dgh.len(), rows * g),
+            ("dh0", dh0.len(), bh),
+            ("ghs", ghs.len(), rows * h),
+            ("act", act.len(), rows * g),
+            ("ghn", ghn.len(), rows * h),
+            ("hprev", hprev.len(), rows * h),
+            ("w_hh", w_hh.len(), g * h),
+        ],
+    );
+    // dh0 carries ∂L/∂h_t from the steps after t.
+    dh0.fill(0.0);
+    if rows == 0 || h == 0 {
+        return;
+    }
+    let par = crate::par::faer_par(b * h * g);
+    for t in (0..t_len).rev() {
+        let a_t = &act[t * b * g..(t + 1) * b * g];
+        let (gn_t, hp_t) = (&ghn[t * bh..(t + 1) * bh], &hprev[t * bh..(t + 1) * bh]);
+        let gs = &ghs[t * bh..(t + 1) * bh];
+        let dgh_t = &mut dgh[t * b * g..(t + 1) * b * g];
+        for_rows(
+            b,
+            g,
+            &mut dgi[t * b * g..(t + 1) * b * g],
+            g,
+            dgh_t,
+            g,
+            dh0,
+            h,
+            |r, di, dhh, carry| {
+                let a = &a_t[r * g..(r + 1) * g];
+                let (gn, hp) = (&gn_t[r * h..(r + 1) * h], &hp_t[r * h..(r + 1) * h]);
+                let gsr = &gs[r * h..(r + 1) * h];
+                let one = f32x8::ONE;
+                for j in (0..h).step_by(L) {
+                    let n = L.min(h - j);
+                    let dh = ld(gsr, j, n) + ld(carry, j, n);
+                    let (rg, z, nn) = (ld(a, j, n), ld(a, h + j, n), ld(a, 2 * h + j, n));
+                    let dn = dh * (one - z) * (one - nn * nn);
+                    let dz = dh * (ld(hp, j, n) - nn) * z * (one - z);
+                    let dr = dn * ld(gn, j, n) * rg * (one - rg);
+                    st(di, j, n, dr);
+                    st(di, h + j, n, dz);
+                    st(di, 2 * h + j, n, dn);
+                    st(dhh, j, n, dr);
+                    st(dhh, h + j, n, dz);
+                    st(dhh, 2 * h + j, n, dn * rg);
+                    st(carry, j, n, dh * z);
+                }
+            },
+        );
+        let dgh_t = &dgh[t * b * g..(t + 1) * b * g];
+        crate::matmul::gemm(
+            dh0,
+            crate::matmul::Acc::Add,
+            dgh_t,
+            false,
+            w_hh,
+            false,
+            b,
+            g,
+            h,
+            1.0,
+            par,
+        );
     }
 }
 

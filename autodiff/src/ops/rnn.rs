@@ -14,13 +14,26 @@
 //! `c'` node is reached. No gate activations are saved: backward recomputes
 //! them from the pre-activations, which the tape holds anyway.
 //!
+//! Whole sequences: [`Tape::lstm_seq`] and [`Tape::gru_seq`] run all T steps
+//! in one node (time-major rows t·B + b) on the input projection computed
+//! beforehand as one `linear` over T·B rows. Their context (gate activations,
+//! cell states, the previous hidden states) is kept as constant leaves on the
+//! tape, so its buffers return to the tape's pool on `clear()`. Backward runs
+//! BPTT in one call and gets ∂W_hh as one GEMM over all steps. The LSTM's
+//! final cell state is a second node (`LstmSeqC`) whose backward runs the
+//! BPTT seeded by ∂L/∂c_T alone (BPTT is linear in its seeds, so the two
+//! nodes' contributions simply add); the final hidden state is a `narrow`.
+//!
 //! To add a cell variant: kernels in `tensor/src/rnn.rs`, a variant here, a
 //! `Tape` method, an arm in [`backward`], a 3-step unroll gradcheck in
 //! `tests/gradcheck_rnn.rs` and a composed reference in `tests/fused_vs_composed.rs`.
 
 use crate::backward::BackwardCtx;
 use crate::tape::{Op, Tape, Var};
+use tensor::matmul::{gemm, Acc};
+use tensor::par::faer_par;
 use tensor::rnn as k;
+use tensor::rnn::SeqDims;
 use tensor::Tensor;
 
 /// Recorded ops of this family.
@@ -36,6 +49,44 @@ pub enum RnnOp {
     },
     /// `h' = (1 − z) ⊙ n + z ⊙ h`, `n = tanh(gi_n + r ⊙ gh_n)` (`[B, 3H]` pre-activations).
     Gru { gi: Var, gh: Var, h: Var },
+    /// All hidden states `[T·B, H]` of an LSTM over T steps ([`Tape::lstm_seq`]).
+    LstmSeq(Box<LstmSeqCtx>),
+    /// The final cell state `[B, H]` of the `LstmSeq` node `seq`.
+    LstmSeqC { seq: Var },
+    /// All hidden states `[T·B, H]` of a GRU over T steps ([`Tape::gru_seq`]).
+    GruSeq(Box<GruSeqCtx>),
+}
+
+/// Parents and saved context of an `LstmSeq` node.
+#[derive(Debug, Clone)]
+pub struct LstmSeqCtx {
+    pub gi: Var,
+    pub w_hh: Var,
+    pub b_hh: Option<Var>,
+    pub h0: Var,
+    pub c0: Var,
+    /// Constant leaves: reset mask `[T·B]`, cell states `[T·B, H]`, gate
+    /// activations `[T·B, 4H]`, previous hidden states `[T·B, H]`.
+    pub keep: Option<Var>,
+    pub cs: Var,
+    pub act: Var,
+    pub hprev: Var,
+    pub dims: SeqDims,
+}
+
+/// Parents and saved context of a `GruSeq` node.
+#[derive(Debug, Clone)]
+pub struct GruSeqCtx {
+    pub gi: Var,
+    pub w_hh: Var,
+    pub b_hh: Option<Var>,
+    pub h0: Var,
+    /// Constant leaves: gate activations `[T·B, 3H]`, the n block of the
+    /// recurrent projection `[T·B, H]`, previous hidden states `[T·B, H]`.
+    pub act: Var,
+    pub ghn: Var,
+    pub hprev: Var,
+    pub dims: SeqDims,
 }
 
 impl Tape {
@@ -123,6 +174,173 @@ impl Tape {
         self.gru_gates(gi, gh, h)
     }
 
+    /// An LSTM over T steps in one node: `gi` `[T·B, 4H]` (the input
+    /// projection `x W_ihᵀ + b_ih` of all steps, time-major rows t·B + b),
+    /// `w_hh` `[4H, H]`, optional `b_hh` `[4H]`, `h0`, `c0` `[B, H]` →
+    /// `(hs [T·B, H], h_T [B, H], c_T [B, H])`. With `keep` `[T·B]` (0 or 1),
+    /// row b's state is multiplied by `keep[t·B + b]` before step t (0 = the
+    /// state is reset to zero there).
+    ///
+    /// Derivative: per step as [`Tape::lstm_gates_split`], with `gh = keep ⊙
+    /// h_{t−1} W_hhᵀ + b_hh`; BPTT inside the node.
+    ///
+    /// # Panics
+    /// If the shapes do not fit (the message lists them).
+    #[track_caller]
+    pub fn lstm_seq(
+        &mut self,
+        gi: Var,
+        w_hh: Var,
+        b_hh: Option<Var>,
+        h0: Var,
+        c0: Var,
+        keep: Option<&[f32]>,
+    ) -> (Var, Var, Var) {
+        let d = self.check_seq("lstm_seq", 4, gi, w_hh, b_hh, h0, Some(c0));
+        if let Some(k) = keep {
+            assert_eq!(
+                k.len(),
+                d.steps * d.batch,
+                "lstm_seq: keep has {} entries for T {} · B {} rows",
+                k.len(),
+                d.steps,
+                d.batch
+            );
+        }
+        let (rows, h) = (d.steps * d.batch, d.hidden);
+        let mut hs = self.alloc(&[rows, h]);
+        let mut cs = self.alloc(&[rows, h]);
+        let mut act = self.alloc(&[rows, 4 * h]);
+        let mut hprev = self.alloc(&[rows, h]);
+        k::lstm_seq_fwd(
+            hs.data_mut(),
+            cs.data_mut(),
+            act.data_mut(),
+            hprev.data_mut(),
+            self.value(gi).data(),
+            self.value(w_hh).data(),
+            b_hh.map(|b| self.value(b).data()),
+            self.value(h0).data(),
+            self.value(c0).data(),
+            keep,
+            d,
+        );
+        let mut c_last = self.alloc(&[d.batch, h]);
+        c_last
+            .data_mut()
+            .copy_from_slice(&cs.data()[(rows - d.batch) * h..]);
+        let keep = keep.map(|k| {
+            let mut t = self.alloc(&[rows]);
+            t.data_mut().copy_from_slice(k);
+            self.input(t)
+        });
+        let (cs, act, hprev) = (self.input(cs), self.input(act), self.input(hprev));
+        let mut parents = vec![gi, w_hh, h0, c0];
+        parents.extend(b_hh);
+        let ctx = LstmSeqCtx {
+            gi,
+            w_hh,
+            b_hh,
+            h0,
+            c0,
+            keep,
+            cs,
+            act,
+            hprev,
+            dims: d,
+        };
+        let hs = self.push(hs, Op::Rnn(RnnOp::LstmSeq(Box::new(ctx))), &parents);
+        let c_t = self.push(c_last, Op::Rnn(RnnOp::LstmSeqC { seq: hs }), &[hs]);
+        let h_t = self.narrow(hs, 0, rows - d.batch, d.batch);
+        (hs, h_t, c_t)
+    }
+
+    /// A GRU over T steps in one node: `gi` `[T·B, 3H]` (`x W_ihᵀ + b_ih`
+    /// of all steps, time-major), `w_hh` `[3H, H]`, optional `b_hh` `[3H]`,
+    /// `h0` `[B, H]` → `(hs [T·B, H], h_T [B, H])`.
+    ///
+    /// Derivative: per step as [`Tape::gru_gates`]; BPTT inside the node.
+    ///
+    /// # Panics
+    /// If the shapes do not fit (the message lists them).
+    #[track_caller]
+    pub fn gru_seq(&mut self, gi: Var, w_hh: Var, b_hh: Option<Var>, h0: Var) -> (Var, Var) {
+        let d = self.check_seq("gru_seq", 3, gi, w_hh, b_hh, h0, None);
+        let (rows, h) = (d.steps * d.batch, d.hidden);
+        let mut hs = self.alloc(&[rows, h]);
+        let mut act = self.alloc(&[rows, 3 * h]);
+        let mut ghn = self.alloc(&[rows, h]);
+        let mut hprev = self.alloc(&[rows, h]);
+        let mut gh = self.alloc(&[d.batch, 3 * h]);
+        k::gru_seq_fwd(
+            hs.data_mut(),
+            act.data_mut(),
+            ghn.data_mut(),
+            hprev.data_mut(),
+            gh.data_mut(),
+            self.value(gi).data(),
+            self.value(w_hh).data(),
+            b_hh.map(|b| self.value(b).data()),
+            self.value(h0).data(),
+            d,
+        );
+        self.pool.put(gh.into_vec());
+        let (act, ghn, hprev) = (self.input(act), self.input(ghn), self.input(hprev));
+        let mut parents = vec![gi, w_hh, h0];
+        parents.extend(b_hh);
+        let ctx = GruSeqCtx {
+            gi,
+            w_hh,
+            b_hh,
+            h0,
+            act,
+            ghn,
+            hprev,
+            dims: d,
+        };
+        let hs = self.push(hs, Op::Rnn(RnnOp::GruSeq(Box::new(ctx))), &parents);
+        let h_t = self.narrow(hs, 0, rows - d.batch, d.batch);
+        (hs, h_t)
+    }
+
+    /// Shape check of a sequence op; returns its dims.
+    #[allow(clippy::too_many_arguments)]
+    #[track_caller]
+    fn check_seq(
+        &self,
+        op: &str,
+        gates: usize,
+        gi: Var,
+        w_hh: Var,
+        b_hh: Option<Var>,
+        h0: Var,
+        c0: Option<Var>,
+    ) -> SeqDims {
+        let (sg, sw, sh) = (self.shape(gi), self.shape(w_hh), self.shape(h0));
+        let sb = b_hh.map(|b| self.shape(b));
+        let sc = c0.map(|c| self.shape(c));
+        let ok = sh.len() == 2 && sg.len() == 2 && sh[0] > 0 && {
+            let (b, h) = (sh[0], sh[1]);
+            sg[1] == gates * h
+                && sg[0].is_multiple_of(b)
+                && sg[0] > 0
+                && sw == [gates * h, h]
+                && sb.is_none_or(|s| s == [gates * h])
+                && sc.is_none_or(|s| s == sh)
+        };
+        assert!(
+            ok,
+            "{op}: shapes do not fit: gi {sg:?}, w_hh {sw:?}, b_hh {sb:?}, h0 {sh:?}{} \
+             (need gi [T·B, {gates}H], w_hh [{gates}H, H], b_hh [{gates}H], h0 [B, H])",
+            sc.map(|s| format!(", c0 {s:?}")).unwrap_or_default()
+        );
+        SeqDims {
+            steps: sg[0] / sh[0],
+            batch: sh[0],
+            hidden: sh[1],
+        }
+    }
+
     #[track_caller]
     fn lstm_impl(&mut self, op: &str, gi: Var, gh: Option<Var>, c: Var) -> (Var, Var) {
         let (b, hs) = state_dims(op, self.shape(c));
@@ -187,7 +405,114 @@ pub(crate) fn backward(ctx: &mut BackwardCtx, _out: Var, op: &RnnOp, g: &Tensor)
         RnnOp::LstmC { gi, gh, c } => backward_lstm_c(ctx, g, gi, gh, c),
         RnnOp::LstmH { gi, gh, c_new } => backward_lstm_h(ctx, g, gi, gh, c_new),
         RnnOp::Gru { gi, gh, h } => backward_gru(ctx, g, gi, gh, h),
+        RnnOp::LstmSeq(ref s) => backward_lstm_seq(ctx, s, Some(g.data()), None),
+        RnnOp::LstmSeqC { seq } => {
+            let nodes = ctx.nodes;
+            match &nodes[seq.0].op {
+                Op::Rnn(RnnOp::LstmSeq(s)) => backward_lstm_seq(ctx, s, None, Some(g.data())),
+                other => unreachable!("LstmSeqC of a non-LstmSeq node: {other:?}"),
+            }
+        }
+        RnnOp::GruSeq(ref s) => backward_gru_seq(ctx, s, g.data()),
     }
+}
+
+/// `∂W_hh += dpreᵀ · hprev` (one GEMM over all T·B rows), `∂b_hh += Σ_rows dpre`.
+fn recurrent_weight_grads(
+    ctx: &mut BackwardCtx,
+    dpre: &Tensor,
+    hprev: Var,
+    w_hh: Var,
+    b_hh: Option<Var>,
+) {
+    let (rows, g) = (dpre.shape()[0], dpre.shape()[1]);
+    let hp = ctx.value(hprev);
+    let h = hp.shape()[1];
+    if let Some(dw) = ctx.grad_mut(w_hh) {
+        let par = faer_par(rows * g * h);
+        gemm(
+            dw,
+            Acc::Add,
+            dpre.data(),
+            true,
+            hp.data(),
+            false,
+            g,
+            rows,
+            h,
+            1.0,
+            par,
+        );
+    }
+    if let Some(db) = b_hh.and_then(|b| ctx.grad_mut(b)) {
+        k::col_sums_add(db, dpre.data(), g);
+    }
+}
+
+fn add_into(ctx: &mut BackwardCtx, v: Var, src: &Tensor) {
+    if let Some(d) = ctx.grad_mut(v) {
+        tensor::elementwise::add_assign(d, src.data());
+    }
+}
+
+fn backward_lstm_seq(
+    ctx: &mut BackwardCtx,
+    s: &LstmSeqCtx,
+    ghs: Option<&[f32]>,
+    gc: Option<&[f32]>,
+) {
+    let d = s.dims;
+    let (rows, b, h) = (d.steps * d.batch, d.batch, d.hidden);
+    let mut dgates = ctx.alloc(&[rows, 4 * h]);
+    let mut dh0 = ctx.alloc(&[b, h]);
+    let mut dc0 = ctx.alloc(&[b, h]);
+    let mut carry = ctx.alloc(&[b, h]);
+    let keep = s.keep.map(|k| ctx.value(k).data());
+    k::lstm_seq_bwd(
+        dgates.data_mut(),
+        dh0.data_mut(),
+        dc0.data_mut(),
+        carry.data_mut(),
+        ghs,
+        gc,
+        ctx.value(s.act).data(),
+        ctx.value(s.cs).data(),
+        ctx.value(s.c0).data(),
+        ctx.value(s.w_hh).data(),
+        keep,
+        d,
+    );
+    recurrent_weight_grads(ctx, &dgates, s.hprev, s.w_hh, s.b_hh);
+    add_into(ctx, s.h0, &dh0);
+    add_into(ctx, s.c0, &dc0);
+    for t in [dh0, dc0, carry] {
+        ctx.recycle(t);
+    }
+    ctx.accumulate(s.gi, dgates);
+}
+
+fn backward_gru_seq(ctx: &mut BackwardCtx, s: &GruSeqCtx, ghs: &[f32]) {
+    let d = s.dims;
+    let (rows, b, h) = (d.steps * d.batch, d.batch, d.hidden);
+    let mut dgi = ctx.alloc(&[rows, 3 * h]);
+    let mut dgh = ctx.alloc(&[rows, 3 * h]);
+    let mut dh0 = ctx.alloc(&[b, h]);
+    k::gru_seq_bwd(
+        dgi.data_mut(),
+        dgh.data_mut(),
+        dh0.data_mut(),
+        ghs,
+        ctx.value(s.act).data(),
+        ctx.value(s.ghn).data(),
+        ctx.value(s.hprev).data(),
+        ctx.value(s.w_hh).data(),
+        d,
+    );
+    recurrent_weight_grads(ctx, &dgh, s.hprev, s.w_hh, s.b_hh);
+    add_into(ctx, s.h0, &dh0);
+    ctx.recycle(dh0);
+    ctx.recycle(dgh);
+    ctx.accumulate(s.gi, dgi);
 }
 
 /// Add a gradient of some gate blocks (`[B, w]`) into columns `off..off+w`
