@@ -2,6 +2,9 @@
 //! the two FiLM blocks — the ids of `../shared/peers/torch_peer.py`, so
 //! `compare.py` can print ratios. BatchNorm runs in train mode throughout.
 //!
+//! Inputs are shared (`Arc`) and seeds copied into pooled buffers, so an
+//! iteration, like the peer's, allocates no fresh pages for them.
+//!
 //! Run: `cargo bench --bench encoder` (2 threads by default; set
 //! `RAYON_NUM_THREADS=1` for one).
 
@@ -14,10 +17,19 @@ use ether::config::NetConfig;
 use ether::nets::Encoder;
 use ether::r2d2::network::{coord_maps, AgentNet};
 use nn::Mode;
+use std::sync::Arc;
 use std::time::Duration;
 
 fn gflop(x: f64) -> Throughput {
     Throughput::Elements((x * 1e9) as u64)
+}
+
+/// The seed gradient copied into a pooled buffer: like the peer, an
+/// iteration reads its inputs in place and allocates no fresh pages.
+fn pooled_copy(tape: &mut Tape, g: &autodiff::Tensor) -> autodiff::Tensor {
+    let mut t = tape.alloc(g.shape());
+    t.data_mut().copy_from_slice(g.data());
+    t
 }
 
 fn encoder(c: &mut Criterion) {
@@ -26,7 +38,7 @@ fn encoder(c: &mut Criterion) {
     let mut g = c.benchmark_group("encoder");
     g.sample_size(10).measurement_time(Duration::from_secs(5));
     for b in [32usize, 64] {
-        let x = uniform(&[b, 12, 56, 56], 1);
+        let x = Arc::new(uniform(&[b, 12, 56, 56], 1));
         let mut tape = Tape::no_grad();
         g.throughput(gflop(encoder_gflop(b, false)));
         g.bench_function(BenchmarkId::new("fwd", b), |bench| {
@@ -38,7 +50,7 @@ fn encoder(c: &mut Criterion) {
         });
     }
     for b in [64usize, 1280] {
-        let x = uniform(&[b, 12, 56, 56], 2);
+        let x = Arc::new(uniform(&[b, 12, 56, 56], 2));
         let gy = normal(&[b, 64, 7, 7], 3);
         let mut tape = Tape::new();
         g.throughput(gflop(encoder_gflop(b, true)));
@@ -47,7 +59,8 @@ fn encoder(c: &mut Criterion) {
                 tape.clear();
                 let xv = tape.input(x.clone());
                 let y = enc.forward(&mut tape, &p, xv, Mode::Train);
-                tape.backward_with(y, gy.clone())
+                let seed = pooled_copy(&mut tape, &gy);
+                tape.backward_with(y, seed)
             })
         });
     }
@@ -65,7 +78,7 @@ fn convs(c: &mut Criterion) {
     ] {
         let mut p = Params::new();
         let w = p.add("w", normal(&[cout, cin, 3, 3], 4));
-        let x = normal(&[b, cin, hw, hw], 5);
+        let x = Arc::new(normal(&[b, cin, hw, hw], 5));
         let gy = normal(&[b, cout, hw / 2, hw / 2], 6);
         let mult = if input_grad { 3.0 } else { 2.0 };
         g.throughput(gflop(mult * conv_gflop(b, cin, cout, 3, hw / 2)));
@@ -80,7 +93,8 @@ fn convs(c: &mut Criterion) {
                 };
                 let wv = tape.param(&p, w);
                 let y = tape.conv2d(xv, wv, None, 2, 1);
-                tape.backward_with(y, gy.clone())
+                let seed = pooled_copy(&mut tape, &gy);
+                tape.backward_with(y, seed)
             })
         });
     }
@@ -92,12 +106,14 @@ fn film(c: &mut Criterion) {
     // The agent's two FiLM blocks (spec §4.2), as the R2D2 network builds them.
     let mut p = Params::new();
     let net = AgentNet::new(&NetConfig::default(), 12, 56, &mut p, "r2d2", &mut rng(10));
-    let x = normal(&[b, 64, 7, 7], 7);
-    let e = normal(&[b, 256], 8);
+    let x = Arc::new(normal(&[b, 64, 7, 7], 7));
+    let e = Arc::new(normal(&[b, 256], 8));
     let gy = normal(&[b, 64, 7, 7], 9);
-    let coords = coord_maps(7)
-        .reshape(&[1, 4, 7, 7])
-        .broadcast_to(&[b, 4, 7, 7]);
+    let coords = Arc::new(
+        coord_maps(7)
+            .reshape(&[1, 4, 7, 7])
+            .broadcast_to(&[b, 4, 7, 7]),
+    );
     let mut g = c.benchmark_group("film");
     g.sample_size(10).measurement_time(Duration::from_secs(5));
     g.throughput(gflop(film_gflop(b)));
@@ -112,7 +128,8 @@ fn film(c: &mut Criterion) {
             for blk in &net.blocks {
                 h = blk.forward(&mut tape, &p, h, ev, cv, Mode::Train);
             }
-            tape.backward_with(h, gy.clone())
+            let seed = pooled_copy(&mut tape, &gy);
+            tape.backward_with(h, seed)
         })
     });
     g.finish();

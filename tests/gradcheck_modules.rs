@@ -149,6 +149,36 @@ fn encoder_is_bit_identical_across_thread_counts() {
     assert!(one == two, "encoder results depend on the thread count");
 }
 
+/// Forward and backward of the encoder repeated on one reused tape (2
+/// threads): later steps get pooled buffers holding the earlier step's
+/// values, and every result is bit-identical to the first step's.
+#[test]
+fn encoder_fwd_bwd_is_bit_identical_over_runs_on_a_reused_tape() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut params = Params::new();
+    let enc = Encoder::new(&mut params, &mut rng);
+    let images = Tensor::uniform(&[5, 12, 56, 56], 0.0, 1.0, &mut rng);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .expect("a local thread pool");
+    let mut t = Tape::new();
+    let mut run = || {
+        pool.install(|| {
+            t.clear();
+            let x = t.input(images.clone());
+            let y = enc.forward(&mut t, &params, x, Act::FusedRelu);
+            let seed = Tensor::uniform(t.shape(y), -1.0, 1.0, &mut ChaCha8Rng::seed_from_u64(12));
+            let out = t.value(y).clone();
+            (out, t.backward_with(y, seed).params)
+        })
+    };
+    let first = run();
+    for step in 1..3 {
+        assert!(run() == first, "step {step} differs from the first");
+    }
+}
+
 /// The encoder with `batch_norm_relu` against `batch_norm` + `relu`:
 /// forward and every parameter gradient agree to 1e-5 relative.
 #[test]

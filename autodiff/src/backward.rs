@@ -77,6 +77,27 @@ impl<'a> BackwardCtx<'a> {
         Some(slot.as_mut().expect("just filled").data_mut())
     }
 
+    /// The gradient slot of `v` for a kernel that can either overwrite or
+    /// add: `(slot, Acc::Replace)` when the slot was empty (its contents are
+    /// then unspecified and every element must be written), `(slot,
+    /// Acc::Add)` when it already holds a gradient. Saves the zeroing pass
+    /// of [`BackwardCtx::grad_mut`].
+    pub fn grad_slot(&mut self, v: Var) -> Option<(&mut [f32], tensor::matmul::Acc)> {
+        if !self.nodes[v.0].requires_grad {
+            return None;
+        }
+        let slot = &mut self.grads[v.0];
+        let acc = if slot.is_none() {
+            let shape = self.nodes[v.0].value.shape();
+            let n = tensor::tensor::numel(shape);
+            *slot = Some(Tensor::from_vec(shape, self.pool.take_uninit(n)));
+            tensor::matmul::Acc::Replace
+        } else {
+            tensor::matmul::Acc::Add
+        };
+        Some((slot.as_mut().expect("just filled").data_mut(), acc))
+    }
+
     /// Whether `v`'s slot is still empty (a kernel may then write with
     /// `Replace` into [`BackwardCtx::grad_mut`] instead of adding).
     pub fn grad_is_fresh(&self, v: Var) -> bool {

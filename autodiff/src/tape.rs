@@ -198,15 +198,16 @@ impl Tape {
         Var(self.nodes.len() - 1)
     }
 
-    /// A constant input (no gradient).
-    pub fn input(&mut self, value: Tensor) -> Var {
-        self.push_raw(Arc::new(value), Op::Leaf, false)
+    /// A constant input (no gradient). Pass an `Arc<Tensor>` to share a
+    /// large input across steps without copying it.
+    pub fn input(&mut self, value: impl Into<Arc<Tensor>>) -> Var {
+        self.push_raw(value.into(), Op::Leaf, false)
     }
 
     /// An input whose gradient `backward` reports (gradient checks, probes).
-    pub fn input_with_grad(&mut self, value: Tensor) -> Var {
+    pub fn input_with_grad(&mut self, value: impl Into<Arc<Tensor>>) -> Var {
         let rg = self.grad_enabled;
-        let v = self.push_raw(Arc::new(value), Op::Leaf, rg);
+        let v = self.push_raw(value.into(), Op::Leaf, rg);
         if rg {
             self.grad_leaves.push(v);
         }

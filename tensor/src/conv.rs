@@ -23,6 +23,7 @@
 
 use crate::matmul::{gemm, Acc};
 use rayon::prelude::*;
+use wide::f32x8;
 
 /// The batch is split into at most this many chunks (fixed by the batch size
 /// alone, so the weight-gradient sum order never depends on the thread count).
@@ -118,7 +119,7 @@ impl Conv2dGeom {
         if self.pointwise() {
             1
         } else {
-            self.ck() * self.hw_out()
+            self.ck() * self.hw_out() + self.phase_len()
         }
     }
 
@@ -133,96 +134,345 @@ impl Conv2dGeom {
     }
 }
 
-/// Output columns `[ox0, ox1)` whose input column `ox·s + j − pad` is inside the image.
-fn valid_cols(j: usize, g: &Conv2dGeom) -> (usize, usize) {
-    let (s, p) = (g.stride, g.pad);
-    let lo = if p > j { (p - j).div_ceil(s) } else { 0 };
-    let hi = if g.w + p > j {
-        ((g.w - 1 + p - j) / s + 1).min(g.wo)
-    } else {
-        0
-    };
-    (lo.min(hi), hi)
+/// Phase (residue class) and shift of kernel tap `t` along one axis: input
+/// index `s·o + t − pad = s·(o + shift) + phase`.
+fn tap(t: usize, g: &Conv2dGeom) -> (usize, isize) {
+    let d = t as isize - g.pad as isize;
+    let s = g.stride as isize;
+    (d.rem_euclid(s) as usize, d.div_euclid(s))
 }
 
-/// Input row of output row `oy` for kernel row `i`, if inside the image.
-fn input_row(oy: usize, i: usize, g: &Conv2dGeom) -> Option<usize> {
-    (oy * g.stride + i)
-        .checked_sub(g.pad)
-        .filter(|&iy| iy < g.h)
+/// Output indices `[lo, hi)` (of `n_out`) whose source `o + shift` lies in `[0, n_src)`.
+fn valid_range(shift: isize, n_src: usize, n_out: usize) -> (usize, usize) {
+    let lo = (-shift).clamp(0, n_out as isize) as usize;
+    let hi = (n_src as isize - shift).clamp(0, n_out as isize) as usize;
+    (lo, hi.max(lo))
+}
+
+impl Conv2dGeom {
+    /// Side lengths of one phase plane: `ceil(h / s)`, `ceil(w / s)`.
+    fn phase_dims(&self) -> (usize, usize) {
+        (self.h.div_ceil(self.stride), self.w.div_ceil(self.stride))
+    }
+
+    /// Elements of the phase planes of one image (0 for stride 1, which
+    /// reads the image itself).
+    fn phase_len(&self) -> usize {
+        if self.stride == 1 {
+            0
+        } else {
+            let (hp, wp) = self.phase_dims();
+            self.c * self.stride * self.stride * hp * wp
+        }
+    }
+}
+
+/// Phase planes of one image: `p[((c·s + py)·s + px), a, b] = x[c, s·a + py,
+/// s·b + px]` (0 past the edge), so every stride-`s` kernel tap reads a
+/// contiguous run of one plane. Stride 1 is the image itself.
+fn to_phases<'a>(buf: &'a mut [f32], x: &'a [f32], g: &Conv2dGeom) -> &'a [f32] {
+    let s = g.stride;
+    if s == 1 {
+        return x;
+    }
+    let (hp, wp) = g.phase_dims();
+    let plane = hp * wp;
+    let buf = &mut buf[..g.phase_len()];
+    for c in 0..g.c {
+        let img = &x[c * g.h * g.w..(c + 1) * g.h * g.w];
+        let planes = &mut buf[c * s * s * plane..(c + 1) * s * s * plane];
+        // Input rows in order (a sequential read stream); each row is split
+        // into its `s` column phases.
+        for (y, row) in img.chunks_exact(g.w).enumerate() {
+            let (py, a) = (y % s, y / s);
+            if s == 2 {
+                let (e, o) = planes[py * 2 * plane..(py * 2 + 2) * plane].split_at_mut(plane);
+                let (e, o) = (&mut e[a * wp..(a + 1) * wp], &mut o[a * wp..(a + 1) * wp]);
+                let pairs = row.chunks_exact(2);
+                if let Some(&last) = pairs.remainder().first() {
+                    (e[wp - 1], o[wp - 1]) = (last, 0.0);
+                }
+                for ((ev, ov), p) in e.iter_mut().zip(o.iter_mut()).zip(pairs) {
+                    (*ev, *ov) = (p[0], p[1]);
+                }
+                continue;
+            }
+            for px in 0..s {
+                let dst = &mut planes[(py * s + px) * plane + a * wp..][..wp];
+                for (b, d) in dst.iter_mut().enumerate() {
+                    let xi = s * b + px;
+                    *d = if xi < g.w { row[xi] } else { 0.0 };
+                }
+            }
+        }
+        // Phase rows past the bottom edge read padding.
+        for py in 0..s {
+            for a in g.h.saturating_sub(py).div_ceil(s)..hp {
+                for px in 0..s {
+                    planes[(py * s + px) * plane + a * wp..][..wp].fill(0.0);
+                }
+            }
+        }
+    }
+    buf
+}
+
+/// Adjoint of [`to_phases`]: `dx[c, y, x] (+)= p[...]` for every pixel; with
+/// `overwrite` the image gradient is written instead of added to.
+fn from_phases_add(dx: &mut [f32], planes: &[f32], g: &Conv2dGeom, overwrite: bool) {
+    let s = g.stride;
+    let (hp, wp) = g.phase_dims();
+    let plane = hp * wp;
+    for c in 0..g.c {
+        let img = &mut dx[c * g.h * g.w..(c + 1) * g.h * g.w];
+        let planes = &planes[c * s * s * plane..(c + 1) * s * s * plane];
+        for (y, row) in img.chunks_exact_mut(g.w).enumerate() {
+            let (py, a) = (y % s, y / s);
+            if s == 2 {
+                let e = &planes[(py * 2) * plane + a * wp..][..wp];
+                let o = &planes[(py * 2 + 1) * plane + a * wp..][..wp];
+                let mut pairs = row.chunks_exact_mut(2);
+                for ((d, &ev), &ov) in (&mut pairs).zip(e).zip(o) {
+                    if overwrite {
+                        d[0] = ev;
+                        d[1] = ov;
+                    } else {
+                        d[0] += ev;
+                        d[1] += ov;
+                    }
+                }
+                if let Some(d) = pairs.into_remainder().first_mut() {
+                    let v = e[g.w / 2];
+                    *d = if overwrite { v } else { *d + v };
+                }
+                continue;
+            }
+            for (xi, d) in row.iter_mut().enumerate() {
+                let v = planes[((py * s) + xi % s) * plane + a * wp + xi / s];
+                *d = if overwrite { v } else { *d + v };
+            }
+        }
+    }
+}
+
+/// Column matrix of one image from its phase planes (see [`to_phases`]):
+/// `col[(c·kh + i)·kw + j, oy·wo + ox] = x[c, oy·s + i − pad, ox·s + j − pad]`
+/// (0 outside the image). Row `r` starts at `col[r·ld]` (`ld ≥ ho·wo`, so
+/// several images can sit side by side).
+fn im2col_planes(col: &mut [f32], ld: usize, planes: &[f32], g: &Conv2dGeom) {
+    let (s, wo) = (g.stride, g.wo);
+    let (hp, wp) = if s == 1 { (g.h, g.w) } else { g.phase_dims() };
+    let plane = hp * wp;
+    for c in 0..g.c {
+        for i in 0..g.kh {
+            let (py, da) = tap(i, g);
+            let (oy0, oy1) = valid_range(da, hp, g.ho);
+            for j in 0..g.kw {
+                let (px, db) = tap(j, g);
+                let (ox0, ox1) = valid_range(db, wp, wo);
+                let row = (c * g.kh + i) * g.kw + j;
+                let dst = &mut col[row * ld..row * ld + g.hw_out()];
+                let src = &planes[((c * s + py) * s + px) * plane..][..plane];
+                dst[..oy0 * wo].fill(0.0);
+                dst[oy1 * wo..].fill(0.0);
+                if oy0 == oy1 {
+                    continue;
+                }
+                if wp == wo {
+                    // Rows of the plane and of the output have the same width,
+                    // so the whole tap is one shifted contiguous copy; the
+                    // columns that wrapped around to the neighbouring row are
+                    // the padded ones and are zeroed after.
+                    let (d0, d1, s0) = flat_span(oy0, oy1, da, db, wo, plane);
+                    dst[oy0 * wo + d0..oy0 * wo + d1].copy_from_slice(&src[s0..s0 + d1 - d0]);
+                    // The part of the span outside the plane (only at its ends).
+                    dst[oy0 * wo..oy0 * wo + d0].fill(0.0);
+                    dst[oy0 * wo + d1..oy1 * wo].fill(0.0);
+                    zero_edge_columns(&mut dst[oy0 * wo..oy1 * wo], wo, ox0, ox1);
+                    continue;
+                }
+                for oy in oy0..oy1 {
+                    let d = &mut dst[oy * wo..(oy + 1) * wo];
+                    let a = (oy as isize + da) as usize;
+                    let r = &src[a * wp..(a + 1) * wp];
+                    d[..ox0].fill(0.0);
+                    d[ox1..].fill(0.0);
+                    let b0 = (ox0 as isize + db) as usize;
+                    copy_run(&mut d[ox0..ox1], &r[b0..b0 + ox1 - ox0]);
+                }
+            }
+        }
+    }
+}
+
+/// For a tap whose rows `[oy0, oy1)` read a plane of the output's width:
+/// the offsets `[d0, d1)`, relative to output pixel `oy0·wo`, whose flat
+/// source index `(oy + da)·wo + ox + db` lies inside the plane, and the
+/// source index of `d0`.
+fn flat_span(
+    oy0: usize,
+    oy1: usize,
+    da: isize,
+    db: isize,
+    wo: usize,
+    plane: usize,
+) -> (usize, usize, usize) {
+    let f0 = (oy0 as isize + da) * wo as isize + db;
+    let len = ((oy1 - oy0) * wo) as isize;
+    let d0 = (-f0).clamp(0, len);
+    let d1 = (plane as isize - f0).clamp(d0, len);
+    (d0 as usize, d1 as usize, (f0 + d0) as usize)
+}
+
+/// Zero columns `[0, ox0)` and `[ox1, wo)` of every `wo`-wide row of `rows`.
+fn zero_edge_columns(rows: &mut [f32], wo: usize, ox0: usize, ox1: usize) {
+    if ox0 == 0 && ox1 == wo {
+        return;
+    }
+    for r in rows.chunks_exact_mut(wo) {
+        r[..ox0].fill(0.0);
+        r[ox1..].fill(0.0);
+    }
+}
+
+/// Adjoint of [`im2col_planes`]: `planes[...] += col[...]` (planes must be
+/// zeroed or hold a gradient already). Entries of `col` that read padding
+/// may be zeroed (it is scratch).
+fn col2im_planes_add(planes: &mut [f32], col: &mut [f32], ld: usize, g: &Conv2dGeom) {
+    let (s, wo) = (g.stride, g.wo);
+    let (hp, wp) = if s == 1 { (g.h, g.w) } else { g.phase_dims() };
+    let plane = hp * wp;
+    for c in 0..g.c {
+        for i in 0..g.kh {
+            let (py, da) = tap(i, g);
+            let (oy0, oy1) = valid_range(da, hp, g.ho);
+            for j in 0..g.kw {
+                let (px, db) = tap(j, g);
+                let (ox0, ox1) = valid_range(db, wp, wo);
+                let row = (c * g.kh + i) * g.kw + j;
+                let src = &mut col[row * ld..row * ld + g.hw_out()];
+                let dst = &mut planes[((c * s + py) * s + px) * plane..][..plane];
+                if oy0 == oy1 {
+                    continue;
+                }
+                if wp == wo {
+                    // One contiguous add per tap, as in `im2col_planes`; the
+                    // padded columns (scratch) are zeroed first so the wrapped
+                    // ones add nothing.
+                    zero_edge_columns(&mut src[oy0 * wo..oy1 * wo], wo, ox0, ox1);
+                    let (d0, d1, s0) = flat_span(oy0, oy1, da, db, wo, plane);
+                    add_run(
+                        &mut dst[s0..s0 + d1 - d0],
+                        &src[oy0 * wo + d0..oy0 * wo + d1],
+                    );
+                    continue;
+                }
+                for oy in oy0..oy1 {
+                    let a = (oy as isize + da) as usize;
+                    let b0 = (ox0 as isize + db) as usize;
+                    let d = &mut dst[a * wp + b0..a * wp + b0 + ox1 - ox0];
+                    add_run(d, &src[oy * wo + ox0..oy * wo + ox1]);
+                }
+            }
+        }
+    }
+}
+
+/// `d = s` for short runs (rows of 7 to 28 values): 8-lane moves and a
+/// tail shorter than 8, so no `memcpy` call per run.
+#[inline]
+fn copy_run(d: &mut [f32], s: &[f32]) {
+    let mut dc = d.chunks_exact_mut(8);
+    let mut sc = s.chunks_exact(8);
+    for (a, b) in (&mut dc).zip(&mut sc) {
+        let v: [f32; 8] = b.try_into().expect("8 lanes");
+        a.copy_from_slice(&v);
+    }
+    let (dt, st) = (dc.into_remainder(), sc.remainder());
+    let n = dt.len().min(st.len()) & 7;
+    for k in 0..n {
+        dt[k] = st[k];
+    }
+}
+
+/// `d += s` over a short run (8-lane adds, scalar tail).
+#[inline]
+fn add_run(d: &mut [f32], s: &[f32]) {
+    let mut dc = d.chunks_exact_mut(8);
+    let mut sc = s.chunks_exact(8);
+    for (a, b) in (&mut dc).zip(&mut sc) {
+        let v = f32x8::from(<[f32; 8]>::try_from(&*a).expect("8 lanes"))
+            + f32x8::from(<[f32; 8]>::try_from(b).expect("8 lanes"));
+        a.copy_from_slice(&v.to_array());
+    }
+    for (a, &b) in dc.into_remainder().iter_mut().zip(sc.remainder()) {
+        *a += b;
+    }
 }
 
 /// Column matrix of one image: `col[(c·kh + i)·kw + j, oy·wo + ox] =
-/// x[c, oy·s + i − pad, ox·s + j − pad]` (0 outside the image).
+/// x[c, oy·s + i − pad, ox·s + j − pad]` (0 outside the image). `phases`
+/// is scratch of at least `c·s²·⌈h/s⌉·⌈w/s⌉` elements (unused for stride 1).
 ///
 /// # Panics
-/// If `col` or `x` has the wrong length.
+/// If `col`, `x` or `phases` has the wrong length.
 #[track_caller]
-pub fn im2col(col: &mut [f32], x: &[f32], g: &Conv2dGeom) {
-    let hw = g.hw_out();
-    assert_eq!(col.len(), g.ck() * hw, "im2col: column buffer length");
+pub fn im2col(col: &mut [f32], x: &[f32], phases: &mut [f32], g: &Conv2dGeom) {
+    assert_eq!(
+        col.len(),
+        g.ck() * g.hw_out(),
+        "im2col: column buffer length"
+    );
     assert_eq!(x.len(), g.c * g.h * g.w, "im2col: image length");
-    for (row, dst) in col.chunks_exact_mut(hw).enumerate() {
-        let (c, i, j) = (row / (g.kh * g.kw), row / g.kw % g.kh, row % g.kw);
-        let (ox0, ox1) = valid_cols(j, g);
-        let img = &x[c * g.h * g.w..(c + 1) * g.h * g.w];
-        for (oy, d) in dst.chunks_exact_mut(g.wo).enumerate() {
-            let Some(iy) = input_row(oy, i, g) else {
-                d.fill(0.0);
-                continue;
-            };
-            let src = &img[iy * g.w..(iy + 1) * g.w];
-            d[..ox0].fill(0.0);
-            d[ox1..].fill(0.0);
-            if ox0 == ox1 {
-                continue;
-            }
-            let ix0 = ox0 * g.stride + j - g.pad;
-            if g.stride == 1 {
-                d[ox0..ox1].copy_from_slice(&src[ix0..ix0 + ox1 - ox0]);
-            } else {
-                for (k, v) in d[ox0..ox1].iter_mut().enumerate() {
-                    *v = src[ix0 + k * g.stride];
-                }
-            }
-        }
-    }
+    assert!(
+        phases.len() >= g.phase_len(),
+        "im2col: phase scratch length"
+    );
+    let planes = to_phases(phases, x, g);
+    im2col_planes(col, g.hw_out(), planes, g);
 }
 
 /// Adjoint of [`im2col`]: `dx[c, iy, ix] += col[...]` for every column entry
-/// that reads that pixel.
+/// that reads that pixel (`phases` as in [`im2col`]). `col` is scratch: its
+/// entries that read padding are zeroed.
 ///
 /// # Panics
-/// If `col` or `dx` has the wrong length.
+/// If `col`, `dx` or `phases` has the wrong length.
 #[track_caller]
-pub fn col2im_add(dx: &mut [f32], col: &[f32], g: &Conv2dGeom) {
-    let hw = g.hw_out();
-    assert_eq!(col.len(), g.ck() * hw, "col2im_add: column buffer length");
+pub fn col2im_add(dx: &mut [f32], col: &mut [f32], phases: &mut [f32], g: &Conv2dGeom) {
+    assert_eq!(
+        col.len(),
+        g.ck() * g.hw_out(),
+        "col2im_add: column buffer length"
+    );
     assert_eq!(dx.len(), g.c * g.h * g.w, "col2im_add: image length");
-    for (row, src) in col.chunks_exact(hw).enumerate() {
-        let (c, i, j) = (row / (g.kh * g.kw), row / g.kw % g.kh, row % g.kw);
-        let (ox0, ox1) = valid_cols(j, g);
-        if ox0 == ox1 {
-            continue;
+    assert!(
+        phases.len() >= g.phase_len(),
+        "col2im_add: phase scratch length"
+    );
+    col2im_into(dx, col, g.hw_out(), phases, g, false);
+}
+
+/// [`col2im_add`] with a row stride `ld`; `overwrite` writes `dx` instead.
+fn col2im_into(
+    dx: &mut [f32],
+    col: &mut [f32],
+    ld: usize,
+    phases: &mut [f32],
+    g: &Conv2dGeom,
+    overwrite: bool,
+) {
+    if g.stride == 1 {
+        if overwrite {
+            dx.fill(0.0);
         }
-        let img = &mut dx[c * g.h * g.w..(c + 1) * g.h * g.w];
-        for (oy, s) in src.chunks_exact(g.wo).enumerate() {
-            let Some(iy) = input_row(oy, i, g) else {
-                continue;
-            };
-            let d = &mut img[iy * g.w..(iy + 1) * g.w];
-            let ix0 = ox0 * g.stride + j - g.pad;
-            if g.stride == 1 {
-                for (a, b) in d[ix0..ix0 + ox1 - ox0].iter_mut().zip(&s[ox0..ox1]) {
-                    *a += b;
-                }
-            } else {
-                for (k, b) in s[ox0..ox1].iter().enumerate() {
-                    d[ix0 + k * g.stride] += b;
-                }
-            }
-        }
+        col2im_planes_add(dx, col, ld, g);
+        return;
     }
+    let planes = &mut phases[..g.phase_len()];
+    planes.fill(0.0);
+    col2im_planes_add(planes, col, ld, g);
+    from_phases_add(dx, planes, g, overwrite);
 }
 
 #[track_caller]
@@ -273,8 +523,9 @@ pub fn conv2d_forward(
                 let cols: &[f32] = if g.pointwise() {
                     xi
                 } else {
-                    im2col(col, xi, g);
-                    col
+                    let (c, ph) = col.split_at_mut(g.ck() * g.hw_out());
+                    im2col(c, xi, ph, g);
+                    c
                 };
                 let acc = match bias {
                     Some(b) => {
@@ -291,8 +542,9 @@ pub fn conv2d_forward(
         });
 }
 
-/// Gradients of a convolution, accumulated: `dx += ∂L/∂x`, `dw += ∂L/∂w`
-/// (either may be skipped), from `dy` `[n, o, ho, wo]`.
+/// Gradients of a convolution: `dx (+)= ∂L/∂x` (written or added as its
+/// [`Acc`] says), `dw += ∂L/∂w` (either may be skipped), from `dy`
+/// `[n, o, ho, wo]`.
 ///
 /// `scratch` needs [`Conv2dGeom::scratch_len`] and `partials`
 /// [`Conv2dGeom::partials_len`] elements (contents ignored). The weight
@@ -303,7 +555,7 @@ pub fn conv2d_forward(
 #[allow(clippy::too_many_arguments)]
 #[track_caller]
 pub fn conv2d_backward(
-    dx: Option<&mut [f32]>,
+    dx: Option<(&mut [f32], Acc)>,
     dw: Option<&mut [f32]>,
     dy: &[f32],
     x: &[f32],
@@ -313,7 +565,7 @@ pub fn conv2d_backward(
     partials: &mut [f32],
 ) {
     check_lengths(g, x.len(), w.len(), dy.len(), scratch.len());
-    if let Some(d) = &dx {
+    if let Some((d, _)) = &dx {
         assert_eq!(d.len(), x.len(), "conv2d backward: dx length for {g:?}");
     }
     if let Some(d) = &dw {
@@ -331,7 +583,8 @@ pub fn conv2d_backward(
     let (cl, in_img, out_img, wlen) = (g.chunk_len(), g.c * g.h * g.w, g.o * g.hw_out(), w.len());
     let want_dw = dw.is_some();
     // One job per chunk; built sequentially (at most MAX_CHUNKS entries).
-    let mut dx_chunks = dx.map(|d| d.chunks_mut(cl * in_img));
+    let dx_acc = dx.as_ref().map_or(Acc::Add, |d| d.1);
+    let mut dx_chunks = dx.map(|d| d.0.chunks_mut(cl * in_img));
     let mut part_chunks = partials[..if want_dw { g.partials_len() } else { 0 }].chunks_mut(wlen);
     let jobs: Vec<_> = dy
         .chunks(cl * out_img)
@@ -345,8 +598,9 @@ pub fn conv2d_backward(
             (dy, x, col, dxc, part)
         })
         .collect();
-    jobs.into_par_iter()
-        .for_each(|(dy, x, col, dxc, part)| backward_chunk(dy, x, w, col, dxc, part, g));
+    jobs.into_par_iter().for_each(|(dy, x, col, dxc, part)| {
+        backward_chunk(dy, x, w, col, dxc.map(|d| (d, dx_acc)), part, g)
+    });
     if let Some(dw) = dw {
         for p in partials[..g.partials_len()].chunks_exact(wlen) {
             for (a, b) in dw.iter_mut().zip(p) {
@@ -357,13 +611,13 @@ pub fn conv2d_backward(
 }
 
 /// One batch chunk of [`conv2d_backward`]: `part` is overwritten with this
-/// chunk's weight gradient, `dx` accumulated.
+/// chunk's weight gradient, `dx` written or accumulated.
 fn backward_chunk(
     dy: &[f32],
     x: &[f32],
     w: &[f32],
     col: &mut [f32],
-    mut dx: Option<&mut [f32]>,
+    mut dx: Option<(&mut [f32], Acc)>,
     mut part: Option<&mut [f32]>,
     g: &Conv2dGeom,
 ) {
@@ -379,20 +633,22 @@ fn backward_chunk(
             let cols: &[f32] = if g.pointwise() {
                 xi
             } else {
-                im2col(col, xi, g);
-                col
+                let (c, ph) = col.split_at_mut(ck * hw);
+                im2col(c, xi, ph, g);
+                c
             };
             // dW [o, ck] += dY[n] [o, hw] · colᵀ [hw, ck]
             gemm(p, Acc::Add, dyi, false, cols, true, o, hw, ck, 1.0, seq);
         }
-        if let Some(dx) = dx.as_deref_mut() {
+        if let Some((dx, acc)) = dx.as_mut() {
             let dxi = &mut dx[i * in_img..(i + 1) * in_img];
             // dcol [ck, hw] = Wᵀ [ck, o] · dY[n] [o, hw]
             if g.pointwise() {
-                gemm(dxi, Acc::Add, w, true, dyi, false, ck, o, hw, 1.0, seq);
+                gemm(dxi, *acc, w, true, dyi, false, ck, o, hw, 1.0, seq);
             } else {
-                gemm(col, Acc::Replace, w, true, dyi, false, ck, o, hw, 1.0, seq);
-                col2im_add(dxi, col, g);
+                let (c, ph) = col.split_at_mut(ck * hw);
+                gemm(c, Acc::Replace, w, true, dyi, false, ck, o, hw, 1.0, seq);
+                col2im_into(dxi, c, hw, ph, g, *acc == Acc::Replace);
             }
         }
     }
@@ -487,7 +743,7 @@ mod tests {
         let mut scratch = vec![f32::NAN; g.scratch_len()];
         let mut partials = vec![f32::NAN; g.partials_len()];
         conv2d_backward(
-            Some(&mut dx),
+            Some((&mut dx, Acc::Add)),
             Some(&mut dw),
             dy,
             x,
@@ -543,6 +799,33 @@ mod tests {
                 (lhs - rhs).abs() < 1e-4 * (1.0 + rhs.abs()),
                 "case {k} dw: {lhs} vs {rhs}"
             );
+        }
+    }
+
+    /// `Acc::Replace` writes every input-gradient element (the slot may hold
+    /// garbage) and equals accumulating into zeros.
+    #[test]
+    fn replace_mode_overwrites_the_input_gradient() {
+        for (k, (xs, ws, s, p)) in CASES.into_iter().enumerate() {
+            let g = Conv2dGeom::new(&xs, &ws, s, p);
+            let x = rnd(xs.iter().product(), 90 + k as u64);
+            let w = rnd(ws.iter().product(), 100 + k as u64);
+            let dy = rnd(g.n * g.o * g.hw_out(), 110 + k as u64);
+            let (want, _) = backward(&dy, &x, &w, &g);
+            let mut dx = vec![f32::NAN; x.len()];
+            let mut scratch = vec![f32::NAN; g.scratch_len()];
+            let mut partials = vec![f32::NAN; g.partials_len()];
+            conv2d_backward(
+                Some((&mut dx, Acc::Replace)),
+                None,
+                &dy,
+                &x,
+                &w,
+                &g,
+                &mut scratch,
+                &mut partials,
+            );
+            assert_eq!(dx, want, "case {k}");
         }
     }
 

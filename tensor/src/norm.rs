@@ -21,6 +21,7 @@
 //! To add a kernel: same `[n, c, s]` view, destination first, a unit test
 //! against a plain loop at the bottom.
 
+use crate::matmul::Acc;
 use crate::par::ELEMENTWISE_MIN;
 use rayon::prelude::*;
 use wide::{f32x8, CmpGt};
@@ -289,8 +290,9 @@ pub struct BnGradCoef<'a> {
     pub center: &'a [f32],
 }
 
-/// `dx += a[c]·dy' + b[c]·(x − center[c]) + d[c]` over `[n, c, s]`, with
-/// `dy'` masked by the ReLU output `mask > 0` when given.
+/// `dx (+)= a[c]·dy' + b[c]·(x − center[c]) + d[c]` over `[n, c, s]`, with
+/// `dy'` masked by the ReLU output `mask > 0` when given; `acc` says whether
+/// `dx` is overwritten (its old contents unread) or added to.
 ///
 /// # Panics
 /// If the lengths disagree.
@@ -302,11 +304,13 @@ pub fn bn_input_grad(
     x: &[f32],
     mask: Option<&[f32]>,
     k: BnGradCoef<'_>,
+    acc: Acc,
     n: usize,
     c: usize,
     s: usize,
 ) {
     let len = n * c * s;
+    let add = acc == Acc::Add;
     check_len("bn_input_grad: dx", dx.len(), len);
     check_len("bn_input_grad: dy", dy.len(), len);
     check_len("bn_input_grad: x", x.len(), len);
@@ -328,7 +332,8 @@ pub fn bn_input_grad(
                 } else {
                     dyi[ch]
                 };
-                dxi[ch] += k.a[ch] * g + k.b[ch] * (xi[ch] - k.center[ch]) + k.d[ch];
+                let v = k.a[ch] * g + k.b[ch] * (xi[ch] - k.center[ch]) + k.d[ch];
+                dxi[ch] = if add { dxi[ch] + v } else { v };
             }
             return;
         }
@@ -336,7 +341,7 @@ pub fn bn_input_grad(
             let r = ch * s..(ch + 1) * s;
             let m = mi.map(|m| &m[r.clone()]);
             let coef = [k.a[ch], k.b[ch], k.d[ch], k.center[ch]];
-            input_grad_run(&mut dxi[r.clone()], &dyi[r.clone()], &xi[r], m, coef);
+            input_grad_run(&mut dxi[r.clone()], &dyi[r.clone()], &xi[r], m, coef, add);
         }
     };
     if len >= ELEMENTWISE_MIN && n > 1 {
@@ -346,7 +351,14 @@ pub fn bn_input_grad(
     }
 }
 
-fn input_grad_run(dx: &mut [f32], dy: &[f32], x: &[f32], mask: Option<&[f32]>, k: [f32; 4]) {
+fn input_grad_run(
+    dx: &mut [f32],
+    dy: &[f32],
+    x: &[f32],
+    mask: Option<&[f32]>,
+    k: [f32; 4],
+    add: bool,
+) {
     let [a, b, d, m] = k;
     let (av, bv, dv, mv) = (
         f32x8::splat(a),
@@ -361,7 +373,10 @@ fn input_grad_run(dx: &mut [f32], dy: &[f32], x: &[f32], mask: Option<&[f32]>, k
         if let Some(y) = mask {
             g = lanes(&y[i..i + 8]).cmp_gt(f32x8::ZERO) & g;
         }
-        let v = lanes(&dx[i..i + 8]) + g.mul_add(av, bv.mul_add(lanes(&x[i..i + 8]) - mv, dv));
+        let mut v = g.mul_add(av, bv.mul_add(lanes(&x[i..i + 8]) - mv, dv));
+        if add {
+            v += lanes(&dx[i..i + 8]);
+        }
         dx[i..i + 8].copy_from_slice(&v.to_array());
     }
     for i in body..dx.len() {
@@ -369,7 +384,8 @@ fn input_grad_run(dx: &mut [f32], dy: &[f32], x: &[f32], mask: Option<&[f32]>, k
             Some(y) if y[i] <= 0.0 => 0.0,
             _ => dy[i],
         };
-        dx[i] += g.mul_add(a, b.mul_add(x[i] - m, d));
+        let v = g.mul_add(a, b.mul_add(x[i] - m, d));
+        dx[i] = if add { dx[i] + v } else { v };
     }
 }
 
@@ -535,7 +551,13 @@ mod tests {
                     center: &m,
                 };
                 let mask = relu.then_some(&y[..]);
-                bn_input_grad(&mut dx, &dy, &x, mask, k, n, c, s);
+                bn_input_grad(&mut dx, &dy, &x, mask, k, Acc::Add, n, c, s);
+                // Replace ignores the old contents and drops the 0.5.
+                let mut fresh = vec![f32::NAN; len];
+                bn_input_grad(&mut fresh, &dy, &x, mask, k, Acc::Replace, n, c, s);
+                for (f, d) in fresh.iter().zip(&dx) {
+                    assert!((f + 0.5 - d).abs() < 1e-5, "replace {f} vs add {d}");
+                }
                 let (mut s1, mut s2) = (vec![0.0; c], vec![0.0; c]);
                 bn_grad_sums(&mut s1, &mut s2, &dy, &x, mask, &m, n, c, s);
                 let (mut w1, mut w2) = (vec![0f64; c], vec![0f64; c]);

@@ -117,7 +117,7 @@ fn backward_conv2d(
     let mut dw = need_w.then(|| ctx.alloc_zeroed(wv.shape()));
     let mut scratch = ctx.alloc(&[g.scratch_len()]);
     let mut partials = ctx.alloc(&[if need_w { g.partials_len() } else { 0 }]);
-    let dx = if need_x { ctx.grad_mut(x) } else { None };
+    let dx = if need_x { ctx.grad_slot(x) } else { None };
     conv2d_backward(
         dx,
         dw.as_mut().map(|t| t.data_mut()),

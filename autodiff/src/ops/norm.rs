@@ -322,14 +322,14 @@ fn backward_batch_norm(
             (vec![0.0; c], vec![0.0; c])
         }
     };
-    if let Some(dx) = ctx.grad_mut(x) {
+    if let Some((dx, acc)) = ctx.grad_slot(x) {
         let coef = BnGradCoef {
             a: &k,
             b: &b,
             d: &d,
             center: &mean,
         };
-        bn_input_grad(dx, dy.data(), xv.data(), mask, coef, n, c, s);
+        bn_input_grad(dx, dy.data(), xv.data(), mask, coef, acc, n, c, s);
     }
 }
 
