@@ -298,7 +298,7 @@ fn im2col_planes(col: &mut [f32], ld: usize, planes: &[f32], g: &Conv2dGeom) {
                     d[..ox0].fill(0.0);
                     d[ox1..].fill(0.0);
                     let b0 = (ox0 as isize + db) as usize;
-                    copy_run(&mut d[ox0..ox1], &r[b0..b0 + ox1 - ox0]);
+                    d[ox0..ox1].copy_from_slice(&r[b0..b0 + ox1 - ox0]);
                 }
             }
         }
@@ -375,23 +375,6 @@ fn col2im_planes_add(planes: &mut [f32], col: &mut [f32], ld: usize, g: &Conv2dG
                 }
             }
         }
-    }
-}
-
-/// `d = s` for short runs (rows of 7 to 28 values): 8-lane moves and a
-/// tail shorter than 8, so no `memcpy` call per run.
-#[inline]
-fn copy_run(d: &mut [f32], s: &[f32]) {
-    let mut dc = d.chunks_exact_mut(8);
-    let mut sc = s.chunks_exact(8);
-    for (a, b) in (&mut dc).zip(&mut sc) {
-        let v: [f32; 8] = b.try_into().expect("8 lanes");
-        a.copy_from_slice(&v);
-    }
-    let (dt, st) = (dc.into_remainder(), sc.remainder());
-    let n = dt.len().min(st.len()) & 7;
-    for k in 0..n {
-        dt[k] = st[k];
     }
 }
 
