@@ -169,6 +169,8 @@ pub fn run(args: RgArgs) -> Result<()> {
             log.record(&k, v);
         }
         log.record("time/epoch_s", t0.elapsed().as_secs_f64());
+        log.record("time/rg_update_ms", tr.ms_per_batch());
+        log.record("time/rg_val_batch_ms", va.ms_per_batch());
         log.dump(epoch as u64)?;
         let al = |s: &crate::rg::PassStats| {
             s.alignment
@@ -179,11 +181,13 @@ pub fn run(args: RgArgs) -> Result<()> {
                 .join(", ")
         };
         println!(
-            "epoch {epoch}: train acc {:.3} (loss {:.4}, len {:.2}) | val acc {:.3} (len {:.2}) | \
-             val alignment %: {} [{:.1}s]",
+            "epoch {epoch}: train acc {:.3} (loss {:.4}, len {:.2}, {} updates, {:.0} ms/update) | \
+             val acc {:.3} (len {:.2}) | val alignment %: {} [{:.1}s]",
             tr.accuracy(),
             tr.loss / tr.batches.max(1) as f64,
             tr.mean_length(),
+            tr.batches,
+            tr.ms_per_batch(),
             va.accuracy(),
             va.mean_length(),
             al(&va),

@@ -49,6 +49,8 @@ pub struct PassStats {
     pub lengths: [usize; GOAL_LEN],
     pub entropy: [f64; GOAL_LEN],
     pub alignment: Alignment,
+    /// Wall time of the pass's batches (assembly, forward, backward, step), seconds.
+    pub seconds: f64,
 }
 
 impl PassStats {
@@ -73,6 +75,11 @@ impl PassStats {
         } else {
             s as f64 / n as f64
         }
+    }
+
+    /// Mean wall time of one batch (for a training pass: one RG update), milliseconds.
+    pub fn ms_per_batch(&self) -> f64 {
+        1e3 * self.mean(self.seconds)
     }
 
     fn mean(&self, v: f64) -> f64 {
@@ -373,8 +380,10 @@ impl RgModel {
             }
             // the lazy gate reads the running accuracy of this epoch so far
             let lazy_on = train && stats.accuracy() > self.cfg.lazy_gate_acc;
+            let t0 = std::time::Instant::now();
             let b = self.assemble(data, split, chunk, rng);
             self.batch(data, tok, &b, train, lazy_on, &mut stats, rng);
+            stats.seconds += t0.elapsed().as_secs_f64();
         }
         stats
     }
