@@ -289,3 +289,38 @@ fn future_k_copies_end_at_distinct_cuts() {
     }
     assert!(n > 0);
 }
+
+#[test]
+fn higher_pp_negatives_go_to_the_training_side() {
+    let cfg = smoke_cfg(
+        AgentKind::HigherPlusPlus,
+        &["her.n_neg=3", "her.sup_train_capacity=4000"],
+    );
+    assert_eq!(cfg.her.n_neg, 3);
+    let (mut hs, online) = hindsight(&cfg);
+    let mut rec = hindsight(&cfg).0;
+    let eps = episodes(&cfg, &mut rec, 60, 11);
+    let mut want_neg = 0;
+    let mut successes = 0;
+    for e in &eps {
+        for p in &e.picked {
+            hs.record_step(0, &[0u8; ether::env::view::VIEW_BYTES], *p);
+        }
+        hs.end_of_episode(0, &e.ep, &e.fin, e.success, e.outcome, &online);
+        if e.success {
+            successes += 1;
+            want_neg += 3.min(e.ep.len());
+        }
+    }
+    assert!(successes > 0, "no success in 60 random episodes");
+    let eos = [0u32; GOAL_LEN];
+    let neg = (0..hs.dsup.train_len())
+        .filter(|&i| hs.dsup.train_item(i).goal == eos)
+        .count();
+    assert_eq!(neg, want_neg);
+    assert!(
+        hs.dsup.val().iter().all(|it| it.goal != eos),
+        "a negative in validation"
+    );
+    assert_eq!(hs.dsup.len(), successes + want_neg);
+}
