@@ -25,7 +25,7 @@
 //!
 //! To add a hook, add a method here and call it at the matching comment in
 //! `r2d2/train.rs`; to add state, add it to [`HerState`] (JSON) or to
-//! `her.bin` in [`Hindsight::save`] / [`Hindsight::load`].
+//! `her.bin` in [`Hindsight::save`] / [`Hindsight::load`] (and bump `HER_MAGIC`).
 
 use super::config::{AgentKind, Gate, HerConfig, Predicate, Strategy};
 use super::dsup::{SupData, SupItem, SupParts};
@@ -403,6 +403,8 @@ impl Hindsight {
             for (t, s) in all.iter().enumerate() {
                 d.push_bytes(s, goal, info[t].view);
             }
+            // one episode id per episode (the object-centric game pairs frames of one episode)
+            d.end_episode();
         }
         if success {
             self.dsup.add_positive(SupItem {
@@ -818,6 +820,11 @@ impl Hindsight {
                     o.extend_from_slice(v);
                 }
                 put_u64(&mut o, head as u64);
+                let (ids, next) = d.episode_ids();
+                for &e in ids {
+                    put_u64(&mut o, e);
+                }
+                put_u64(&mut o, next);
             }
         }
         put_u64(&mut o, self.steps.len() as u64);
@@ -931,6 +938,9 @@ impl Hindsight {
             }
             let head = r.u64()? as usize;
             d.restore(obs, goals, views, head);
+            let ids = (0..n).map(|_| r.u64()).collect::<Result<Vec<_>>>()?;
+            let next = r.u64()?;
+            d.restore_episodes(ids, next);
         }
         let na = r.count(8)?;
         if na != self.steps.len() {
@@ -959,7 +969,7 @@ impl Hindsight {
 }
 
 /// Tag and version of `her.bin`.
-const HER_MAGIC: &[u8; 8] = b"HERSNAP1";
+const HER_MAGIC: &[u8; 8] = b"HERSNAP2";
 
 fn put_goal(o: &mut Vec<u8>, g: &[u32; GOAL_LEN]) {
     o.extend(g.iter().map(|&w| w as u8));
