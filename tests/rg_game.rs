@@ -8,7 +8,8 @@ use ether::env::tokenizer::{Tokenizer, EOS, GOAL_LEN, VOCAB};
 use ether::env::view::VIEW_BYTES;
 use ether::rg::augment::{augment, blur_plane, gaussian_kernel};
 use ether::rg::losses::{
-    cooccurrence_loss, cooccurrence_targets, lazy_loss, supervised_accuracy, supervised_loss,
+    cooccurrence_loss, cooccurrence_targets, impatient_hinge, lazy_loss, supervised_accuracy,
+    supervised_loss,
 };
 use ether::rg::metrics::{
     decisions, length_histogram, message_length, position_entropy, Alignment,
@@ -461,4 +462,33 @@ fn object_centric_game_shows_the_listener_another_frame_of_the_episode() {
     let st = m.pass(&data, &tok, Split::Train, &mut rng);
     assert_eq!(st.games, 24);
     assert!(st.loss.is_finite());
+}
+
+#[test]
+fn impatient_hinge_by_hand() {
+    // B = 2 games, L = 2 positions, 3 candidates (the last one may be ν)
+    let s: [[[f64; 3]; 2]; 2] = [
+        [[0.5, 2.0, 1.5], [3.0, 0.0, -1.0]],
+        [[0.0, 0.0, 0.0], [1.0, -2.0, 0.2]],
+    ];
+    let target = [1usize, 2];
+    let mut want = 0.0f64;
+    for (b, game) in s.iter().enumerate() {
+        for row in game {
+            let st = row[target[b]];
+            let h: f64 = (0..3)
+                .filter(|&j| j != target[b])
+                .map(|j| (1.0 - st + row[j]).max(0.0))
+                .sum();
+            want += h / 2.0; // mean over the positions
+        }
+    }
+    want /= 2.0; // batch mean
+    let flat: Vec<f32> = s.iter().flatten().flatten().map(|&v| v as f32).collect();
+    let mut t = Tape::new();
+    let x = t.input(Tensor::from_vec(&[2, 2, 3], flat));
+    let l = impatient_hinge(&mut t, x, &target);
+    // by hand: game 0: (0.5 + 4)/2 = 2.25; game 1: (2 + 1.8)/2 = 1.9
+    assert!((want - (2.25 + 1.9) / 2.0).abs() < 1e-12);
+    assert!((t.value(l).item() as f64 - want).abs() < 1e-6);
 }
