@@ -3,7 +3,8 @@
 //! agent's own keys, a checkpoint with the hindsight state, and `--resume`
 //! continuing the run; for ETHER+ the resumed run's metrics equal an
 //! uninterrupted run's (exact resume of D_sup, D_RG, generator, optimisers,
-//! gate state and RNGs); bad agent arguments name the problem.
+//! gate state and RNGs), also after a SIGKILL at varying moments; bad agent
+//! arguments name the problem.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -106,6 +107,43 @@ fn ether_plus_resume_is_exact() {
         got, want,
         "resumed ETHER+ run differs from the uninterrupted one"
     );
+
+    // SIGKILL at varying moments after the first checkpoint, then resume.
+    let cfg = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/smoke.toml");
+    let mut interrupted = 0;
+    for (k, delay_ms) in [5u64, 60, 400].into_iter().enumerate() {
+        let d = tmp(&format!("killed{k}"));
+        let mut child = ether()
+            .args([
+                "train", "--agent", "ether+", "--quiet", "--budget", "720", "--config",
+            ])
+            .arg(&cfg)
+            .arg("--out")
+            .arg(&d)
+            .spawn()
+            .unwrap();
+        let state = d.join("checkpoint/state.json");
+        let t0 = std::time::Instant::now();
+        while !state.exists() && t0.elapsed().as_secs() < 120 {
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(delay_ms));
+        child.kill().unwrap();
+        let finished = child.wait().unwrap().success();
+        eprintln!("ether+ sigkill {delay_ms} ms after the first checkpoint: finished before the kill: {finished}");
+        if !finished {
+            interrupted += 1;
+            let o = ether()
+                .args(["train", "--quiet", "--resume"])
+                .arg(&d)
+                .output()
+                .unwrap();
+            assert!(o.status.success(), "{}", stderr(&o));
+        }
+        let got = std::fs::read_to_string(d.join("metrics.jsonl")).unwrap();
+        assert_eq!(got, want, "kill after {delay_ms} ms (finished: {finished})");
+    }
+    assert!(interrupted > 0, "every run finished before its kill");
 }
 
 #[test]
