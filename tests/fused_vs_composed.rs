@@ -355,7 +355,17 @@ fn gumbel_st_matches_composed_soft_path() {
 /// one full SIMD vector and a tail.
 #[test]
 fn lstm_seq_matches_composed_steps_with_resets() {
-    let (b, i, h, steps) = (3, 5, 12, 4);
+    lstm_seq_case("lstm_seq", 3, 5, 12, 4);
+}
+
+/// At B = 8, H = 128 the step GEMMs are big enough to be cut into per-thread
+/// pieces (with 2 rayon threads), so that path is checked end to end too.
+#[test]
+fn lstm_seq_matches_composed_at_a_split_size() {
+    lstm_seq_case("lstm_seq split", 8, 16, 128, 4);
+}
+
+fn lstm_seq_case(what: &str, b: usize, i: usize, h: usize, steps: usize) {
     let mut p = Params::new();
     let ids = [
         p.add("seq.w_ih", rnd(&[4 * h, i], -0.6, 0.6, 61)),
@@ -370,7 +380,7 @@ fn lstm_seq_matches_composed_steps_with_resets() {
     ];
     let mut keep = vec![1.0f32; steps * b];
     keep[b + 1] = 0.0; // row 1 resets before step 1
-    keep[3 * b] = 0.0; // row 0 resets before step 3
+    keep[(steps - 1) * b] = 0.0; // row 0 resets before the last step
     let keep2 = keep.clone();
     let fused = move |t: &mut Tape, p: &Params, v: &[Var]| {
         let [wi, wh, bi, bh] = ids.map(|id| t.param(p, id));
@@ -395,7 +405,7 @@ fn lstm_seq_matches_composed_steps_with_resets() {
         let all = t.concat(&hs, 0);
         vec![all, hh, c]
     };
-    compare("lstm_seq", &p, &inputs, fused, composed);
+    compare(what, &p, &inputs, fused, composed);
 }
 
 /// The whole-sequence GRU (`gru_seq`) against the composed per-step cell.

@@ -333,6 +333,10 @@ pub struct SeqDims {
 
 const L: usize = 8;
 
+/// Size (in `[B, H]` blocks) of the backward kernels' `partials` scratch:
+/// the most pieces a step's state-gradient GEMM is cut into.
+pub const SEQ_PIECES_MAX: usize = 4;
+
 /// Lanes `j..j+n` of `s` (n ≤ 8), zero-padded: tails run the same SIMD code
 /// as full vectors, so a tiny test shape checks the fast path too.
 #[inline(always)]
@@ -405,6 +409,132 @@ fn check_seq(op: &str, d: SeqDims, bufs: &[(&str, usize, usize)]) {
     }
 }
 
+/// `dst[r, j] += src[j, r]` for `dst` `[rows, cols]`, `src` `[cols, rows]`,
+/// in column blocks so the strided reads of `src` stay in L1.
+fn add_transposed(dst: &mut [f32], src: &[f32], rows: usize, cols: usize) {
+    const BLOCK: usize = 64;
+    for j0 in (0..cols).step_by(BLOCK) {
+        let j1 = (j0 + BLOCK).min(cols);
+        for (r, row) in dst.chunks_exact_mut(cols).enumerate() {
+            for (j, d) in (j0..j1).zip(&mut row[j0..j1]) {
+                *d += src[j * rows + r];
+            }
+        }
+    }
+}
+
+/// How many pieces a recurrent GEMM is cut into: one per thread when faer
+/// would go parallel. The pieces run as sequential GEMMs under one rayon
+/// join, instead of faer's parallel GEMM with its several barriers per call
+/// (a step's GEMM is only ~0.5 GFLOP, so those barriers showed in profiles).
+fn pieces(par: faer::Par, g: usize) -> usize {
+    match par {
+        faer::Par::Seq => 1,
+        _ => crate::par::threads().min(SEQ_PIECES_MAX).min(g / L).max(1),
+    }
+}
+
+/// The recurrent product of one step, `dst[B, G] += hp[B, H] · W_hhᵀ`
+/// (`w_hh` `[G, H]`). It is computed as `(W_hh · hpᵀ)` `[G, B]` into
+/// `scratch`, then added transposed: faer runs this orientation about 1.4×
+/// faster at B = 64, H = 1024 (measured), and its G rows split into
+/// contiguous blocks of W_hh and `scratch`, one per thread.
+#[allow(clippy::too_many_arguments)]
+fn recurrent_gemm(
+    dst: &mut [f32],
+    scratch: &mut [f32],
+    hp: &[f32],
+    w_hh: &[f32],
+    b: usize,
+    h: usize,
+    g: usize,
+    par: faer::Par,
+) {
+    let parts = pieces(par, g);
+    let rows = g.div_ceil(parts);
+    scratch
+        .par_chunks_mut(rows * b)
+        .zip(w_hh.par_chunks(rows * h))
+        .for_each(|(s, w)| {
+            let gr = s.len() / b;
+            crate::matmul::gemm(
+                s,
+                crate::matmul::Acc::Replace,
+                w,
+                false,
+                hp,
+                true,
+                gr,
+                h,
+                b,
+                1.0,
+                faer::Par::Seq,
+            );
+        });
+    add_transposed(dst, scratch, b, g);
+}
+
+/// The state gradient of one step, `dst[B, H] (+)= dpre[B, G] · W_hh[G, H]`.
+/// Cut along G into one piece per thread: piece p writes its partial product
+/// into `partials[p]` (`[pieces, B, H]` scratch), then the partials are added
+/// into `dst` in piece order (a fixed combination for a fixed thread count).
+#[allow(clippy::too_many_arguments)]
+fn state_grad_gemm(
+    dst: &mut [f32],
+    acc: crate::matmul::Acc,
+    partials: &mut [f32],
+    dpre: &[f32],
+    w_hh: &[f32],
+    b: usize,
+    g: usize,
+    h: usize,
+    par: faer::Par,
+) {
+    let parts = pieces(par, g);
+    if parts == 1 {
+        crate::matmul::gemm(
+            dst,
+            acc,
+            dpre,
+            false,
+            w_hh,
+            false,
+            b,
+            g,
+            h,
+            1.0,
+            faer::Par::Seq,
+        );
+        return;
+    }
+    let cols = g.div_ceil(parts);
+    partials[..parts * b * h]
+        .par_chunks_mut(b * h)
+        .enumerate()
+        .for_each(|(p, out)| {
+            let k0 = p * cols;
+            let k1 = (k0 + cols).min(g);
+            // dpre[:, k0..k1] is a strided view (row stride G), W_hh[k0..k1, :] contiguous.
+            let lhs = faer::mat::MatRef::from_row_major_slice_with_stride(
+                &dpre[k0..(b - 1) * g + k1],
+                b,
+                k1 - k0,
+                g,
+            );
+            let rhs = faer::mat::MatRef::from_row_major_slice(&w_hh[k0 * h..k1 * h], k1 - k0, h);
+            let out = faer::mat::MatMut::from_row_major_slice_mut(out, b, h);
+            faer::linalg::matmul::matmul(out, faer::Accum::Replace, lhs, rhs, 1.0, faer::Par::Seq);
+        });
+    if acc == crate::matmul::Acc::Replace {
+        dst.copy_from_slice(&partials[..b * h]);
+    } else {
+        crate::elementwise::add_assign(dst, &partials[..b * h]);
+    }
+    for p in 1..parts {
+        crate::elementwise::add_assign(dst, &partials[p * b * h..(p + 1) * b * h]);
+    }
+}
+
 /// `dst[j] += Σ_r src[r, j]` over the rows of `src` `[rows, cols]`, each
 /// column summed in row order (parallel over column blocks: exact for any split).
 pub fn col_sums_add(dst: &mut [f32], src: &[f32], cols: usize) {
@@ -439,6 +569,7 @@ pub fn col_sums_add(dst: &mut [f32], src: &[f32], cols: usize) {
 /// (0 resets row b's state to zero before step t, 1 keeps it).
 /// Outputs: `hs`, `cs` `[T·B, H]` (h_t, c_t), `act` `[T·B, 4H]` (σ(i), σ(f),
 /// tanh(g), σ(o)), `hprev` `[T·B, H]` (keep ⊙ h_{t−1}, the GEMM's left operand).
+/// `scratch` `[B, 4H]` is scratch.
 ///
 /// # Panics
 /// If a buffer length disagrees with the dims.
@@ -449,6 +580,7 @@ pub fn lstm_seq_fwd(
     cs: &mut [f32],
     act: &mut [f32],
     hprev: &mut [f32],
+    scratch: &mut [f32],
     gi: &[f32],
     w_hh: &[f32],
     b_hh: Option<&[f32]>,
@@ -471,6 +603,7 @@ pub fn lstm_seq_fwd(
             ("cs", cs.len(), rows * h),
             ("act", act.len(), rows * g),
             ("hprev", hprev.len(), rows * h),
+            ("scratch", scratch.len(), b * g),
             ("gi", gi.len(), rows * g),
             ("w_hh", w_hh.len(), g * h),
             ("b_hh", b_hh.map_or(g, <[f32]>::len), g),
@@ -508,19 +641,7 @@ pub fn lstm_seq_fwd(
             }
         }
         let a_t = &mut act[t * b * g..(t + 1) * b * g];
-        crate::matmul::gemm(
-            a_t,
-            crate::matmul::Acc::Add,
-            hp,
-            false,
-            w_hh,
-            true,
-            b,
-            h,
-            g,
-            1.0,
-            par,
-        );
+        recurrent_gemm(a_t, scratch, hp, w_hh, b, h, g, par);
         for_rows(
             b,
             g,
@@ -557,7 +678,8 @@ pub fn lstm_seq_fwd(
 ///
 /// Writes (replace) `dgates` `[T·B, 4H]` = ∂L/∂(pre-activations) (which is
 /// ∂L/∂gi, and ∂L/∂b_hh / ∂L/∂W_hh after [`col_sums_add`] / one GEMM with
-/// `hprev`), `dh0`, `dc0` `[B, H]`. `carry` `[B, H]` is scratch.
+/// `hprev`), `dh0`, `dc0` `[B, H]`. `carry` `[B, H]` and `partials`
+/// `[`[`SEQ_PIECES_MAX`]`·B, H]` are scratch.
 /// Per step: `dc = dc⁺ + dh·o·(1−tanh²c)`, `dpre_o = dh·tanh c·o(1−o)`,
 /// `dpre_i = dc·g·i(1−i)`, `dpre_f = dc·c_{t−1}·f(1−f)`, `dpre_g = dc·i(1−g²)`;
 /// `dc⁺ ← keep·dc·f`, `dh⁺ ← keep·dpre·W_hh`.
@@ -568,6 +690,7 @@ pub fn lstm_seq_bwd(
     dh0: &mut [f32],
     dc0: &mut [f32],
     carry: &mut [f32],
+    partials: &mut [f32],
     ghs: Option<&[f32]>,
     gc_last: Option<&[f32]>,
     act: &[f32],
@@ -591,6 +714,7 @@ pub fn lstm_seq_bwd(
             ("dh0", dh0.len(), bh),
             ("dc0", dc0.len(), bh),
             ("carry", carry.len(), bh),
+            ("partials", partials.len(), SEQ_PIECES_MAX * bh),
             ("ghs", ghs.map_or(rows * h, <[f32]>::len), rows * h),
             ("gc_last", gc_last.map_or(bh, <[f32]>::len), bh),
             ("act", act.len(), rows * g),
@@ -651,17 +775,15 @@ pub fn lstm_seq_bwd(
                 st(dcr, j, n, k * dc * f);
             }
         });
-        crate::matmul::gemm(
+        state_grad_gemm(
             carry,
             crate::matmul::Acc::Replace,
+            partials,
             dg,
-            false,
             w_hh,
-            false,
             b,
             g,
             h,
-            1.0,
             par,
         );
     }
@@ -682,7 +804,7 @@ pub fn lstm_seq_bwd(
 /// Inputs: `gi` `[T·B, 3H]` (with b_ih), `w_hh` `[3H, H]`, `b_hh` `[3H]`,
 /// `h0` `[B, H]`. Outputs: `hs` `[T·B, H]`, `act` `[T·B, 3H]` (r, z, n),
 /// `ghn` `[T·B, H]` (the n block of h W_hhᵀ + b_hh, which r multiplies),
-/// `hprev` `[T·B, H]` (h_{t−1}). `gh` `[B, 3H]` is scratch.
+/// `hprev` `[T·B, H]` (h_{t−1}). `gh` `[2·B, 3H]` is scratch.
 #[allow(clippy::too_many_arguments)]
 #[track_caller]
 pub fn gru_seq_fwd(
@@ -711,7 +833,7 @@ pub fn gru_seq_fwd(
             ("act", act.len(), rows * g),
             ("ghn", ghn.len(), rows * h),
             ("hprev", hprev.len(), rows * h),
-            ("gh", gh.len(), b * g),
+            ("gh", gh.len(), 2 * b * g),
             ("gi", gi.len(), rows * g),
             ("w_hh", w_hh.len(), g * h),
             ("b_hh", b_hh.map_or(g, <[f32]>::len), g),
@@ -729,19 +851,9 @@ pub fn gru_seq_fwd(
         let h_last = if t == 0 { h0 } else { &done_h[(t - 1) * bh..] };
         let hp = &mut hprev[t * bh..(t + 1) * bh];
         hp.copy_from_slice(&h_last[..bh]);
-        crate::matmul::gemm(
-            gh,
-            crate::matmul::Acc::Replace,
-            hp,
-            false,
-            w_hh,
-            true,
-            b,
-            h,
-            g,
-            1.0,
-            par,
-        );
+        gh[..b * g].fill(0.0);
+        let (gh, ght) = gh.split_at_mut(b * g);
+        recurrent_gemm(gh, ght, hp, w_hh, b, h, g, par);
         let (gh_ro, hp_ro): (&[f32], &[f32]) = (gh, hp);
         let gi_t = &gi[t * b * g..(t + 1) * b * g];
         for_rows(
@@ -777,7 +889,8 @@ pub fn gru_seq_fwd(
 ///
 /// Writes (replace) `dgi` `[T·B, 3H]` (= ∂L/∂gi), `dgh` `[T·B, 3H]`
 /// (∂L/∂(h W_hhᵀ + b_hh): one GEMM with `hprev` gives ∂W_hh, a column sum
-/// ∂b_hh) and `dh0` `[B, H]`. Per step, with `dh = ghs_t + dh⁺`:
+/// ∂b_hh) and `dh0` `[B, H]`; `partials` `[`[`SEQ_PIECES_MAX`]`·B, H]` is
+/// scratch. Per step, with `dh = ghs_t + dh⁺`:
 /// `dn = dh(1−z)(1−n²)`, `dz = dh(h_{t−1}−n)z(1−z)`, `dr = dn·ghn·r(1−r)`;
 /// `dgi = (dr, dz, dn)`, `dgh = (dr, dz, dn·r)`, `dh⁺ = dh·z + dgh·W_hh`.
 #[allow(clippy::too_many_arguments)]
@@ -786,6 +899,7 @@ pub fn gru_seq_bwd(
     dgi: &mut [f32],
     dgh: &mut [f32],
     dh0: &mut [f32],
+    partials: &mut [f32],
     ghs: &[f32],
     act: &[f32],
     ghn: &[f32],
@@ -806,6 +920,7 @@ pub fn gru_seq_bwd(
             ("dgi", dgi.len(), rows * g),
             ("dgh", dgh.len(), rows * g),
             ("dh0", dh0.len(), bh),
+            ("partials", partials.len(), SEQ_PIECES_MAX * bh),
             ("ghs", ghs.len(), rows * h),
             ("act", act.len(), rows * g),
             ("ghn", ghn.len(), rows * h),
@@ -856,17 +971,15 @@ pub fn gru_seq_bwd(
             },
         );
         let dgh_t = &dgh[t * b * g..(t + 1) * b * g];
-        crate::matmul::gemm(
+        state_grad_gemm(
             dh0,
             crate::matmul::Acc::Add,
+            partials,
             dgh_t,
-            false,
             w_hh,
-            false,
             b,
             g,
             h,
-            1.0,
             par,
         );
     }
@@ -910,6 +1023,59 @@ mod tests {
         gru_fwd(&mut out, &[0.0, 0.0, 0.5], &[0.0, 0.0, 2.0], &[0.4], 1, 1);
         let n = 1.5f32.tanh();
         assert!((out[0] - (0.5 * n + 0.5 * 0.4)).abs() < 1e-6);
+    }
+
+    /// The recurrent GEMMs cut into per-thread pieces (forced to 2 threads)
+    /// against the naive product, both accumulate modes.
+    #[test]
+    fn split_recurrent_gemms_match_naive() {
+        use crate::matmul::{matmul_naive, Acc};
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .expect("pool");
+        pool.install(|| {
+            let (b, h, g) = (8, 128, 512);
+            let v =
+                |n: usize, s: f32| -> Vec<f32> { (0..n).map(|k| (k as f32 * s).sin()).collect() };
+            let (hp, w, dpre, base) = (
+                v(b * h, 0.37),
+                v(g * h, 0.11),
+                v(b * g, 0.23),
+                v(b * g, 0.7),
+            );
+            let par = crate::par::faer_par(b * h * g);
+            assert_eq!(pieces(par, g), 2, "the test must exercise the split");
+            let close = |got: &[f32], want: &[f32]| {
+                for (x, y) in got.iter().zip(want) {
+                    assert!((x - y).abs() <= 1e-4 * y.abs().max(1.0), "{x} vs {y}");
+                }
+            };
+            let mut dst = base.clone();
+            let mut scratch = vec![0.0; b * g];
+            recurrent_gemm(&mut dst, &mut scratch, &hp, &w, b, h, g, par);
+            let prod = matmul_naive(&hp, false, &w, true, b, h, g);
+            let want: Vec<f32> = base.iter().zip(&prod).map(|(a, p)| a + p).collect();
+            close(&dst, &want);
+            let prod = matmul_naive(&dpre, false, &w, false, b, g, h);
+            let mut partials = vec![0.0; SEQ_PIECES_MAX * b * h];
+            let mut dh = vec![f32::NAN; b * h];
+            state_grad_gemm(
+                &mut dh,
+                Acc::Replace,
+                &mut partials,
+                &dpre,
+                &w,
+                b,
+                g,
+                h,
+                par,
+            );
+            close(&dh, &prod);
+            state_grad_gemm(&mut dh, Acc::Add, &mut partials, &dpre, &w, b, g, h, par);
+            let twice: Vec<f32> = prod.iter().map(|p| 2.0 * p).collect();
+            close(&dh, &twice);
+        });
     }
 
     #[test]

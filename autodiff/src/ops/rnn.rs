@@ -212,11 +212,13 @@ impl Tape {
         let mut cs = self.alloc(&[rows, h]);
         let mut act = self.alloc(&[rows, 4 * h]);
         let mut hprev = self.alloc(&[rows, h]);
+        let mut scratch = self.alloc(&[d.batch, 4 * h]);
         k::lstm_seq_fwd(
             hs.data_mut(),
             cs.data_mut(),
             act.data_mut(),
             hprev.data_mut(),
+            scratch.data_mut(),
             self.value(gi).data(),
             self.value(w_hh).data(),
             b_hh.map(|b| self.value(b).data()),
@@ -225,6 +227,7 @@ impl Tape {
             keep,
             d,
         );
+        self.pool.put(scratch.into_vec());
         let mut c_last = self.alloc(&[d.batch, h]);
         c_last
             .data_mut()
@@ -271,7 +274,7 @@ impl Tape {
         let mut act = self.alloc(&[rows, 3 * h]);
         let mut ghn = self.alloc(&[rows, h]);
         let mut hprev = self.alloc(&[rows, h]);
-        let mut gh = self.alloc(&[d.batch, 3 * h]);
+        let mut gh = self.alloc(&[2 * d.batch, 3 * h]);
         k::gru_seq_fwd(
             hs.data_mut(),
             act.data_mut(),
@@ -467,12 +470,14 @@ fn backward_lstm_seq(
     let mut dh0 = ctx.alloc(&[b, h]);
     let mut dc0 = ctx.alloc(&[b, h]);
     let mut carry = ctx.alloc(&[b, h]);
+    let mut partials = ctx.alloc(&[k::SEQ_PIECES_MAX * b, h]);
     let keep = s.keep.map(|k| ctx.value(k).data());
     k::lstm_seq_bwd(
         dgates.data_mut(),
         dh0.data_mut(),
         dc0.data_mut(),
         carry.data_mut(),
+        partials.data_mut(),
         ghs,
         gc,
         ctx.value(s.act).data(),
@@ -485,7 +490,7 @@ fn backward_lstm_seq(
     recurrent_weight_grads(ctx, &dgates, s.hprev, s.w_hh, s.b_hh);
     add_into(ctx, s.h0, &dh0);
     add_into(ctx, s.c0, &dc0);
-    for t in [dh0, dc0, carry] {
+    for t in [dh0, dc0, carry, partials] {
         ctx.recycle(t);
     }
     ctx.accumulate(s.gi, dgates);
@@ -497,10 +502,12 @@ fn backward_gru_seq(ctx: &mut BackwardCtx, s: &GruSeqCtx, ghs: &[f32]) {
     let mut dgi = ctx.alloc(&[rows, 3 * h]);
     let mut dgh = ctx.alloc(&[rows, 3 * h]);
     let mut dh0 = ctx.alloc(&[b, h]);
+    let mut partials = ctx.alloc(&[k::SEQ_PIECES_MAX * b, h]);
     k::gru_seq_bwd(
         dgi.data_mut(),
         dgh.data_mut(),
         dh0.data_mut(),
+        partials.data_mut(),
         ghs,
         ctx.value(s.act).data(),
         ctx.value(s.ghn).data(),
@@ -511,6 +518,7 @@ fn backward_gru_seq(ctx: &mut BackwardCtx, s: &GruSeqCtx, ghs: &[f32]) {
     recurrent_weight_grads(ctx, &dgh, s.hprev, s.w_hh, s.b_hh);
     add_into(ctx, s.h0, &dh0);
     ctx.recycle(dh0);
+    ctx.recycle(partials);
     ctx.recycle(dgh);
     ctx.accumulate(s.gi, dgi);
 }
