@@ -164,6 +164,18 @@ fn bad_agent_arguments_name_the_problem() {
         "{}",
         stderr(&o)
     );
+    let r = tmp("wrong-agent");
+    assert!(smoke("higher", &r, &["--budget", "120"]).status.success());
+    let o = ether()
+        .args(["train", "--agent", "ether", "--resume"])
+        .arg(&r)
+        .output()
+        .unwrap();
+    assert!(
+        stderr(&o).contains("is a run of --agent higher"),
+        "{}",
+        stderr(&o)
+    );
     let o = smoke("ether", &d, &["--set", "her.predicate=\"psychic\""]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("invalid config"), "{}", stderr(&o));

@@ -53,15 +53,16 @@ use std::time::Instant;
 /// `ether train` arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct TrainArgs {
-    /// Agent to train: r2d2, higher, higher+, higher++, ether, ether+.
-    #[arg(long, default_value = "r2d2")]
-    pub agent: String,
+    /// Agent to train: r2d2 (default), higher, higher+, higher++, ether,
+    /// ether+. With `--resume` it must match the run's (or be left out).
+    #[arg(long)]
+    pub agent: Option<String>,
     /// Agent preset: `paper` (the algorithm as the paper describes it, goal
     /// bug fixed) or `repro` (what the original code ran).
-    #[arg(long, default_value = "paper")]
+    #[arg(long, default_value = "paper", conflicts_with = "resume")]
     pub preset: String,
     /// HIGhER++'s number of contrastive negatives n (default 1).
-    #[arg(long = "n-neg")]
+    #[arg(long = "n-neg", conflicts_with = "resume")]
     pub n_neg: Option<usize>,
     /// TOML preset merged into the defaults (e.g. configs/r2d2.toml).
     #[arg(long)]
@@ -91,7 +92,7 @@ impl TrainArgs {
     /// into `runs/ether+-seed10-<unix time>`.
     pub fn paper_default() -> Self {
         Self {
-            agent: "ether+".into(),
+            agent: Some("ether+".into()),
             preset: "paper".into(),
             n_neg: None,
             config: None,
@@ -406,12 +407,21 @@ fn load_checkpoint(dir: &Path, learner: &mut Learner) -> Result<RunState> {
 /// Bad config or arguments, an existing or unwritable output folder, an
 /// unreadable or corrupt checkpoint, or an I/O failure while logging.
 pub fn run(args: &TrainArgs) -> Result<()> {
-    let agent = AgentKind::parse(&args.agent)?;
+    let given = args.agent.as_deref().map(AgentKind::parse).transpose()?;
+    let agent = given.unwrap_or(AgentKind::R2d2);
     let preset = Preset::parse(&args.preset)?;
     if let Some(dir) = &args.resume {
         let cp = dir.join("config.toml");
         let mut cfg = Config::load(Some(&cp), &[])
             .with_context(|| format!("--resume: cannot use {}", cp.display()))?;
+        if given.is_some_and(|a| a != cfg.agent) {
+            bail!(
+                "--resume: {} is a run of --agent {}, not {}",
+                dir.display(),
+                cfg.agent.name(),
+                agent.name()
+            );
+        }
         if let Some(b) = args.budget {
             cfg.budget_obs = b;
             cfg.validate()?;
