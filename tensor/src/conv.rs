@@ -324,14 +324,13 @@ fn flat_span(
     (d0 as usize, d1 as usize, (f0 + d0) as usize)
 }
 
-/// Zero columns `[0, ox0)` and `[ox1, wo)` of every `wo`-wide row of `rows`.
+/// Zero columns `[0, ox0)` and `[ox1, wo)` of every `wo`-wide row of `rows`
+/// (a column at a time: the runs are one or two values, too short for `memset`).
 fn zero_edge_columns(rows: &mut [f32], wo: usize, ox0: usize, ox1: usize) {
-    if ox0 == 0 && ox1 == wo {
-        return;
-    }
-    for r in rows.chunks_exact_mut(wo) {
-        r[..ox0].fill(0.0);
-        r[ox1..].fill(0.0);
+    for col in (0..ox0).chain(ox1..wo) {
+        for v in rows[col..].iter_mut().step_by(wo) {
+            *v = 0.0;
+        }
     }
 }
 

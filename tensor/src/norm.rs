@@ -15,8 +15,10 @@
 //! Accuracy: per-channel sums are accumulated in f64 over short f32x8 runs of
 //! at most [`RUN`] elements, and the variance is taken around a shift (the
 //! channel's first value), so E[x²] − E[x]² does not cancel. Parallel loops
-//! split over channels (reductions: one task per channel, so the order never
-//! depends on the thread count) or over images (elementwise passes).
+//! split over images: reductions walk fixed batch chunks in memory order
+//! with one accumulator per channel and add the chunk partials in index
+//! order (so the result never depends on the thread count); elementwise
+//! passes split over images freely.
 //!
 //! To add a kernel: same `[n, c, s]` view, destination first, a unit test
 //! against a plain loop at the bottom.
@@ -34,62 +36,138 @@ fn check_len(what: &str, len: usize, want: usize) {
     assert_eq!(len, want, "{what}: {len} elements, {want} expected");
 }
 
-/// Σ (x − k) and Σ (x − k)² over a contiguous run, f32x8 inner loop in runs of
-/// [`RUN`], folded into f64.
-fn shifted_sums(x: &[f32], k: f32) -> (f64, f64) {
-    let (mut s1, mut s2) = (0f64, 0f64);
-    let kv = f32x8::splat(k);
-    for run in x.chunks(RUN) {
-        let (mut a1, mut a2) = (f32x8::ZERO, f32x8::ZERO);
-        let mut it = run.chunks_exact(8);
-        for c in &mut it {
-            let d = f32x8::from(<[f32; 8]>::try_from(c).expect("8 lanes")) - kv;
-            a1 += d;
-            a2 = d.mul_add(d, a2);
-        }
-        let (mut t1, mut t2) = (0f32, 0f32);
-        for &v in it.remainder() {
-            let d = v - k;
-            t1 += d;
-            t2 += d * d;
-        }
-        s1 += a1.to_array().iter().map(|&v| v as f64).sum::<f64>() + t1 as f64;
-        s2 += a2.to_array().iter().map(|&v| v as f64).sum::<f64>() + t2 as f64;
-    }
-    (s1, s2)
+/// Running `Σ a` and `Σ a·b` over many runs (e.g. one 7×7 plane per image):
+/// f32x8 lanes and a scalar tail in f32, folded into f64 once at least
+/// [`RUN`] values are pending. The fold points depend only on the run
+/// lengths, so the result is deterministic.
+struct PairSums {
+    l1: f32x8,
+    l2: f32x8,
+    t1: f32,
+    t2: f32,
+    pending: usize,
+    s1: f64,
+    s2: f64,
 }
 
-/// Σ dy' and Σ dy'·(x − m) over a run, where dy' = dy masked by `y > 0` when
-/// `mask` is given.
-fn grad_sums(dy: &[f32], x: &[f32], mask: Option<&[f32]>, m: f32) -> (f64, f64) {
-    let (mut s1, mut s2) = (0f64, 0f64);
-    let mv = f32x8::splat(m);
-    let lanes = |s: &[f32]| f32x8::from(<[f32; 8]>::try_from(s).expect("8 lanes"));
-    for (r, (dyr, xr)) in dy.chunks(RUN).zip(x.chunks(RUN)).enumerate() {
-        let yr = mask.map(|y| &y[r * RUN..r * RUN + dyr.len()]);
-        let (mut a1, mut a2) = (f32x8::ZERO, f32x8::ZERO);
-        let body = dyr.len() / 8 * 8;
-        for i in (0..body).step_by(8) {
-            let mut g = lanes(&dyr[i..i + 8]);
-            if let Some(y) = yr {
-                g = lanes(&y[i..i + 8]).cmp_gt(f32x8::ZERO) & g;
-            }
-            a1 += g;
-            a2 = g.mul_add(lanes(&xr[i..i + 8]) - mv, a2);
+impl PairSums {
+    fn new() -> Self {
+        Self {
+            l1: f32x8::ZERO,
+            l2: f32x8::ZERO,
+            t1: 0.0,
+            t2: 0.0,
+            pending: 0,
+            s1: 0.0,
+            s2: 0.0,
         }
-        let (mut t1, mut t2) = (0f32, 0f32);
-        for i in body..dyr.len() {
-            let g = match yr {
-                Some(y) if y[i] <= 0.0 => 0.0,
-                _ => dyr[i],
-            };
-            t1 += g;
-            t2 += g * (xr[i] - m);
-        }
-        s1 += a1.to_array().iter().map(|&v| v as f64).sum::<f64>() + t1 as f64;
-        s2 += a2.to_array().iter().map(|&v| v as f64).sum::<f64>() + t2 as f64;
     }
-    (s1, s2)
+
+    fn fold(&mut self) {
+        let lanes = |v: f32x8| v.to_array().iter().map(|&x| x as f64).sum::<f64>();
+        self.s1 += lanes(self.l1) + self.t1 as f64;
+        self.s2 += lanes(self.l2) + self.t2 as f64;
+        (self.l1, self.l2, self.t1, self.t2, self.pending) =
+            (f32x8::ZERO, f32x8::ZERO, 0.0, 0.0, 0);
+    }
+
+    /// Count `n` values just added; fold when enough are pending.
+    fn added(&mut self, n: usize) {
+        self.pending += n;
+        if self.pending >= RUN {
+            self.fold();
+        }
+    }
+
+    fn finish(mut self) -> (f64, f64) {
+        self.fold();
+        (self.s1, self.s2)
+    }
+
+    /// Add Σ (x − k) and Σ (x − k)² of a run.
+    fn shifted(&mut self, x: &[f32], k: f32) {
+        let kv = f32x8::splat(k);
+        for run in x.chunks(RUN) {
+            let mut it = run.chunks_exact(8);
+            for c in &mut it {
+                let d = f32x8::from(<[f32; 8]>::try_from(c).expect("8 lanes")) - kv;
+                self.l1 += d;
+                self.l2 = d.mul_add(d, self.l2);
+            }
+            for &v in it.remainder() {
+                let d = v - k;
+                self.t1 += d;
+                self.t2 += d * d;
+            }
+            self.added(run.len());
+        }
+    }
+
+    /// Add Σ dy' and Σ dy'·(x − m) of a run, dy' = dy masked by `y > 0`
+    /// when `mask` is given.
+    fn grad(&mut self, dy: &[f32], x: &[f32], mask: Option<&[f32]>, m: f32) {
+        let mv = f32x8::splat(m);
+        let lanes = |s: &[f32]| f32x8::from(<[f32; 8]>::try_from(s).expect("8 lanes"));
+        for (r, (dyr, xr)) in dy.chunks(RUN).zip(x.chunks(RUN)).enumerate() {
+            let yr = mask.map(|y| &y[r * RUN..r * RUN + dyr.len()]);
+            let body = dyr.len() / 8 * 8;
+            for i in (0..body).step_by(8) {
+                let mut g = lanes(&dyr[i..i + 8]);
+                if let Some(y) = yr {
+                    g = lanes(&y[i..i + 8]).cmp_gt(f32x8::ZERO) & g;
+                }
+                self.l1 += g;
+                self.l2 = g.mul_add(lanes(&xr[i..i + 8]) - mv, self.l2);
+            }
+            for i in body..dyr.len() {
+                let g = match yr {
+                    Some(y) if y[i] <= 0.0 => 0.0,
+                    _ => dyr[i],
+                };
+                self.t1 += g;
+                self.t2 += g * (xr[i] - m);
+            }
+            self.added(dyr.len());
+        }
+    }
+}
+
+/// Batch chunks of the per-channel reductions: at most this many, fixed by
+/// the batch size alone (so the sums never depend on the thread count).
+const SUM_CHUNKS: usize = 8;
+
+/// Per-channel `(Σ a, Σ a·b)` over `[n, c, s]`: `add(acc, i, ch)` adds image
+/// `i`, channel `ch` into `acc`. Images are walked in order (sequential
+/// memory) in fixed batch chunks, run in parallel when `par`; the chunk
+/// partials are added in chunk order.
+fn channel_sums<F>(n: usize, c: usize, par: bool, add: F) -> Vec<(f64, f64)>
+where
+    F: Fn(&mut PairSums, usize, usize) + Sync,
+{
+    let len = n.div_ceil(SUM_CHUNKS).max(1);
+    let chunk = |k: usize| {
+        let mut acc: Vec<PairSums> = (0..c).map(|_| PairSums::new()).collect();
+        for i in k * len..((k + 1) * len).min(n) {
+            for (ch, a) in acc.iter_mut().enumerate() {
+                add(a, i, ch);
+            }
+        }
+        acc.into_iter().map(PairSums::finish).collect::<Vec<_>>()
+    };
+    let chunks = n.div_ceil(len);
+    let parts: Vec<Vec<(f64, f64)>> = if par {
+        (0..chunks).into_par_iter().map(chunk).collect()
+    } else {
+        (0..chunks).map(chunk).collect()
+    };
+    let mut total = vec![(0f64, 0f64); c];
+    for p in &parts {
+        for (t, q) in total.iter_mut().zip(p) {
+            t.0 += q.0;
+            t.1 += q.1;
+        }
+    }
+    total
 }
 
 /// Per-channel batch mean and *biased* variance (divide by `n·s`) of
@@ -127,27 +205,12 @@ pub fn bn_stats(mean: &mut [f32], var: &mut [f32], x: &[f32], n: usize, c: usize
         }
         return;
     }
-    let channel = |ch: usize| {
-        let k = x[ch * s];
-        let (mut s1, mut s2) = (0f64, 0f64);
-        for img in x.chunks_exact(c * s) {
-            let (a, b) = shifted_sums(&img[ch * s..(ch + 1) * s], k);
-            s1 += a;
-            s2 += b;
-        }
-        finish(s1, s2, k)
-    };
-    let run = |(ch, (m, v)): (usize, (&mut f32, &mut f32))| (*m, *v) = channel(ch);
-    if x.len() >= ELEMENTWISE_MIN {
-        mean.par_iter_mut()
-            .zip(var.par_iter_mut())
-            .enumerate()
-            .for_each(run);
-    } else {
-        mean.iter_mut()
-            .zip(var.iter_mut())
-            .enumerate()
-            .for_each(run);
+    let k: Vec<f32> = (0..c).map(|ch| x[ch * s]).collect();
+    let sums = channel_sums(n, c, x.len() >= ELEMENTWISE_MIN, |acc, i, ch| {
+        acc.shifted(&x[(i * c + ch) * s..(i * c + ch + 1) * s], k[ch]);
+    });
+    for (ch, &(s1, s2)) in sums.iter().enumerate() {
+        (mean[ch], var[ch]) = finish(s1, s2, k[ch]);
     }
 }
 
@@ -254,30 +317,13 @@ pub fn bn_grad_sums(
         }
         return;
     }
-    let channel = |ch: usize| {
-        let (mut s1, mut s2) = (0f64, 0f64);
-        for i in 0..n {
-            let r = (i * c + ch) * s..(i * c + ch + 1) * s;
-            let m = mask.map(|m| &m[r.clone()]);
-            let (a, b) = grad_sums(&dy[r.clone()], &x[r], m, center[ch]);
-            s1 += a;
-            s2 += b;
-        }
-        (s1 as f32, s2 as f32)
-    };
-    let run = |(ch, (a, b)): (usize, (&mut f32, &mut f32))| (*a, *b) = channel(ch);
-    if len >= ELEMENTWISE_MIN {
-        sum_dy
-            .par_iter_mut()
-            .zip(sum_dy_xc.par_iter_mut())
-            .enumerate()
-            .for_each(run);
-    } else {
-        sum_dy
-            .iter_mut()
-            .zip(sum_dy_xc.iter_mut())
-            .enumerate()
-            .for_each(run);
+    let sums = channel_sums(n, c, len >= ELEMENTWISE_MIN, |acc, i, ch| {
+        let r = (i * c + ch) * s..(i * c + ch + 1) * s;
+        let m = mask.map(|m| &m[r.clone()]);
+        acc.grad(&dy[r.clone()], &x[r], m, center[ch]);
+    });
+    for (ch, &(s1, s2)) in sums.iter().enumerate() {
+        (sum_dy[ch], sum_dy_xc[ch]) = (s1 as f32, s2 as f32);
     }
 }
 
@@ -464,21 +510,46 @@ pub fn film_backward(
                 .for_each(block);
         }
     }
-    if dgamma.is_none() && dbeta.is_none() {
-        return;
-    }
     // Per-block sums; each (n, c) block is summed by one task, so the result
     // does not depend on the split.
-    let sums = |(g, xb): (&[f32], &[f32])| grad_sums(g, xb, None, 0.0);
-    let mut dgamma = dgamma;
-    let mut dbeta = dbeta;
-    for (i, (g, xb)) in dy.chunks(s).zip(x.chunks(s)).enumerate() {
-        let (sdy, sdyx) = sums((g, xb));
-        if let Some(d) = dgamma.as_deref_mut() {
-            d[i] += sdyx as f32;
+    let sums = |i: usize| {
+        let mut acc = PairSums::new();
+        acc.grad(&dy[i * s..(i + 1) * s], &x[i * s..(i + 1) * s], None, 0.0);
+        let (sdy, sdyx) = acc.finish();
+        (sdy as f32, sdyx as f32)
+    };
+    let par = dy.len() >= ELEMENTWISE_MIN;
+    match (dgamma, dbeta) {
+        (Some(dg), Some(db)) => {
+            let run = |(i, (g, b)): (usize, (&mut f32, &mut f32))| {
+                let (sdy, sdyx) = sums(i);
+                (*g, *b) = (*g + sdyx, *b + sdy);
+            };
+            if par {
+                dg.par_iter_mut()
+                    .zip(db.par_iter_mut())
+                    .enumerate()
+                    .for_each(run);
+            } else {
+                dg.iter_mut().zip(db.iter_mut()).enumerate().for_each(run);
+            }
         }
-        if let Some(d) = dbeta.as_deref_mut() {
-            d[i] += sdy as f32;
+        (dg, db) => {
+            // One of the two: the same sums, one output.
+            let (out, want_gamma) = match (dg, db) {
+                (Some(d), _) => (d, true),
+                (_, Some(d)) => (d, false),
+                _ => return,
+            };
+            let run = |(i, o): (usize, &mut f32)| {
+                let (sdy, sdyx) = sums(i);
+                *o += if want_gamma { sdyx } else { sdy };
+            };
+            if par {
+                out.par_iter_mut().enumerate().for_each(run);
+            } else {
+                out.iter_mut().enumerate().for_each(run);
+            }
         }
     }
 }
