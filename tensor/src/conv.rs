@@ -156,9 +156,9 @@ impl Conv2dGeom {
     }
 
     /// Elements of the phase planes of one image (0 for stride 1, which
-    /// reads the image itself).
+    /// reads the image itself, and for the direct 3×3/2 path).
     fn phase_len(&self) -> usize {
-        if self.stride == 1 {
+        if self.stride == 1 || self.is_k3s2p1_even() {
             0
         } else {
             let (hp, wp) = self.phase_dims();
@@ -392,6 +392,85 @@ fn add_run(d: &mut [f32], s: &[f32]) {
     }
 }
 
+impl Conv2dGeom {
+    /// The encoder's geometry — 3×3, stride 2, pad 1, even width — which has
+    /// a direct im2col (no phase planes): each input row is split once into
+    /// its three tap rows.
+    fn is_k3s2p1_even(&self) -> bool {
+        self.kh == 3 && self.kw == 3 && self.stride == 2 && self.pad == 1 && self.w % 2 == 0
+    }
+}
+
+/// [`im2col`] for [`Conv2dGeom::is_k3s2p1_even`]: output row `oy` of kernel
+/// row `i` reads input row `y = 2·oy + i − 1`, whose even columns are tap
+/// `j = 1`, odd columns tap 2, and odd columns shifted right by one tap 0.
+fn im2col_k3s2p1(col: &mut [f32], ld: usize, x: &[f32], g: &Conv2dGeom) {
+    let wo = g.wo;
+    for c in 0..g.c {
+        let img = &x[c * g.h * g.w..(c + 1) * g.h * g.w];
+        // Output rows outer, kernel rows inner: input rows are read in
+        // increasing order (2·oy − 1, 2·oy, 2·oy + 1), a stream the hardware
+        // prefetcher follows.
+        for oy in 0..g.ho {
+            for i in 0..3 {
+                let r0 = (c * 3 + i) * 3;
+                let at = |j: usize| (r0 + j) * ld + oy * wo;
+                let y = (2 * oy + i).wrapping_sub(1);
+                let (head, t2) = col.split_at_mut(at(2));
+                let (head, t1) = head.split_at_mut(at(1));
+                let d0 = &mut head[at(0)..at(0) + wo];
+                let (d1, d2) = (&mut t1[..wo], &mut t2[..wo]);
+                if y >= g.h {
+                    d0.fill(0.0);
+                    d1.fill(0.0);
+                    d2.fill(0.0);
+                    continue;
+                }
+                let row = &img[y * g.w..(y + 1) * g.w];
+                for ((e, o), p) in d1.iter_mut().zip(d2.iter_mut()).zip(row.chunks_exact(2)) {
+                    (*e, *o) = (p[0], p[1]);
+                }
+                d0[0] = 0.0;
+                for (d, p) in d0[1..].iter_mut().zip(row[1..].chunks_exact(2)) {
+                    *d = p[0];
+                }
+            }
+        }
+    }
+}
+
+/// Adjoint of [`im2col_k3s2p1`]: `dx += col2im(col)` (tap 0 of column 0
+/// reads padding and is skipped).
+fn col2im_k3s2p1_add(dx: &mut [f32], col: &[f32], ld: usize, g: &Conv2dGeom) {
+    let (wo, hw) = (g.wo, g.hw_out());
+    for c in 0..g.c {
+        let img = &mut dx[c * g.h * g.w..(c + 1) * g.h * g.w];
+        for i in 0..3 {
+            let r0 = (c * 3 + i) * 3;
+            let t0 = &col[r0 * ld..r0 * ld + hw];
+            let t1 = &col[(r0 + 1) * ld..(r0 + 1) * ld + hw];
+            let t2 = &col[(r0 + 2) * ld..(r0 + 2) * ld + hw];
+            for oy in 0..g.ho {
+                let y = (2 * oy + i).wrapping_sub(1);
+                if y >= g.h {
+                    continue;
+                }
+                let seg = oy * wo..(oy + 1) * wo;
+                let (d0, d1, d2) = (&t0[seg.clone()], &t1[seg.clone()], &t2[seg]);
+                let row = &mut img[y * g.w..(y + 1) * g.w];
+                for ((p, &e), &o) in row.chunks_exact_mut(2).zip(d1).zip(d2) {
+                    p[0] += e;
+                    p[1] += o;
+                }
+                // Tap 0 of output column ox reads input column 2·ox − 1.
+                for (p, &v) in row[1..].chunks_exact_mut(2).zip(&d0[1..]) {
+                    p[0] += v;
+                }
+            }
+        }
+    }
+}
+
 /// Column matrix of one image: `col[(c·kh + i)·kw + j, oy·wo + ox] =
 /// x[c, oy·s + i − pad, ox·s + j − pad]` (0 outside the image). `phases`
 /// is scratch of at least `c·s²·⌈h/s⌉·⌈w/s⌉` elements (unused for stride 1).
@@ -410,6 +489,10 @@ pub fn im2col(col: &mut [f32], x: &[f32], phases: &mut [f32], g: &Conv2dGeom) {
         phases.len() >= g.phase_len(),
         "im2col: phase scratch length"
     );
+    if g.is_k3s2p1_even() {
+        im2col_k3s2p1(col, g.hw_out(), x, g);
+        return;
+    }
     let planes = to_phases(phases, x, g);
     im2col_planes(col, g.hw_out(), planes, g);
 }
@@ -444,6 +527,13 @@ fn col2im_into(
     g: &Conv2dGeom,
     overwrite: bool,
 ) {
+    if g.is_k3s2p1_even() {
+        if overwrite {
+            dx.fill(0.0);
+        }
+        col2im_k3s2p1_add(dx, col, ld, g);
+        return;
+    }
     if g.stride == 1 {
         if overwrite {
             dx.fill(0.0);
@@ -703,8 +793,10 @@ mod tests {
     }
 
     /// (input shape, weight shape, stride, pad) covering every kernel the agents use.
-    const CASES: [([usize; 4], [usize; 4], usize, usize); 7] = [
+    const CASES: [([usize; 4], [usize; 4], usize, usize); 9] = [
         ([2, 3, 9, 8], [4, 3, 3, 3], 2, 1),
+        ([2, 2, 8, 10], [3, 2, 3, 3], 2, 1),
+        ([2, 2, 7, 9], [3, 2, 3, 3], 2, 1),
         ([3, 2, 7, 7], [5, 2, 3, 3], 1, 1),
         ([2, 4, 5, 6], [3, 4, 1, 1], 1, 0),
         ([2, 2, 15, 13], [3, 2, 7, 7], 2, 3),
