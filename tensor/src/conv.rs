@@ -397,7 +397,11 @@ impl Conv2dGeom {
     /// a direct im2col (no phase planes): each input row is split once into
     /// its three tap rows.
     fn is_k3s2p1_even(&self) -> bool {
-        self.kh == 3 && self.kw == 3 && self.stride == 2 && self.pad == 1 && self.w % 2 == 0
+        self.kh == 3
+            && self.kw == 3
+            && self.stride == 2
+            && self.pad == 1
+            && self.w.is_multiple_of(2)
     }
 }
 
