@@ -82,6 +82,51 @@ pub fn gemm(
     faer::linalg::matmul::matmul(c, accum, view(a, m, k, ta), view(b, k, n, tb), alpha, par);
 }
 
+/// `dst[c, r] = src[r, c]` for `src` `[rows, cols]` (row-major both), in
+/// 32×32 tiles, parallel over tile columns above [`crate::par::ELEMENTWISE_MIN`].
+///
+/// Why it exists: faer's GEMM runs `op(A)·B` with a transposed, long-k left
+/// operand (a weight gradient `Gᵀ·X`) at about half its plain speed here,
+/// and materialising `Gᵀ` first costs far less than the difference
+/// (measured at 1280×4096: 153 ms → 7 + 85 ms, one thread).
+///
+/// # Panics
+/// If the lengths differ from `rows · cols`.
+#[track_caller]
+pub fn transpose(dst: &mut [f32], src: &[f32], rows: usize, cols: usize) {
+    assert!(
+        dst.len() == rows * cols && src.len() == rows * cols,
+        "transpose: [{rows}, {cols}] from {} into {} elements",
+        src.len(),
+        dst.len()
+    );
+    use rayon::prelude::*;
+    const T: usize = 32;
+    if rows == 0 || cols == 0 {
+        return;
+    }
+    let tile = |c0: usize, d: &mut [f32]| {
+        let w = d.len() / rows;
+        for r0 in (0..rows).step_by(T) {
+            for r in r0..(r0 + T).min(rows) {
+                let s = &src[r * cols + c0..r * cols + c0 + w];
+                for (c, &v) in s.iter().enumerate() {
+                    d[c * rows + r] = v;
+                }
+            }
+        }
+    };
+    if rows * cols >= crate::par::ELEMENTWISE_MIN {
+        dst.par_chunks_mut(T * rows)
+            .enumerate()
+            .for_each(|(i, d)| tile(i * T, d));
+    } else {
+        for (i, d) in dst.chunks_mut(T * rows).enumerate() {
+            tile(i * T, d);
+        }
+    }
+}
+
 /// Plain `a[m,k] · b[k,n]` into a new vector, parallelism chosen by size.
 pub fn matmul(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Vec<f32> {
     let mut out = vec![0.0; m * n];
@@ -172,6 +217,20 @@ mod tests {
                 );
                 for (g, w) in got.iter().zip(&want) {
                     assert!((g - 1.5 * w).abs() < 1e-5);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn transpose_matches_index_swap() {
+        for (r, c) in [(1, 1), (3, 5), (33, 70), (300, 257)] {
+            let src: Vec<f32> = (0..r * c).map(|i| i as f32).collect();
+            let mut dst = vec![f32::NAN; r * c];
+            transpose(&mut dst, &src, r, c);
+            for i in 0..r {
+                for j in 0..c {
+                    assert_eq!(dst[j * r + i], src[i * c + j]);
                 }
             }
         }

@@ -215,6 +215,11 @@ fn backward_matmul(
     }
 }
 
+/// Multiply-adds above which `backward_linear` transposes G before the
+/// weight-gradient GEMM (measured win at 1280×4096×321 and up; below, the
+/// copy is not worth a pass).
+const TRANSPOSE_FIRST_MIN: usize = 1 << 24;
+
 fn backward_linear(ctx: &mut BackwardCtx, g: &Tensor, x: Var, w: Var, bias: Option<Var>) {
     let (nrow, fout) = (g.shape()[0], g.shape()[1]);
     let fin = ctx.value(x).shape()[1];
@@ -247,21 +252,43 @@ fn backward_linear(ctx: &mut BackwardCtx, g: &Tensor, x: Var, w: Var, bias: Opti
         );
     }
     if ctx.needs(w) {
-        // dW = Gᵀ · x  [out, in]
+        // dW = Gᵀ · x  [out, in]. For big products Gᵀ is materialised first:
+        // faer runs a transposed long-k left operand at about half speed
+        // (see `tensor::matmul::transpose`).
         let xv = ctx.value(x).data();
-        let dw = ctx.grad_mut(w).expect("needs(w)");
-        gemm(
-            dw,
-            Acc::Add,
-            g.data(),
-            true,
-            xv,
-            false,
-            fout,
-            nrow,
-            fin,
-            1.0,
-            par,
-        );
+        if nrow * fin * fout >= TRANSPOSE_FIRST_MIN {
+            let mut gt = ctx.alloc(&[fout, nrow]);
+            tensor::matmul::transpose(gt.data_mut(), g.data(), nrow, fout);
+            let dw = ctx.grad_mut(w).expect("needs(w)");
+            gemm(
+                dw,
+                Acc::Add,
+                gt.data(),
+                false,
+                xv,
+                false,
+                fout,
+                nrow,
+                fin,
+                1.0,
+                par,
+            );
+            ctx.recycle(gt);
+        } else {
+            let dw = ctx.grad_mut(w).expect("needs(w)");
+            gemm(
+                dw,
+                Acc::Add,
+                g.data(),
+                true,
+                xv,
+                false,
+                fout,
+                nrow,
+                fin,
+                1.0,
+                par,
+            );
+        }
     }
 }

@@ -431,13 +431,17 @@ fn recurrent_weight_grads(
     let (rows, g) = (dpre.shape()[0], dpre.shape()[1]);
     let hp = ctx.value(hprev);
     let h = hp.shape()[1];
-    if let Some(dw) = ctx.grad_mut(w_hh) {
+    if ctx.needs(w_hh) {
+        // dpreᵀ materialised: faer runs the plain orientation ~1.7× faster.
+        let mut dt = ctx.alloc(&[g, rows]);
+        tensor::matmul::transpose(dt.data_mut(), dpre.data(), rows, g);
+        let dw = ctx.grad_mut(w_hh).expect("needs(w_hh)");
         let par = faer_par(rows * g * h);
         gemm(
             dw,
             Acc::Add,
-            dpre.data(),
-            true,
+            dt.data(),
+            false,
             hp.data(),
             false,
             g,
@@ -446,6 +450,7 @@ fn recurrent_weight_grads(
             1.0,
             par,
         );
+        ctx.recycle(dt);
     }
     if let Some(db) = b_hh.and_then(|b| ctx.grad_mut(b)) {
         k::col_sums_add(db, dpre.data(), g);
