@@ -12,7 +12,7 @@ mod common;
 
 use autodiff::{Params, Tape};
 use common::*;
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use criterion::{criterion_group, BenchmarkId, Criterion, Throughput};
 use ether::config::NetConfig;
 use ether::nets::Encoder;
 use ether::r2d2::network::{coord_maps, AgentNet};
@@ -136,4 +136,12 @@ fn film(c: &mut Criterion) {
 }
 
 criterion_group!(benches, encoder, convs, film);
-criterion_main!(benches);
+// criterion_main! with the allocator setting of the binary first
+// (ether::alloc: freed memory kept, as the peer's --malloc-fix).
+fn main() {
+    ether::alloc::keep_freed_memory();
+    benches();
+    criterion::Criterion::default()
+        .configure_from_args()
+        .final_summary();
+}

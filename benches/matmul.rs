@@ -3,7 +3,7 @@
 //!
 //! Run: `cargo bench --bench matmul`.
 
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use criterion::{criterion_group, BenchmarkId, Criterion, Throughput};
 use rand::SeedableRng;
 use std::time::Duration;
 use tensor::matmul::{gemm, Acc};
@@ -39,4 +39,12 @@ fn matmul(c: &mut Criterion) {
 }
 
 criterion_group!(benches, matmul);
-criterion_main!(benches);
+// criterion_main! with the allocator setting of the binary first
+// (ether::alloc: freed memory kept, as the peer's --malloc-fix).
+fn main() {
+    ether::alloc::keep_freed_memory();
+    benches();
+    criterion::Criterion::default()
+        .configure_from_args()
+        .final_summary();
+}

@@ -21,7 +21,7 @@
 mod common;
 
 use common::rng;
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use criterion::{criterion_group, BenchmarkId, Criterion};
 use ether::config::Config;
 use ether::r2d2::learner::{Learner, UpdatePhases};
 use ether::r2d2::network::{AgentNet, GOAL_LEN, N_ACTIONS};
@@ -191,4 +191,12 @@ fn acting(c: &mut Criterion) {
 }
 
 criterion_group!(benches, r2d2_update, acting);
-criterion_main!(benches);
+// criterion_main! with the allocator setting of the binary first
+// (ether::alloc: freed memory kept, as the peer's --malloc-fix).
+fn main() {
+    ether::alloc::keep_freed_memory();
+    benches();
+    criterion::Criterion::default()
+        .configure_from_args()
+        .final_summary();
+}

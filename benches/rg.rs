@@ -8,7 +8,7 @@
 //! Run: `cargo bench --bench rg` (2 threads by default).
 
 use autodiff::{Tape, Tensor};
-use criterion::{criterion_group, criterion_main, Criterion};
+use criterion::{criterion_group, Criterion};
 use ether::env::tokenizer::{GOAL_LEN, VOCAB};
 use ether::rg::speaker::one_hot_ids;
 use ether::rg::{losses, CoMode, MessageMode, RgConfig, RgModel, Speaker};
@@ -128,4 +128,12 @@ criterion_group! {
     config = Criterion::default().sample_size(10).measurement_time(Duration::from_secs(10));
     targets = benches
 }
-criterion_main!(rg_benches);
+// criterion_main! with the allocator setting of the binary first
+// (ether::alloc: freed memory kept, as the peer's --malloc-fix).
+fn main() {
+    ether::alloc::keep_freed_memory();
+    rg_benches();
+    criterion::Criterion::default()
+        .configure_from_args()
+        .final_summary();
+}

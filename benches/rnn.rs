@@ -13,7 +13,7 @@ mod common;
 
 use autodiff::{ParamId, Params, Tape, Var};
 use common::*;
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use criterion::{criterion_group, BenchmarkId, Criterion, Throughput};
 use std::time::Duration;
 
 fn gflop(x: f64) -> Throughput {
@@ -180,4 +180,12 @@ fn gru_goal(c: &mut Criterion) {
 }
 
 criterion_group!(benches, lstm, gru_goal);
-criterion_main!(benches);
+// criterion_main! with the allocator setting of the binary first
+// (ether::alloc: freed memory kept, as the peer's --malloc-fix).
+fn main() {
+    ether::alloc::keep_freed_memory();
+    benches();
+    criterion::Criterion::default()
+        .configure_from_args()
+        .final_summary();
+}

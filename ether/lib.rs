@@ -2,6 +2,7 @@
 //! PickupDist environment (`env`), and (as they land) the R2D2 agent, the
 //! referential game, hindsight relabelling and the ETHER agents.
 
+pub mod alloc;
 pub mod config;
 pub mod env;
 pub mod her;

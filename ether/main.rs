@@ -31,6 +31,7 @@ enum Command {
 }
 
 fn main() -> Result<()> {
+    ether::alloc::keep_freed_memory();
     let cli = Cli::parse();
     match cli.command {
         Some(Command::Env(cmd)) => ether::env::cli::run(cmd),

@@ -200,20 +200,49 @@ pub fn grad_norm(grads: &Gradients) -> f64 {
     grads
         .params
         .values()
-        .map(|g| {
-            g.data()
-                .iter()
-                .map(|&x| (x as f64) * (x as f64))
-                .sum::<f64>()
-        })
+        .map(|g| sum_squares_f64(g.data()))
         .sum::<f64>()
         .sqrt()
+}
+
+/// `Σ x²` in f64 over eight interleaved accumulators (lane `i` takes the
+/// elements `i mod 8`), combined in lane order: a fixed order, so the result
+/// never depends on threads, and independent chains the compiler vectorises
+/// (one sequential f64 chain made the clip phase of an R2D2 update ~50 ms).
+fn sum_squares_f64(x: &[f32]) -> f64 {
+    let mut acc = [0f64; 8];
+    let chunks = x.chunks_exact(8);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += v as f64 * v as f64;
+        }
+    }
+    for (a, &v) in acc.iter_mut().zip(tail) {
+        *a += v as f64 * v as f64;
+    }
+    acc.iter().sum()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use autodiff::Tensor;
+
+    #[test]
+    fn sum_of_squares_matches_a_plain_f64_sum() {
+        for n in [0usize, 1, 7, 8, 9, 100, 1027] {
+            let x: Vec<f32> = (0..n)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.013)
+                .collect();
+            let plain: f64 = x.iter().map(|&v| v as f64 * v as f64).sum();
+            let got = sum_squares_f64(&x);
+            assert!(
+                (got - plain).abs() <= 1e-12 * (1.0 + plain),
+                "n {n}: {got} vs {plain}"
+            );
+        }
+    }
 
     #[test]
     fn config_defaults_from_toml_like_json() {
