@@ -4,6 +4,22 @@
 //! `ether::r2d2::network`), not copies.
 #![allow(dead_code)]
 
+/// `criterion_main!` with the binary's allocator setting first
+/// (`ether::alloc`: freed memory kept, as the peer's `--malloc-fix`).
+/// Bench files declare `#[macro_use] mod common;` and call
+/// `bench_main!(group, ...);`.
+macro_rules! bench_main {
+    ($($group:path),+ $(,)?) => {
+        fn main() {
+            ether::alloc::keep_freed_memory();
+            $($group();)+
+            criterion::Criterion::default()
+                .configure_from_args()
+                .final_summary();
+        }
+    };
+}
+
 use autodiff::Tensor;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

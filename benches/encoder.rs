@@ -8,6 +8,7 @@
 //! Run: `cargo bench --bench encoder` (2 threads by default; set
 //! `RAYON_NUM_THREADS=1` for one).
 
+#[macro_use]
 mod common;
 
 use autodiff::{Params, Tape};
@@ -136,12 +137,4 @@ fn film(c: &mut Criterion) {
 }
 
 criterion_group!(benches, encoder, convs, film);
-// criterion_main! with the allocator setting of the binary first
-// (ether::alloc: freed memory kept, as the peer's --malloc-fix).
-fn main() {
-    ether::alloc::keep_freed_memory();
-    benches();
-    criterion::Criterion::default()
-        .configure_from_args()
-        .final_summary();
-}
+bench_main!(benches);

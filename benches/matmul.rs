@@ -3,6 +3,9 @@
 //!
 //! Run: `cargo bench --bench matmul`.
 
+#[macro_use]
+mod common;
+
 use criterion::{criterion_group, BenchmarkId, Criterion, Throughput};
 use rand::SeedableRng;
 use std::time::Duration;
@@ -39,12 +42,4 @@ fn matmul(c: &mut Criterion) {
 }
 
 criterion_group!(benches, matmul);
-// criterion_main! with the allocator setting of the binary first
-// (ether::alloc: freed memory kept, as the peer's --malloc-fix).
-fn main() {
-    ether::alloc::keep_freed_memory();
-    benches();
-    criterion::Criterion::default()
-        .configure_from_args()
-        .final_summary();
-}
+bench_main!(benches);

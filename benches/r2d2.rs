@@ -18,6 +18,7 @@
 //! Run: `cargo bench --bench r2d2` (phases only: `cargo bench --bench r2d2 --
 //! r2d2_update`).
 
+#[macro_use]
 mod common;
 
 use common::rng;
@@ -191,12 +192,4 @@ fn acting(c: &mut Criterion) {
 }
 
 criterion_group!(benches, r2d2_update, acting);
-// criterion_main! with the allocator setting of the binary first
-// (ether::alloc: freed memory kept, as the peer's --malloc-fix).
-fn main() {
-    ether::alloc::keep_freed_memory();
-    benches();
-    criterion::Criterion::default()
-        .configure_from_args()
-        .final_summary();
-}
+bench_main!(benches);

@@ -7,6 +7,9 @@
 //!
 //! Run: `cargo bench --bench rg` (2 threads by default).
 
+#[macro_use]
+mod common;
+
 use autodiff::{Tape, Tensor};
 use criterion::{criterion_group, Criterion};
 use ether::env::tokenizer::{GOAL_LEN, VOCAB};
@@ -128,12 +131,4 @@ criterion_group! {
     config = Criterion::default().sample_size(10).measurement_time(Duration::from_secs(10));
     targets = benches
 }
-// criterion_main! with the allocator setting of the binary first
-// (ether::alloc: freed memory kept, as the peer's --malloc-fix).
-fn main() {
-    ether::alloc::keep_freed_memory();
-    rg_benches();
-    criterion::Criterion::default()
-        .configure_from_args()
-        .final_summary();
-}
+bench_main!(rg_benches);

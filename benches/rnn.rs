@@ -9,6 +9,7 @@
 //!
 //! Run: `cargo bench --bench rnn`.
 
+#[macro_use]
 mod common;
 
 use autodiff::{ParamId, Params, Tape, Var};
@@ -180,12 +181,4 @@ fn gru_goal(c: &mut Criterion) {
 }
 
 criterion_group!(benches, lstm, gru_goal);
-// criterion_main! with the allocator setting of the binary first
-// (ether::alloc: freed memory kept, as the peer's --malloc-fix).
-fn main() {
-    ether::alloc::keep_freed_memory();
-    benches();
-    criterion::Criterion::default()
-        .configure_from_args()
-        .final_summary();
-}
+bench_main!(benches);
