@@ -41,6 +41,7 @@ use crate::r2d2::replay::Transition;
 use crate::r2d2::snapshot::{put_u64, Reader};
 use crate::rg::data::{Split, Stimuli};
 use crate::rg::game::RgModel;
+use crate::rg::losses;
 use crate::rg::metrics::message_length;
 use crate::rg::speaker::{argmax, one_hot_ids, MessageMode};
 use anyhow::{bail, Context, Result};
@@ -160,21 +161,6 @@ fn greedy_rows(tape: &Tape, logp: &[Var], b: usize) -> Vec<[u32; GOAL_LEN]> {
         }
     }
     out
-}
-
-/// (correct tokens, tokens) over positions where the goal is not EoS (§5.2).
-fn token_hits(ids: &[[u32; GOAL_LEN]], goals: &[u32]) -> (usize, usize) {
-    let (mut hit, mut n) = (0, 0);
-    for (i, row) in ids.iter().enumerate() {
-        for (l, &w) in row.iter().enumerate() {
-            let g = goals[i * GOAL_LEN + l];
-            if g != EOS {
-                n += 1;
-                hit += usize::from(w == g);
-            }
-        }
-    }
-    (hit, n)
 }
 
 /// Per-item mean cross-entropy over the 10 positions, from raw logits.
@@ -505,7 +491,7 @@ impl Hindsight {
                 &mut unused,
             );
             let ids = greedy_rows(&tape, &out.logp, chunk.len());
-            let (h, k) = token_hits(&ids, &goals);
+            let (h, k) = losses::token_hits(&ids, &goals);
             hit += h;
             n += k;
         }
@@ -576,7 +562,7 @@ impl Hindsight {
             let per_item = per_item_ce(&tape, &out.logits, &goals, b);
             self.dsup.update_priorities(&slots, &per_item);
             loss_sum += tape.value(total).item() as f64;
-            let (h, k) = token_hits(&greedy_rows(&tape, &out.logp, b), &goals);
+            let (h, k) = losses::token_hits(&greedy_rows(&tape, &out.logp, b), &goals);
             hit += h;
             n += k;
             let grads = tape.backward(total);

@@ -75,6 +75,17 @@ pub fn supervised_loss(tape: &mut Tape, logits: &[Var], goals: &[u32]) -> Var {
 /// Fraction of correct greedy tokens over the positions where the goal is not
 /// EoS (spec §5.2's validation accuracy); `ids` from a teacher-forced pass.
 pub fn supervised_accuracy(ids: &[[u32; GOAL_LEN]], goals: &[u32]) -> f64 {
+    let (hit, n) = token_hits(ids, goals);
+    if n == 0 {
+        0.0
+    } else {
+        hit as f64 / n as f64
+    }
+}
+
+/// (correct tokens, counted tokens) behind [`supervised_accuracy`], for
+/// callers that pool the counts over several batches.
+pub fn token_hits(ids: &[[u32; GOAL_LEN]], goals: &[u32]) -> (usize, usize) {
     let (mut hit, mut n) = (0usize, 0usize);
     for (i, row) in ids.iter().enumerate() {
         for (l, &w) in row.iter().enumerate() {
@@ -85,11 +96,7 @@ pub fn supervised_accuracy(ids: &[[u32; GOAL_LEN]], goals: &[u32]) -> f64 {
             }
         }
     }
-    if n == 0 {
-        0.0
-    } else {
-        hit as f64 / n as f64
-    }
+    (hit, n)
 }
 
 /// The constant parts of the co-occurrence loss: targets t [B, 64] and
