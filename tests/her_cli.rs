@@ -6,6 +6,8 @@
 //! gate state and RNGs), also after a SIGKILL at varying moments; bad agent
 //! arguments name the problem.
 
+mod common;
+use common::TmpDir;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -13,12 +15,8 @@ fn ether() -> Command {
     Command::new(env!("CARGO_BIN_EXE_ether"))
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("ether-her-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&d).expect("temp dir");
-    let p = d.join(name);
-    let _ = std::fs::remove_dir_all(&p);
-    p
+fn tmp(name: &str) -> TmpDir {
+    TmpDir::new("ether-her-cli", name)
 }
 
 fn smoke(agent: &str, out: &Path, extra: &[&str]) -> Output {

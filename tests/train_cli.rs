@@ -6,6 +6,8 @@
 //! with the same metrics.jsonl as an uninterrupted one;
 //! bad input fails with a message naming the problem and overwrites nothing.
 
+mod common;
+use common::TmpDir;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -17,12 +19,8 @@ fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("ether-train-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&d).expect("temp dir");
-    let p = d.join(name);
-    let _ = std::fs::remove_dir_all(&p);
-    p
+fn tmp(name: &str) -> TmpDir {
+    TmpDir::new("ether-train-cli", name)
 }
 
 fn smoke(out: &Path, extra: &[&str]) -> Output {
