@@ -7,7 +7,7 @@
 //! arguments name the problem.
 
 mod common;
-use common::TmpDir;
+use common::{kill_after_first_checkpoint_and_resume, TmpDir};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -111,33 +111,9 @@ fn ether_plus_resume_is_exact() {
     let mut interrupted = 0;
     for (k, delay_ms) in [5u64, 60, 400].into_iter().enumerate() {
         let d = tmp(&format!("killed{k}"));
-        let mut child = ether()
-            .args([
-                "train", "--agent", "ether+", "--quiet", "--budget", "720", "--config",
-            ])
-            .arg(&cfg)
-            .arg("--out")
-            .arg(&d)
-            .spawn()
-            .unwrap();
-        let state = d.join("checkpoint/state.json");
-        let t0 = std::time::Instant::now();
-        while !state.exists() && t0.elapsed().as_secs() < 120 {
-            std::thread::sleep(std::time::Duration::from_millis(1));
-        }
-        std::thread::sleep(std::time::Duration::from_millis(delay_ms));
-        child.kill().unwrap();
-        let finished = child.wait().unwrap().success();
-        eprintln!("ether+ sigkill {delay_ms} ms after the first checkpoint: finished before the kill: {finished}");
-        if !finished {
-            interrupted += 1;
-            let o = ether()
-                .args(["train", "--quiet", "--resume"])
-                .arg(&d)
-                .output()
-                .unwrap();
-            assert!(o.status.success(), "{}", stderr(&o));
-        }
+        let finished =
+            kill_after_first_checkpoint_and_resume("ether+", 720, &cfg, &d, delay_ms, 120);
+        interrupted += usize::from(!finished);
         let got = std::fs::read_to_string(d.join("metrics.jsonl")).unwrap();
         assert_eq!(got, want, "kill after {delay_ms} ms (finished: {finished})");
     }

@@ -7,7 +7,7 @@
 //! bad input fails with a message naming the problem and overwrites nothing.
 
 mod common;
-use common::TmpDir;
+use common::{kill_after_first_checkpoint_and_resume, TmpDir};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -203,34 +203,9 @@ fn sigkill_then_resume_matches_the_uninterrupted_run() {
     let mut interrupted = 0;
     for (k, delay_ms) in [0u64, 7, 23].into_iter().enumerate() {
         let a = tmp(&format!("killed{k}"));
-        let mut child = ether()
-            .args([
-                "train", "--agent", "r2d2", "--quiet", "--budget", "720", "--config",
-            ])
-            .arg(root().join("configs/smoke.toml"))
-            .arg("--out")
-            .arg(&a)
-            .spawn()
-            .unwrap();
-        // Wait for the first checkpoint, then kill at a varying moment after it.
-        let state = a.join("checkpoint/state.json");
-        let t0 = std::time::Instant::now();
-        while !state.exists() && t0.elapsed().as_secs() < 60 {
-            std::thread::sleep(std::time::Duration::from_millis(1));
-        }
-        std::thread::sleep(std::time::Duration::from_millis(delay_ms));
-        child.kill().unwrap();
-        let finished = child.wait().unwrap().success();
-        eprintln!("sigkill {delay_ms} ms after the first checkpoint: finished before the kill: {finished}");
-        if !finished {
-            interrupted += 1;
-            let o = ether()
-                .args(["train", "--quiet", "--resume"])
-                .arg(&a)
-                .output()
-                .unwrap();
-            assert!(o.status.success(), "{}", stderr(&o));
-        }
+        let cfg = root().join("configs/smoke.toml");
+        let finished = kill_after_first_checkpoint_and_resume("r2d2", 720, &cfg, &a, delay_ms, 60);
+        interrupted += usize::from(!finished);
         let got = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
         assert_eq!(
             got, want,

@@ -48,3 +48,46 @@ impl AsRef<OsStr> for TmpDir {
         self.0.as_os_str()
     }
 }
+
+/// Runs `ether train --agent <agent> --quiet --budget <budget> --config <cfg>
+/// --out <out>`, waits (at most `wait_s` seconds) for its first checkpoint,
+/// SIGKILLs it `delay_ms` later and, unless it had already finished, resumes
+/// it with `ether train --resume <out>` (which must succeed). Returns whether
+/// the run finished before the kill.
+pub fn kill_after_first_checkpoint_and_resume(
+    agent: &str,
+    budget: u32,
+    cfg: &Path,
+    out: &Path,
+    delay_ms: u64,
+    wait_s: u64,
+) -> bool {
+    let ether = || std::process::Command::new(env!("CARGO_BIN_EXE_ether"));
+    let mut child = ether()
+        .args(["train", "--agent", agent, "--quiet", "--budget"])
+        .arg(budget.to_string())
+        .arg("--config")
+        .arg(cfg)
+        .arg("--out")
+        .arg(out)
+        .spawn()
+        .expect("ether starts");
+    let state = out.join("checkpoint/state.json");
+    let t0 = std::time::Instant::now();
+    while !state.exists() && t0.elapsed().as_secs() < wait_s {
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(delay_ms));
+    child.kill().expect("kill");
+    let finished = child.wait().expect("wait").success();
+    eprintln!("{agent}: SIGKILL {delay_ms} ms after the first checkpoint; finished before the kill: {finished}");
+    if !finished {
+        let o = ether()
+            .args(["train", "--quiet", "--resume"])
+            .arg(out)
+            .output()
+            .expect("ether resumes");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    finished
+}
