@@ -7,32 +7,11 @@
 //! arguments name the problem.
 
 mod common;
-use common::{kill_after_first_checkpoint_and_resume, TmpDir};
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-
-fn ether() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_ether"))
-}
+use common::{ether, kill_after_first_checkpoint_and_resume, smoke_train, stderr, TmpDir};
+use std::path::PathBuf;
 
 fn tmp(name: &str) -> TmpDir {
     TmpDir::new("ether-her-cli", name)
-}
-
-fn smoke(agent: &str, out: &Path, extra: &[&str]) -> Output {
-    let cfg = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/smoke.toml");
-    ether()
-        .args(["train", "--agent", agent, "--quiet", "--config"])
-        .arg(cfg)
-        .arg("--out")
-        .arg(out)
-        .args(extra)
-        .output()
-        .expect("runs")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
 #[test]
@@ -40,7 +19,7 @@ fn every_agent_smoke_runs_and_resumes() {
     for agent in ["r2d2", "higher", "higher+", "higher++", "ether", "ether+"] {
         let d = tmp(&format!("smoke-{agent}"));
         let t0 = std::time::Instant::now();
-        let o = smoke(agent, &d, &[]);
+        let o = smoke_train(agent, &d, &[]);
         assert!(o.status.success(), "{agent}: {}", stderr(&o));
         eprintln!("smoke {agent}: {:.2} s", t0.elapsed().as_secs_f64());
         let m = std::fs::read_to_string(d.join("metrics.jsonl")).unwrap();
@@ -88,11 +67,13 @@ fn every_agent_smoke_runs_and_resumes() {
 #[test]
 fn ether_plus_resume_is_exact() {
     let r = tmp("reference");
-    let o = smoke("ether+", &r, &["--budget", "720"]);
+    let o = smoke_train("ether+", &r, &["--budget", "720"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let want = std::fs::read_to_string(r.join("metrics.jsonl")).unwrap();
     let a = tmp("exact");
-    assert!(smoke("ether+", &a, &["--budget", "480"]).status.success());
+    assert!(smoke_train("ether+", &a, &["--budget", "480"])
+        .status
+        .success());
     let o = ether()
         .args(["train", "--quiet", "--budget", "720", "--resume"])
         .arg(&a)
@@ -123,23 +104,25 @@ fn ether_plus_resume_is_exact() {
 #[test]
 fn bad_agent_arguments_name_the_problem() {
     let d = tmp("bad");
-    let o = smoke("ether++", &d, &[]);
+    let o = smoke_train("ether++", &d, &[]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("unknown agent"), "{}", stderr(&o));
-    let o = smoke("ether", &d, &["--n-neg", "2"]);
+    let o = smoke_train("ether", &d, &["--n-neg", "2"]);
     assert!(
         stderr(&o).contains("--n-neg is only for --agent higher++"),
         "{}",
         stderr(&o)
     );
-    let o = smoke("higher", &d, &["--preset", "papers"]);
+    let o = smoke_train("higher", &d, &["--preset", "papers"]);
     assert!(
         stderr(&o).contains("expected `paper` or `repro`"),
         "{}",
         stderr(&o)
     );
     let r = tmp("wrong-agent");
-    assert!(smoke("higher", &r, &["--budget", "120"]).status.success());
+    assert!(smoke_train("higher", &r, &["--budget", "120"])
+        .status
+        .success());
     let o = ether()
         .args(["train", "--agent", "ether", "--resume"])
         .arg(&r)
@@ -150,7 +133,7 @@ fn bad_agent_arguments_name_the_problem() {
         "{}",
         stderr(&o)
     );
-    let o = smoke("ether", &d, &["--set", "her.predicate=\"psychic\""]);
+    let o = smoke_train("ether", &d, &["--set", "her.predicate=\"psychic\""]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("invalid config"), "{}", stderr(&o));
     assert!(!d.exists(), "a failed run created its folder");
@@ -159,7 +142,7 @@ fn bad_agent_arguments_name_the_problem() {
 #[test]
 fn presets_set_the_documented_differences() {
     let d = tmp("preset");
-    let o = smoke(
+    let o = smoke_train(
         "higher++",
         &d,
         &["--n-neg", "4", "--preset", "repro", "--budget", "120"],

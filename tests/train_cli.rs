@@ -7,13 +7,9 @@
 //! bad input fails with a message naming the problem and overwrites nothing.
 
 mod common;
-use common::{kill_after_first_checkpoint_and_resume, TmpDir};
+use common::{ether, kill_after_first_checkpoint_and_resume, smoke_train, stderr, TmpDir};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-
-fn ether() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_ether"))
-}
+use std::process::Output;
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -24,18 +20,7 @@ fn tmp(name: &str) -> TmpDir {
 }
 
 fn smoke(out: &Path, extra: &[&str]) -> Output {
-    ether()
-        .args(["train", "--agent", "r2d2", "--quiet", "--config"])
-        .arg(root().join("configs/smoke.toml"))
-        .arg("--out")
-        .arg(out)
-        .args(extra)
-        .output()
-        .expect("runs")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
+    smoke_train("r2d2", out, extra)
 }
 
 #[test]

@@ -3,6 +3,7 @@
 use std::ffi::OsStr;
 use std::ops::Deref;
 use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
 
 /// A fresh path `<tmp>/<prefix>-<pid>/<name>` (emptied first) that is deleted
 /// again when dropped: the smoke runs write checkpoints with replay buffers
@@ -49,6 +50,30 @@ impl AsRef<OsStr> for TmpDir {
     }
 }
 
+/// The `ether` binary of this package.
+pub fn ether() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_ether"))
+}
+
+/// `ether train --agent <agent> --quiet --config configs/smoke.toml --out
+/// <out> <extra>...`, run to completion.
+pub fn smoke_train(agent: &str, out: &Path, extra: &[&str]) -> Output {
+    let cfg = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/smoke.toml");
+    ether()
+        .args(["train", "--agent", agent, "--quiet", "--config"])
+        .arg(cfg)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .expect("runs")
+}
+
+/// A finished command's stderr as text.
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
 /// Runs `ether train --agent <agent> --quiet --budget <budget> --config <cfg>
 /// --out <out>`, waits (at most `wait_s` seconds) for its first checkpoint,
 /// SIGKILLs it `delay_ms` later and, unless it had already finished, resumes
@@ -62,7 +87,6 @@ pub fn kill_after_first_checkpoint_and_resume(
     delay_ms: u64,
     wait_s: u64,
 ) -> bool {
-    let ether = || std::process::Command::new(env!("CARGO_BIN_EXE_ether"));
     let mut child = ether()
         .args(["train", "--agent", agent, "--quiet", "--budget"])
         .arg(budget.to_string())
