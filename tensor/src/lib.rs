@@ -8,7 +8,8 @@
 //! Layout of the crate (one file per kernel family, API + kernel + tests):
 //! - [`tensor`]: the type, constructors and materialising shape ops
 //!   (reshape, permute, narrow, concat, index_select).
-//! - [`matmul`]: GEMM through faer on row-major slices (no copies).
+//! - [`matmul`]: GEMM on row-major slices (no copies): [`sgemm`] on AVX-512, faer elsewhere.
+//! - [`sgemm`]: our blocked AVX-512 single-precision GEMM.
 //! - [`elementwise`]: SIMD (`wide::f32x8`) maps and zips.
 //! - [`reduce`]: deterministic sums / means / maxima, softmax families.
 //! - [`conv`]: 2-d convolution forward, input-gradient and weight-gradient.
@@ -30,6 +31,7 @@ pub mod par;
 pub mod pool;
 pub mod reduce;
 pub mod rnn;
+pub mod sgemm;
 #[allow(clippy::module_inception)]
 pub mod tensor;
 

@@ -25,6 +25,14 @@ fn view(a: &[f32], rows: usize, cols: usize, trans: bool) -> MatRef<'_, f32> {
     }
 }
 
+/// Products with at least this many multiply-adds (m·n·k) go to our AVX-512
+/// kernel ([`crate::sgemm`]) where the CPU has it; smaller ones to faer, whose
+/// small-matrix kernels skip packing. Measured by `examples/gemm_cmp.rs`.
+pub const SGEMM_MIN: usize = 1 << 22;
+/// ... and at least this many columns: with fewer, packing A costs too much
+/// of the product (A is packed whole for every call).
+pub const SGEMM_MIN_N: usize = 96;
+
 /// `dst[m, n] (+)= alpha · op(a)[m, k] · op(b)[k, n]`, all row-major.
 ///
 /// `ta`: `a` is stored as `[k, m]` (use its transpose); `tb`: `b` is stored
@@ -66,6 +74,39 @@ pub fn gemm(
         b.len()
     );
     if m == 0 || n == 0 {
+        return;
+    }
+    if crate::sgemm::available() && m * n * k >= SGEMM_MIN && n >= SGEMM_MIN_N {
+        let threads = match par {
+            faer::Par::Seq => 1,
+            faer::Par::Rayon(t) => t.get(),
+        };
+        let (ars, acs) = if ta { (1, m) } else { (k, 1) };
+        let (brs, bcs) = if tb { (1, k) } else { (n, 1) };
+        // SAFETY: the asserts above bound every element of both operands and
+        // of `dst`, which is a distinct `&mut` slice.
+        unsafe {
+            crate::sgemm::sgemm(
+                m,
+                n,
+                k,
+                alpha,
+                crate::sgemm::Strided {
+                    ptr: a.as_ptr(),
+                    rs: ars,
+                    cs: acs,
+                },
+                crate::sgemm::Strided {
+                    ptr: b.as_ptr(),
+                    rs: brs,
+                    cs: bcs,
+                },
+                dst.as_mut_ptr(),
+                n,
+                acc == Acc::Add,
+                threads,
+            );
+        }
         return;
     }
     let mut c = MatMut::from_row_major_slice_mut(dst, m, n);

@@ -434,23 +434,85 @@ fn pieces(par: faer::Par, g: usize) -> usize {
     }
 }
 
+/// Sequences at least this long pack W_hh for our kernel (packing costs
+/// about one step's product).
+const PACK_MIN_STEPS: usize = 3;
+
+/// The recurrent weight of a sequence, packed once for our GEMM kernel when
+/// it is used (see [`crate::sgemm`]): every step multiplies by the same W_hh.
+struct Recurrent<'a> {
+    w_hh: &'a [f32],
+    packed: Option<crate::sgemm::PackedA>,
+}
+
+impl<'a> Recurrent<'a> {
+    /// `w_hh` `[G, H]` for steps of batch `b`; packed when the step product
+    /// is large enough for our kernel and `allow_packed`.
+    fn new(w_hh: &'a [f32], g: usize, h: usize, b: usize, allow_packed: bool) -> Self {
+        let packed =
+            (allow_packed && crate::sgemm::available() && g * h * b >= crate::matmul::SGEMM_MIN)
+                .then(|| {
+                    let mut pa = crate::sgemm::PackedA::new();
+                    // SAFETY: `w_hh` holds `[g, h]` (checked by the callers).
+                    unsafe {
+                        pa.pack(
+                            crate::sgemm::Strided {
+                                ptr: w_hh.as_ptr(),
+                                rs: h,
+                                cs: 1,
+                            },
+                            g,
+                            h,
+                        )
+                    };
+                    pa
+                });
+        Self { w_hh, packed }
+    }
+}
+
 /// The recurrent product of one step, `dst[B, G] += hp[B, H] · W_hhᵀ`
 /// (`w_hh` `[G, H]`). It is computed as `(W_hh · hpᵀ)` `[G, B]` into
-/// `scratch`, then added transposed: faer runs this orientation about 1.4×
-/// faster at B = 64, H = 1024 (measured), and its G rows split into
-/// contiguous blocks of W_hh and `scratch`, one per thread.
+/// `scratch`, then added transposed: this orientation runs about 1.4×
+/// faster at B = 64, H = 1024 (measured with faer), and its G rows split into
+/// contiguous blocks of W_hh and `scratch`, one per thread. With a packed
+/// W_hh our kernel does the split itself (1.1–1.2× faer's at these shapes,
+/// `examples/gemm_cmp.rs` with `PACKED=1`).
 #[allow(clippy::too_many_arguments)]
 fn recurrent_gemm(
     dst: &mut [f32],
     scratch: &mut [f32],
     hp: &[f32],
-    w_hh: &[f32],
+    rec: &Recurrent<'_>,
     b: usize,
     h: usize,
     g: usize,
     par: faer::Par,
 ) {
     let parts = pieces(par, g);
+    if let Some(pa) = &rec.packed {
+        assert!(pa.shape() == (g, h) && hp.len() == b * h && scratch.len() >= g * b);
+        // SAFETY: shapes checked above; `scratch` is a distinct &mut slice.
+        unsafe {
+            crate::sgemm::sgemm_packed(
+                pa,
+                b,
+                1.0,
+                crate::sgemm::Strided {
+                    ptr: hp.as_ptr(),
+                    rs: 1,
+                    cs: h,
+                },
+                scratch.as_mut_ptr(),
+                b,
+                false,
+                parts,
+            );
+        }
+        add_transposed(dst, scratch, b, g);
+        return;
+    }
+    let w_hh = rec.w_hh;
     let rows = g.div_ceil(parts);
     scratch
         .par_chunks_mut(rows * b)
@@ -624,6 +686,7 @@ pub fn lstm_seq_fwd(
         }
     }
     let par = crate::par::faer_par(b * h * g);
+    let rec = Recurrent::new(w_hh, g, h, b, t_len >= PACK_MIN_STEPS);
     for t in 0..t_len {
         let (done_h, cur_h) = hs.split_at_mut(t * bh);
         let (done_c, cur_c) = cs.split_at_mut(t * bh);
@@ -641,7 +704,7 @@ pub fn lstm_seq_fwd(
             }
         }
         let a_t = &mut act[t * b * g..(t + 1) * b * g];
-        recurrent_gemm(a_t, scratch, hp, w_hh, b, h, g, par);
+        recurrent_gemm(a_t, scratch, hp, &rec, b, h, g, par);
         for_rows(
             b,
             g,
@@ -846,6 +909,7 @@ pub fn gru_seq_fwd(
     let zero_bias = vec![0.0f32; if b_hh.is_some() { 0 } else { g }];
     let bias = b_hh.unwrap_or(&zero_bias);
     let par = crate::par::faer_par(b * h * g);
+    let rec = Recurrent::new(w_hh, g, h, b, t_len >= PACK_MIN_STEPS);
     for t in 0..t_len {
         let (done_h, cur_h) = hs.split_at_mut(t * bh);
         let h_last = if t == 0 { h0 } else { &done_h[(t - 1) * bh..] };
@@ -853,7 +917,7 @@ pub fn gru_seq_fwd(
         hp.copy_from_slice(&h_last[..bh]);
         gh[..b * g].fill(0.0);
         let (gh, ght) = gh.split_at_mut(b * g);
-        recurrent_gemm(gh, ght, hp, w_hh, b, h, g, par);
+        recurrent_gemm(gh, ght, hp, &rec, b, h, g, par);
         let (gh_ro, hp_ro): (&[f32], &[f32]) = (gh, hp);
         let gi_t = &gi[t * b * g..(t + 1) * b * g];
         for_rows(
@@ -1051,12 +1115,34 @@ mod tests {
                     assert!((x - y).abs() <= 1e-4 * y.abs().max(1.0), "{x} vs {y}");
                 }
             };
-            let mut dst = base.clone();
-            let mut scratch = vec![0.0; b * g];
-            recurrent_gemm(&mut dst, &mut scratch, &hp, &w, b, h, g, par);
             let prod = matmul_naive(&hp, false, &w, true, b, h, g);
             let want: Vec<f32> = base.iter().zip(&prod).map(|(a, p)| a + p).collect();
-            close(&dst, &want);
+            // faer pieces, then our kernel on a packed W_hh (when the CPU has it).
+            let mut rec = Recurrent::new(&w, g, h, b, false);
+            for packed in [false, true] {
+                if packed {
+                    if !crate::sgemm::available() {
+                        break;
+                    }
+                    let mut pa = crate::sgemm::PackedA::new();
+                    unsafe {
+                        pa.pack(
+                            crate::sgemm::Strided {
+                                ptr: w.as_ptr(),
+                                rs: h,
+                                cs: 1,
+                            },
+                            g,
+                            h,
+                        )
+                    };
+                    rec.packed = Some(pa);
+                }
+                let mut dst = base.clone();
+                let mut scratch = vec![0.0; b * g];
+                recurrent_gemm(&mut dst, &mut scratch, &hp, &rec, b, h, g, par);
+                close(&dst, &want);
+            }
             let prod = matmul_naive(&dpre, false, &w, false, b, g, h);
             let mut partials = vec![0.0; SEQ_PIECES_MAX * b * h];
             let mut dh = vec![f32::NAN; b * h];

@@ -1,0 +1,669 @@
+//! Our own single-precision GEMM for CPUs with AVX-512 (BLIS-style blocking).
+//!
+//! `C (+)= alpha · A · B` with arbitrary element strides for `A` and `B` and a
+//! row-major `C`. `A` is packed first, whole ([`PackedA`]: a weight matrix can
+//! be packed once and reused for every image or time step); then
+//!
+//! ```text
+//! for each KC-deep block of the inner dimension       (pc)
+//!   for each NC-wide block of columns of C            (jc)   pack B[pc, jc] into NR-wide panels (L2)
+//!     for each MR panel of A (L1), for each NR panel of B:  the register tile
+//! ```
+//!
+//! The micro-kernel holds a 12×32 tile of C in 24 zmm registers; per step of
+//! the inner dimension it loads two vectors of packed B and broadcasts twelve
+//! values of packed A. Row tails use the same kernel with fewer rows (a const
+//! parameter), column tails masked stores.
+//!
+//! Threads: the product is cut into contiguous blocks of C rows or columns
+//! (the longer side), one per thread, each a sequential GEMM with its own
+//! packing buffers. Every element of C is summed over the inner dimension in
+//! the same order whatever the cut, so the result does not depend on the
+//! thread count.
+//!
+//! Why it exists: faer's kernels reach about half the AVX-512 FMA peak on this
+//! machine's shapes (see `benches/matmul.rs`); this kernel is used where the
+//! CPU has AVX-512F, faer everywhere else ([`crate::matmul::gemm`] decides).
+
+#[cfg(target_arch = "x86_64")]
+use std::arch::x86_64::*;
+use std::cell::Cell;
+
+/// Rows of the register tile.
+pub const MR: usize = 12;
+/// Columns of the register tile (two zmm vectors).
+pub const NR: usize = 32;
+/// Depth of a packed block: an A panel (KC·MR floats = 18 KiB) stays in L1.
+const KC: usize = 384;
+/// Columns of a packed B block (KC·NC floats = 768 KiB, stays in L2).
+const NC: usize = 16 * NR;
+/// How many k-steps ahead the micro-kernel prefetches packed B.
+const PF: usize = 16;
+
+/// Whether this CPU runs the AVX-512 kernel (checked once).
+pub fn available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::sync::OnceLock;
+        static OK: OnceLock<bool> = OnceLock::new();
+        *OK.get_or_init(|| {
+            std::env::var_os("ETHER_GEMM_FAER").is_none()
+                && std::arch::is_x86_feature_detected!("avx512f")
+        })
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// A strided read-only matrix: element `(i, j)` at `ptr[i·rs + j·cs]`.
+#[derive(Clone, Copy)]
+pub struct Strided {
+    pub ptr: *const f32,
+    pub rs: usize,
+    pub cs: usize,
+}
+// SAFETY: a Strided is only read, and the caller keeps the memory alive and
+// unaliased by writers for the duration of the call.
+unsafe impl Send for Strided {}
+unsafe impl Sync for Strided {}
+
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: threads write disjoint row or column blocks of C.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+thread_local! {
+    static A_BUF: Cell<Vec<f32>> = const { Cell::new(Vec::new()) };
+    static B_BUF: Cell<Vec<f32>> = const { Cell::new(Vec::new()) };
+}
+
+/// Runs `f` with this thread's buffer taken out of `slot` (a nested call on
+/// the same thread, e.g. from a task rayon steals while we wait, finds an
+/// empty buffer and allocates its own instead of aliasing ours).
+fn with_buf<R>(
+    slot: &'static std::thread::LocalKey<Cell<Vec<f32>>>,
+    f: impl FnOnce(&mut Vec<f32>) -> R,
+) -> R {
+    let mut v = slot.with(|c| c.take());
+    let r = f(&mut v);
+    slot.with(|c| c.set(v));
+    r
+}
+
+/// A 64-byte aligned window of at least `len` floats inside `v`.
+fn aligned(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    if v.len() < len + 16 {
+        v.resize(len + 16, 0.0);
+    }
+    let off = v.as_ptr().align_offset(64).min(15);
+    &mut v[off..off + len]
+}
+
+/// The left operand packed once for many products (a weight matrix used for
+/// every image of a batch, or every step of a sequence).
+///
+/// Layout: for each KC-deep block of the inner dimension, the MR-tall panels
+/// of all `m` rows, each `kc × h` with the panel's column contiguous (`h` =
+/// MR, the last panel `m mod MR`). Block `pc` starts at `pc · m`.
+#[derive(Default)]
+pub struct PackedA {
+    m: usize,
+    k: usize,
+    data: Vec<f32>,
+}
+
+impl PackedA {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Rows and inner dimension of the packed matrix.
+    pub fn shape(&self) -> (usize, usize) {
+        (self.m, self.k)
+    }
+
+    /// Packs `A[m, k]` into this buffer (reusing its memory).
+    ///
+    /// # Safety
+    /// `a` must be valid for every element of `[m, k]`.
+    pub unsafe fn pack(&mut self, a: Strided, m: usize, k: usize) {
+        self.pack_par(a, m, k, 1)
+    }
+
+    /// [`PackedA::pack`] on up to `threads` threads (whole panels each).
+    ///
+    /// # Safety
+    /// As [`PackedA::pack`].
+    pub unsafe fn pack_par(&mut self, a: Strided, m: usize, k: usize, threads: usize) {
+        self.m = m;
+        self.k = k;
+        if self.data.len() < m * k {
+            self.data.resize(m * k, 0.0);
+        }
+        let parts = threads.min(m.div_ceil(MR)).max(1);
+        let rows = m.div_ceil(MR).div_ceil(parts) * MR;
+        for pc in (0..k).step_by(KC) {
+            let kc = (k - pc).min(KC);
+            let block = &mut self.data[pc * m..pc * m + kc * m];
+            if parts == 1 {
+                pack_a(block, a, 0, m, pc, kc);
+            } else {
+                use rayon::prelude::*;
+                block
+                    .par_chunks_mut(rows * kc)
+                    .enumerate()
+                    .for_each(|(i, d)| {
+                        pack_a(d, a, i * rows, d.len() / kc, pc, kc);
+                    });
+            }
+        }
+    }
+
+    fn block(&self, pc: usize, row0: usize, kc: usize) -> &[f32] {
+        &self.data[pc * self.m + row0 * kc..pc * self.m + self.m * kc]
+    }
+}
+
+/// `C[m, n] (+)= alpha · A[m, k] · B[k, n]`, `C` row-major with row stride
+/// `ldc`; `accumulate = false` overwrites C. `threads` ≥ 1.
+///
+/// # Safety
+/// `available()` must be true; `a`, `b` must be valid for every element of
+/// their shapes, `c` for `m` rows of `ldc ≥ n` floats, and `c` must not
+/// overlap `a` or `b`.
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn sgemm(
+    m: usize,
+    n: usize,
+    k: usize,
+    alpha: f32,
+    a: Strided,
+    b: Strided,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+    threads: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            for i in 0..m {
+                std::ptr::write_bytes(c.add(i * ldc), 0, n);
+            }
+        }
+        return;
+    }
+    let mut pa = PackedA {
+        m: 0,
+        k: 0,
+        data: A_BUF.with(|c| c.take()),
+    };
+    pa.pack_par(a, m, k, threads);
+    sgemm_packed(&pa, n, alpha, b, c, ldc, accumulate, threads);
+    A_BUF.with(|c| c.set(pa.data));
+}
+
+/// `C[m, n] (+)= alpha · A · B[k, n]` with `A[m, k]` already packed.
+///
+/// # Safety
+/// As [`sgemm`]; `b` valid for `[k, n]` with `k` the packed inner dimension.
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn sgemm_packed(
+    pa: &PackedA,
+    n: usize,
+    alpha: f32,
+    b: Strided,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+    threads: usize,
+) {
+    let m = pa.m;
+    if m == 0 || n == 0 {
+        return;
+    }
+    let c = OutPtr(c);
+    // Cut along the longer side, in whole register tiles.
+    let (tiles, unit, by_cols) = if n >= m {
+        (n.div_ceil(NR), NR, true)
+    } else {
+        (m.div_ceil(MR), MR, false)
+    };
+    let parts = threads.min(tiles).max(1);
+    if parts == 1 {
+        seq(pa, 0, m, n, alpha, b, c, ldc, accumulate);
+        return;
+    }
+    let per = tiles.div_ceil(parts) * unit;
+    rayon::scope(|s| {
+        for p in 0..parts {
+            let lo = p * per;
+            let hi = ((p + 1) * per).min(if by_cols { n } else { m });
+            if lo >= hi {
+                continue;
+            }
+            s.spawn(move |_| {
+                let c = c;
+                if by_cols {
+                    let bp = Strided {
+                        ptr: b.ptr.add(lo * b.cs),
+                        ..b
+                    };
+                    seq(
+                        pa,
+                        0,
+                        m,
+                        hi - lo,
+                        alpha,
+                        bp,
+                        OutPtr(c.0.add(lo)),
+                        ldc,
+                        accumulate,
+                    );
+                } else {
+                    seq(
+                        pa,
+                        lo,
+                        hi - lo,
+                        n,
+                        alpha,
+                        b,
+                        OutPtr(c.0.add(lo * ldc)),
+                        ldc,
+                        accumulate,
+                    );
+                }
+            });
+        }
+    });
+}
+
+/// One thread's share: rows `row0..row0 + rows` of C (`c` points at row
+/// `row0`; `row0` a multiple of MR), all `n` columns.
+#[allow(clippy::too_many_arguments)]
+unsafe fn seq(
+    pa: &PackedA,
+    row0: usize,
+    rows: usize,
+    n: usize,
+    alpha: f32,
+    b: Strided,
+    c: OutPtr,
+    ldc: usize,
+    accumulate: bool,
+) {
+    let k = pa.k;
+    with_buf(&B_BUF, |vb| {
+        let nc_max = n.min(NC).div_ceil(NR) * NR;
+        let bpack = aligned(vb, k.min(KC) * nc_max);
+        for pc in (0..k).step_by(KC) {
+            let kc = (k - pc).min(KC);
+            let ablock = pa.block(pc, row0, kc);
+            let add = accumulate || pc > 0;
+            for jc in (0..n).step_by(NC) {
+                let nc = (n - jc).min(NC);
+                pack_b(bpack, b, pc, kc, jc, nc);
+                block(ablock, bpack, rows, nc, kc, alpha, c.0.add(jc), ldc, add);
+            }
+        }
+    });
+}
+
+/// `dst[c·ds + r] = src[r·ss + c]` for `r < rows`, `c < cols`: 4×4 blocks
+/// transposed in SSE registers, scalar edges.
+unsafe fn transpose_into(
+    dst: *mut f32,
+    ds: usize,
+    src: *const f32,
+    ss: usize,
+    rows: usize,
+    cols: usize,
+) {
+    let (r4, c4) = (rows / 4 * 4, cols / 4 * 4);
+    for r in (0..r4).step_by(4) {
+        for c in (0..c4).step_by(4) {
+            let s = src.add(r * ss + c);
+            let x0 = _mm_loadu_ps(s);
+            let x1 = _mm_loadu_ps(s.add(ss));
+            let x2 = _mm_loadu_ps(s.add(2 * ss));
+            let x3 = _mm_loadu_ps(s.add(3 * ss));
+            let t0 = _mm_unpacklo_ps(x0, x1);
+            let t1 = _mm_unpacklo_ps(x2, x3);
+            let t2 = _mm_unpackhi_ps(x0, x1);
+            let t3 = _mm_unpackhi_ps(x2, x3);
+            let d = dst.add(c * ds + r);
+            _mm_storeu_ps(d, _mm_movelh_ps(t0, t1));
+            _mm_storeu_ps(d.add(ds), _mm_movehl_ps(t1, t0));
+            _mm_storeu_ps(d.add(2 * ds), _mm_movelh_ps(t2, t3));
+            _mm_storeu_ps(d.add(3 * ds), _mm_movehl_ps(t3, t2));
+        }
+        for c in c4..cols {
+            for q in r..r + 4 {
+                *dst.add(c * ds + q) = *src.add(q * ss + c);
+            }
+        }
+    }
+    for r in r4..rows {
+        for c in 0..cols {
+            *dst.add(c * ds + r) = *src.add(r * ss + c);
+        }
+    }
+}
+
+/// Packs `B[p0..p0+kc, j0..j0+nc]` as NR-wide panels, each `kc × NR`
+/// row-major, the last one zero-padded.
+unsafe fn pack_b(dst: &mut [f32], b: Strided, p0: usize, kc: usize, j0: usize, nc: usize) {
+    for (jp, panel) in (0..nc).step_by(NR).zip(dst.chunks_exact_mut(kc * NR)) {
+        let w = (nc - jp).min(NR);
+        let base = b.ptr.add(p0 * b.rs + (j0 + jp) * b.cs);
+        if b.cs == 1 {
+            for p in 0..kc {
+                let src = std::slice::from_raw_parts(base.add(p * b.rs), w);
+                let row = &mut panel[p * NR..p * NR + NR];
+                row[..w].copy_from_slice(src);
+                row[w..].fill(0.0);
+            }
+        } else {
+            if w < NR {
+                panel.fill(0.0);
+            }
+            if b.rs == 1 {
+                transpose_into(panel.as_mut_ptr(), NR, base, b.cs, w, kc);
+            } else {
+                for j in 0..w {
+                    for p in 0..kc {
+                        *panel.get_unchecked_mut(p * NR + j) = *base.add(j * b.cs + p * b.rs);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Packs `A[i0..i0+mc, p0..p0+kc]` as MR-tall panels, each `kc × h`
+/// (column of the panel contiguous); the last panel has `h = mc mod MR` rows.
+unsafe fn pack_a(dst: &mut [f32], a: Strided, i0: usize, mc: usize, p0: usize, kc: usize) {
+    let mut off = 0;
+    for ip in (0..mc).step_by(MR) {
+        let h = (mc - ip).min(MR);
+        let panel = &mut dst[off..off + kc * h];
+        let base = a.ptr.add((i0 + ip) * a.rs + p0 * a.cs);
+        if a.rs == 1 {
+            for p in 0..kc {
+                let src = std::slice::from_raw_parts(base.add(p * a.cs), h);
+                panel[p * h..p * h + h].copy_from_slice(src);
+            }
+        } else if a.cs == 1 {
+            transpose_into(panel.as_mut_ptr(), h, base, a.rs, h, kc);
+        } else {
+            for r in 0..h {
+                for p in 0..kc {
+                    *panel.get_unchecked_mut(p * h + r) = *base.add(r * a.rs + p * a.cs);
+                }
+            }
+        }
+        off += kc * h;
+    }
+}
+
+/// All register tiles of one packed `mc × nc` block.
+#[allow(clippy::too_many_arguments)]
+unsafe fn block(
+    ap: &[f32],
+    bp: &[f32],
+    mc: usize,
+    nc: usize,
+    kc: usize,
+    alpha: f32,
+    c: *mut f32,
+    ldc: usize,
+    add: bool,
+) {
+    let mut off = 0;
+    for ip in (0..mc).step_by(MR) {
+        let h = (mc - ip).min(MR);
+        let apanel = ap.as_ptr().add(off);
+        for jp in (0..nc).step_by(NR) {
+            let w = (nc - jp).min(NR);
+            let bpanel = bp.as_ptr().add(jp * kc);
+            tile(
+                h,
+                kc,
+                apanel,
+                bpanel,
+                c.add(ip * ldc + jp),
+                ldc,
+                alpha,
+                add,
+                w,
+            );
+        }
+        off += kc * h;
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile(
+    h: usize,
+    kc: usize,
+    ap: *const f32,
+    bp: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    alpha: f32,
+    add: bool,
+    w: usize,
+) {
+    macro_rules! go {
+        ($($r:literal)*) => {
+            match h {
+                $($r => kernel::<$r>(kc, ap, bp, c, ldc, alpha, add, w),)*
+                _ => unreachable!("sgemm tile of {h} rows"),
+            }
+        };
+    }
+    go!(1 2 3 4 5 6 7 8 9 10 11 12)
+}
+
+/// The register tile: `C[0..R, 0..w] (+)= alpha · Apanel · Bpanel`.
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel<const R: usize>(
+    kc: usize,
+    ap: *const f32,
+    bp: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    alpha: f32,
+    add: bool,
+    w: usize,
+) {
+    let mut lo = [_mm512_setzero_ps(); R];
+    let mut hi = [_mm512_setzero_ps(); R];
+    let mut a = ap;
+    let mut b = bp;
+    for _ in 0..kc {
+        let b0 = _mm512_loadu_ps(b);
+        let b1 = _mm512_loadu_ps(b.add(16));
+        _mm_prefetch::<_MM_HINT_T0>(b.add(PF * NR) as *const i8);
+        _mm_prefetch::<_MM_HINT_T0>(b.add(PF * NR + 16) as *const i8);
+        for r in 0..R {
+            let x = _mm512_set1_ps(*a.add(r));
+            lo[r] = _mm512_fmadd_ps(x, b0, lo[r]);
+            hi[r] = _mm512_fmadd_ps(x, b1, hi[r]);
+        }
+        a = a.add(R);
+        b = b.add(NR);
+    }
+    let va = _mm512_set1_ps(alpha);
+    let m0: __mmask16 = if w >= 16 {
+        0xffff
+    } else {
+        (1u32 << w) as u16 - 1
+    };
+    let m1: __mmask16 = if w >= 32 {
+        0xffff
+    } else if w <= 16 {
+        0
+    } else {
+        (1u32 << (w - 16)) as u16 - 1
+    };
+    for r in 0..R {
+        let row = c.add(r * ldc);
+        let (x0, x1) = if add {
+            (
+                _mm512_fmadd_ps(lo[r], va, _mm512_maskz_loadu_ps(m0, row)),
+                _mm512_fmadd_ps(hi[r], va, _mm512_maskz_loadu_ps(m1, row.add(16))),
+            )
+        } else {
+            (_mm512_mul_ps(lo[r], va), _mm512_mul_ps(hi[r], va))
+        };
+        _mm512_mask_storeu_ps(row, m0, x0);
+        _mm512_mask_storeu_ps(row.add(16), m1, x1);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    #[allow(clippy::too_many_arguments)]
+    fn naive(
+        a: &[f32],
+        ars: usize,
+        acs: usize,
+        b: &[f32],
+        brs: usize,
+        bcs: usize,
+        m: usize,
+        k: usize,
+        n: usize,
+    ) -> Vec<f64> {
+        let mut out = vec![0.0; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                out[i * n + j] = (0..k)
+                    .map(|p| a[i * ars + p * acs] as f64 * b[p * brs + j * bcs] as f64)
+                    .sum();
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn matches_naive_over_tails_strides_and_threads() {
+        if !available() {
+            eprintln!("no AVX-512F: sgemm kernel not tested on this CPU");
+            return;
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for &(m, k, n) in &[
+            (1, 1, 1),
+            (13, 7, 33),
+            (25, 300, 70),
+            (200, 513, 31),
+            (5, 1, 4100),
+            (37, 260, 129),
+        ] {
+            let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            for ta in [false, true] {
+                for tb in [false, true] {
+                    let (ars, acs) = if ta { (1, m) } else { (k, 1) };
+                    let (brs, bcs) = if tb { (1, k) } else { (n, 1) };
+                    let want = naive(&a, ars, acs, &b, brs, bcs, m, k, n);
+                    let mut first: Option<Vec<f32>> = None;
+                    for threads in [1, 2, 3] {
+                        let ldc = n + 3;
+                        let mut c = vec![0.5f32; m * ldc];
+                        unsafe {
+                            sgemm(
+                                m,
+                                n,
+                                k,
+                                2.0,
+                                Strided {
+                                    ptr: a.as_ptr(),
+                                    rs: ars,
+                                    cs: acs,
+                                },
+                                Strided {
+                                    ptr: b.as_ptr(),
+                                    rs: brs,
+                                    cs: bcs,
+                                },
+                                c.as_mut_ptr(),
+                                ldc,
+                                true,
+                                threads,
+                            );
+                        }
+                        for i in 0..m {
+                            for j in 0..n {
+                                let w = 0.5 + 2.0 * want[i * n + j];
+                                let g = c[i * ldc + j] as f64;
+                                assert!(
+                                    (g - w).abs() < 1e-4 * (k as f64).sqrt() + 1e-5,
+                                    "{m}x{k}x{n} ta={ta} tb={tb} t={threads} ({i},{j}): {g} vs {w}"
+                                );
+                            }
+                            for j in n..ldc {
+                                assert_eq!(c[i * ldc + j], 0.5, "wrote past column {n}");
+                            }
+                        }
+                        // The same product through a reused, once-packed A.
+                        let mut pa = PackedA::new();
+                        unsafe {
+                            pa.pack(
+                                Strided {
+                                    ptr: b.as_ptr(),
+                                    rs: brs,
+                                    cs: bcs,
+                                },
+                                k.min(3),
+                                n.min(5),
+                            );
+                            pa.pack(
+                                Strided {
+                                    ptr: a.as_ptr(),
+                                    rs: ars,
+                                    cs: acs,
+                                },
+                                m,
+                                k,
+                            );
+                        }
+                        let mut c2 = vec![0.5f32; m * ldc];
+                        unsafe {
+                            sgemm_packed(
+                                &pa,
+                                n,
+                                2.0,
+                                Strided {
+                                    ptr: b.as_ptr(),
+                                    rs: brs,
+                                    cs: bcs,
+                                },
+                                c2.as_mut_ptr(),
+                                ldc,
+                                true,
+                                threads,
+                            );
+                        }
+                        assert_eq!(c, c2, "packed-A path differs");
+                        match &first {
+                            None => first = Some(c),
+                            Some(f) => assert_eq!(f, &c, "result depends on the thread count"),
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
