@@ -28,7 +28,7 @@ fn view(a: &[f32], rows: usize, cols: usize, trans: bool) -> MatRef<'_, f32> {
 /// Products with at least this many multiply-adds (m·n·k) go to our AVX-512
 /// kernel ([`crate::sgemm`]) where the CPU has it; smaller ones to faer, whose
 /// small-matrix kernels skip packing. Measured by `examples/gemm_cmp.rs`.
-pub const SGEMM_MIN: usize = 1 << 22;
+pub const SGEMM_MIN: usize = 1 << 25;
 /// ... and at least this many columns: with fewer, packing A costs too much
 /// of the product (A is packed whole for every call).
 pub const SGEMM_MIN_N: usize = 96;

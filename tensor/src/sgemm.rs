@@ -33,9 +33,9 @@ use std::cell::Cell;
 pub const MR: usize = 12;
 /// Columns of the register tile (two zmm vectors).
 pub const NR: usize = 32;
-/// Depth of a packed block: an A panel (KC·MR floats = 18 KiB) stays in L1.
-const KC: usize = 384;
-/// Columns of a packed B block (KC·NC floats = 768 KiB, stays in L2).
+/// Depth of a packed block: an A panel (KC·MR floats = 24 KiB) stays in L1.
+const KC: usize = 512;
+/// Columns of a packed B block (KC·NC floats = 1 MiB, stays in L2).
 const NC: usize = 16 * NR;
 /// How many k-steps ahead the micro-kernel prefetches packed B.
 const PF: usize = 16;
