@@ -3,12 +3,11 @@
 //! PNG and a GIF a person can open; plain `ether` lists the subcommands and
 //! says honestly what is not implemented.
 
-use std::path::PathBuf;
-use std::process::Command;
+#[allow(dead_code)] // the smoke-run helpers are for the training tests
+mod common;
 
-fn ether() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_ether"))
-}
+use common::{ether, TmpDir};
+use std::path::PathBuf;
 
 fn fixtures() -> PathBuf {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures/babyai");
@@ -20,10 +19,11 @@ fn fixtures() -> PathBuf {
     dir
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("ether-env-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&d).expect("temp dir");
-    d.join(name)
+/// A scratch path under /tmp, removed when the test ends. Each name gets its
+/// own parent folder: a parent is removed once empty, which must not race
+/// with another test about to write into it.
+fn tmp(name: &str) -> TmpDir {
+    TmpDir::new(&format!("ether-env-cli-{}", name.replace('.', "-")), name)
 }
 
 #[test]

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 /// A fresh path `<tmp>/<prefix>-<pid>/<name>` (emptied first) that is deleted
-/// again when dropped: the smoke runs write checkpoints with replay buffers
+/// again when dropped (a folder or a file): the smoke runs write checkpoints with replay buffers
 /// (hundreds of MB per test file), which must not pile up in /tmp over runs.
 /// Derefs to `Path`, so it goes wherever a path does.
 pub struct TmpDir(PathBuf);
@@ -23,7 +23,11 @@ impl TmpDir {
 
 impl Drop for TmpDir {
     fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
+        if self.0.is_dir() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        } else {
+            let _ = std::fs::remove_file(&self.0);
+        }
         // The per-process parent goes too once its last child is gone.
         if let Some(base) = self.0.parent() {
             let _ = std::fs::remove_dir(base);
