@@ -733,10 +733,17 @@ impl Hindsight {
         Ok(())
     }
 
-    /// Log the block's relabelling counts and the current sizes and
-    /// accuracies (before the block row is dumped), and reset the block.
-    pub fn record_block(&mut self, log: &mut Logger) {
-        let b = std::mem::take(&mut self.state.block);
+    /// The relabelling counts of the block that has just filled, and a fresh
+    /// block for the episodes after it (called the moment the training
+    /// block reaches its size, so episodes that end later in the same step
+    /// count in the next block, as they do in the outcome ratios).
+    pub fn take_block(&mut self) -> HerBlock {
+        std::mem::take(&mut self.state.block)
+    }
+
+    /// Log a block's relabelling counts (from [`Self::take_block`]) and the
+    /// current sizes and accuracies, before the block row is dumped.
+    pub fn record_block(&self, b: &HerBlock, log: &mut Logger) {
         let frac = |a: u64, n: u64| if n == 0 { 0.0 } else { a as f64 / n as f64 };
         log.record("her/relabelled_frac", frac(b.relabelled, b.episodes));
         log.record("her/eligible_frac", frac(b.eligible, b.episodes));

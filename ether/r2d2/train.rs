@@ -693,7 +693,8 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
                 block.add(st.outcome[i], st.episode_len[i]);
                 if block.n == cfg.log.block_episodes {
                     // Exactly `block_episodes` per block, in actor order.
-                    full_blocks.push(std::mem::take(&mut block));
+                    let her_block = her.as_mut().map(|hs| hs.take_block());
+                    full_blocks.push((std::mem::take(&mut block), her_block));
                 }
                 state.episodes += 1;
                 since_cycle += 1;
@@ -738,11 +739,11 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
 
         // A block of finished episodes: the paper's metric and the rest.
         let mut block_done = false;
-        for block in full_blocks {
+        for (block, her_block) in full_blocks {
             block_done = true;
             block.record(&mut log, "train");
-            if let Some(hs) = &mut her {
-                hs.record_block(&mut log);
+            if let (Some(hs), Some(hb)) = (&her, &her_block) {
+                hs.record_block(hb, &mut log);
             }
             if n_upd > 0 {
                 log.record("train/td_loss", loss_sum / n_upd as f64);
