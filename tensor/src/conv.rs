@@ -443,9 +443,16 @@ fn im2col_k3s2p1(col: &mut [f32], ld: usize, x: &[f32], g: &Conv2dGeom) {
     }
 }
 
-/// Adjoint of [`im2col_k3s2p1`]: `dx += col2im(col)` (tap 0 of column 0
-/// reads padding and is skipped).
-fn col2im_k3s2p1_add(dx: &mut [f32], col: &[f32], ld: usize, g: &Conv2dGeom) {
+/// Adjoint of [`im2col_k3s2p1`]: `dx += col2im(col)`, or with `overwrite`
+/// `dx = col2im(col)` without a zeroing pass (tap 0 of column 0 reads
+/// padding and is skipped).
+///
+/// Which writes come first, in this loop order (kernel row `i` outer): even
+/// input rows are touched once (by `i = 1`); an odd row `2·oy + 1` first by
+/// `i = 0` of output row `oy + 1`, then by `i = 2` of `oy` — only `i = 2`
+/// of the last output row is the first touch. Within a row, even columns get
+/// tap 1 once, odd columns tap 2 and then tap 0 of the next output column.
+fn col2im_k3s2p1(dx: &mut [f32], col: &[f32], ld: usize, g: &Conv2dGeom, overwrite: bool) {
     let (wo, hw) = (g.wo, g.hw_out());
     for c in 0..g.c {
         let img = &mut dx[c * g.h * g.w..(c + 1) * g.h * g.w];
@@ -462,9 +469,17 @@ fn col2im_k3s2p1_add(dx: &mut [f32], col: &[f32], ld: usize, g: &Conv2dGeom) {
                 let seg = oy * wo..(oy + 1) * wo;
                 let (d0, d1, d2) = (&t0[seg.clone()], &t1[seg.clone()], &t2[seg]);
                 let row = &mut img[y * g.w..(y + 1) * g.w];
-                for ((p, &e), &o) in row.chunks_exact_mut(2).zip(d1).zip(d2) {
-                    p[0] += e;
-                    p[1] += o;
+                let first = overwrite && (i != 2 || oy + 1 >= g.ho);
+                if first {
+                    for ((p, &e), &o) in row.chunks_exact_mut(2).zip(d1).zip(d2) {
+                        p[0] = e;
+                        p[1] = o;
+                    }
+                } else {
+                    for ((p, &e), &o) in row.chunks_exact_mut(2).zip(d1).zip(d2) {
+                        p[0] += e;
+                        p[1] += o;
+                    }
                 }
                 // Tap 0 of output column ox reads input column 2·ox − 1.
                 for (p, &v) in row[1..].chunks_exact_mut(2).zip(&d0[1..]) {
@@ -532,10 +547,7 @@ fn col2im_into(
     overwrite: bool,
 ) {
     if g.is_k3s2p1_even() {
-        if overwrite {
-            dx.fill(0.0);
-        }
-        col2im_k3s2p1_add(dx, col, ld, g);
+        col2im_k3s2p1(dx, col, ld, g, overwrite);
         return;
     }
     if g.stride == 1 {
