@@ -38,6 +38,7 @@ const KC: usize = 512;
 /// Columns of a packed B block (KC·NC floats = 1 MiB, stays in L2).
 const NC: usize = 16 * NR;
 /// How many k-steps ahead the micro-kernel prefetches packed B.
+#[cfg(target_arch = "x86_64")]
 const PF: usize = 16;
 
 /// Whether this CPU runs the AVX-512 kernel (checked once).
@@ -314,8 +315,27 @@ unsafe fn seq(
     });
 }
 
+/// `dst[c·ds + r] = src[r·ss + c]` for `r < rows`, `c < cols` (portable
+/// fallback; never on the hot path, see [`available`]).
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn transpose_into(
+    dst: *mut f32,
+    ds: usize,
+    src: *const f32,
+    ss: usize,
+    rows: usize,
+    cols: usize,
+) {
+    for r in 0..rows {
+        for c in 0..cols {
+            *dst.add(c * ds + r) = *src.add(r * ss + c);
+        }
+    }
+}
+
 /// `dst[c·ds + r] = src[r·ss + c]` for `r < rows`, `c < cols`: 4×4 blocks
 /// transposed in SSE registers, scalar edges.
+#[cfg(target_arch = "x86_64")]
 unsafe fn transpose_into(
     dst: *mut f32,
     ds: usize,
@@ -447,6 +467,25 @@ unsafe fn block(
     }
 }
 
+/// Without x86-64 there is no kernel: [`available`] is false, so the
+/// products go to faer and this is never reached.
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile(
+    _h: usize,
+    _kc: usize,
+    _ap: *const f32,
+    _bp: *const f32,
+    _c: *mut f32,
+    _ldc: usize,
+    _alpha: f32,
+    _add: bool,
+    _w: usize,
+) {
+    unreachable!("sgemm::tile without x86-64: sgemm::available() is false here");
+}
+
+#[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn tile(
     h: usize,
@@ -471,6 +510,7 @@ unsafe fn tile(
 }
 
 /// The register tile: `C[0..R, 0..w] (+)= alpha · Apanel · Bpanel`.
+#[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn kernel<const R: usize>(
