@@ -491,7 +491,14 @@ fn recurrent_gemm(
 ) {
     let parts = pieces(par, g);
     if let Some(pa) = &rec.packed {
-        assert!(pa.shape() == (g, h) && hp.len() == b * h && scratch.len() >= g * b);
+        assert!(
+            pa.shape() == (g, h) && hp.len() == b * h && scratch.len() >= g * b,
+            "recurrent_gemm: packed W_hh {:?} for [G, H] = [{g}, {h}]; hp {} for [B, H] = [{b}, {h}]; scratch {} < G·B = {}",
+            pa.shape(),
+            hp.len(),
+            scratch.len(),
+            g * b
+        );
         // SAFETY: shapes checked above; `scratch` is a distinct &mut slice.
         unsafe {
             crate::sgemm::sgemm_packed(
