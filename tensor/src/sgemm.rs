@@ -573,29 +573,6 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
-    #[allow(clippy::too_many_arguments)]
-    fn naive(
-        a: &[f32],
-        ars: usize,
-        acs: usize,
-        b: &[f32],
-        brs: usize,
-        bcs: usize,
-        m: usize,
-        k: usize,
-        n: usize,
-    ) -> Vec<f64> {
-        let mut out = vec![0.0; m * n];
-        for i in 0..m {
-            for j in 0..n {
-                out[i * n + j] = (0..k)
-                    .map(|p| a[i * ars + p * acs] as f64 * b[p * brs + j * bcs] as f64)
-                    .sum();
-            }
-        }
-        out
-    }
-
     #[test]
     fn matches_naive_over_tails_strides_and_threads() {
         if !available() {
@@ -617,7 +594,7 @@ mod tests {
                 for tb in [false, true] {
                     let (ars, acs) = if ta { (1, m) } else { (k, 1) };
                     let (brs, bcs) = if tb { (1, k) } else { (n, 1) };
-                    let want = naive(&a, ars, acs, &b, brs, bcs, m, k, n);
+                    let want = crate::matmul::matmul_naive(&a, ta, &b, tb, m, k, n);
                     let mut first: Option<Vec<f32>> = None;
                     for threads in [1, 2, 3] {
                         let ldc = n + 3;
@@ -646,7 +623,7 @@ mod tests {
                         }
                         for i in 0..m {
                             for j in 0..n {
-                                let w = 0.5 + 2.0 * want[i * n + j];
+                                let w = 0.5 + 2.0 * want[i * n + j] as f64;
                                 let g = c[i * ldc + j] as f64;
                                 assert!(
                                     (g - w).abs() < 1e-4 * (k as f64).sqrt() + 1e-5,
