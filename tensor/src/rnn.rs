@@ -451,22 +451,7 @@ impl<'a> Recurrent<'a> {
     fn new(w_hh: &'a [f32], g: usize, h: usize, b: usize, allow_packed: bool) -> Self {
         let packed =
             (allow_packed && crate::sgemm::available() && g * h * b >= crate::matmul::SGEMM_MIN)
-                .then(|| {
-                    let mut pa = crate::sgemm::PackedA::new();
-                    // SAFETY: `w_hh` holds `[g, h]` (checked by the callers).
-                    unsafe {
-                        pa.pack(
-                            crate::sgemm::Strided {
-                                ptr: w_hh.as_ptr(),
-                                rs: h,
-                                cs: 1,
-                            },
-                            g,
-                            h,
-                        )
-                    };
-                    pa
-                });
+                .then(|| crate::sgemm::PackedA::from_row_major(w_hh, g, h));
         Self { w_hh, packed }
     }
 }
@@ -1131,19 +1116,7 @@ mod tests {
                     if !crate::sgemm::available() {
                         break;
                     }
-                    let mut pa = crate::sgemm::PackedA::new();
-                    unsafe {
-                        pa.pack(
-                            crate::sgemm::Strided {
-                                ptr: w.as_ptr(),
-                                rs: h,
-                                cs: 1,
-                            },
-                            g,
-                            h,
-                        )
-                    };
-                    rec.packed = Some(pa);
+                    rec.packed = Some(crate::sgemm::PackedA::from_row_major(&w, g, h));
                 }
                 let mut dst = base.clone();
                 let mut scratch = vec![0.0; b * g];

@@ -121,6 +121,34 @@ impl PackedA {
         Self::default()
     }
 
+    /// A row-major `a` `[m, k]`, packed.
+    ///
+    /// # Panics
+    /// If `a` does not hold `m · k` elements.
+    #[track_caller]
+    pub fn from_row_major(a: &[f32], m: usize, k: usize) -> Self {
+        assert_eq!(
+            a.len(),
+            m * k,
+            "PackedA::from_row_major: {} elements for [{m}, {k}]",
+            a.len()
+        );
+        let mut pa = Self::new();
+        // SAFETY: `a` holds exactly `[m, k]` row-major (checked above).
+        unsafe {
+            pa.pack(
+                Strided {
+                    ptr: a.as_ptr(),
+                    rs: k,
+                    cs: 1,
+                },
+                m,
+                k,
+            )
+        };
+        pa
+    }
+
     /// Rows and inner dimension of the packed matrix.
     pub fn shape(&self) -> (usize, usize) {
         (self.m, self.k)
@@ -467,25 +495,9 @@ unsafe fn block(
     }
 }
 
-/// Without x86-64 there is no kernel: [`available`] is false, so the
-/// products go to faer and this is never reached.
-#[cfg(not(target_arch = "x86_64"))]
-#[allow(clippy::too_many_arguments)]
-unsafe fn tile(
-    _h: usize,
-    _kc: usize,
-    _ap: *const f32,
-    _bp: *const f32,
-    _c: *mut f32,
-    _ldc: usize,
-    _alpha: f32,
-    _add: bool,
-    _w: usize,
-) {
-    unreachable!("sgemm::tile without x86-64: sgemm::available() is false here");
-}
-
-#[cfg(target_arch = "x86_64")]
+/// One register tile of `h ≤ MR` rows. Without x86-64 there is no kernel:
+/// [`available`] is false there, so the products go to faer and this is
+/// never reached.
 #[allow(clippy::too_many_arguments)]
 unsafe fn tile(
     h: usize,
@@ -498,15 +510,23 @@ unsafe fn tile(
     add: bool,
     w: usize,
 ) {
-    macro_rules! go {
-        ($($r:literal)*) => {
-            match h {
-                $($r => kernel::<$r>(kc, ap, bp, c, ldc, alpha, add, w),)*
-                _ => unreachable!("sgemm tile of {h} rows"),
-            }
-        };
+    #[cfg(target_arch = "x86_64")]
+    {
+        macro_rules! go {
+            ($($r:literal)*) => {
+                match h {
+                    $($r => kernel::<$r>(kc, ap, bp, c, ldc, alpha, add, w),)*
+                    _ => unreachable!("sgemm tile of {h} rows"),
+                }
+            };
+        }
+        go!(1 2 3 4 5 6 7 8 9 10 11 12)
     }
-    go!(1 2 3 4 5 6 7 8 9 10 11 12)
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (h, kc, ap, bp, c, ldc, alpha, add, w);
+        unreachable!("sgemm::tile without x86-64: sgemm::available() is false here");
+    }
 }
 
 /// The register tile: `C[0..R, 0..w] (+)= alpha · Apanel · Bpanel`.
