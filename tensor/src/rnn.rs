@@ -454,6 +454,38 @@ impl<'a> Recurrent<'a> {
                 .then(|| crate::sgemm::PackedA::from_row_major(w_hh, g, h));
         Self { w_hh, packed }
     }
+
+    /// `w_hh` `[G, H]` for the state-gradient products of a backward pass
+    /// with batch `b`: packed as `W_hhᵀ` `[H, G]` when large enough.
+    fn new_transposed(w_hh: &'a [f32], g: usize, h: usize, b: usize, allow_packed: bool) -> Self {
+        let packed =
+            (allow_packed && crate::sgemm::available() && g * h * b >= crate::matmul::SGEMM_MIN)
+                .then(|| crate::sgemm::PackedA::from_col_major(w_hh, h, g));
+        Self { w_hh, packed }
+    }
+}
+
+/// `dst[r, c] (+)= src[c, r]` for `dst` `[rows, cols]`, `src` `[cols, rows]`.
+fn store_transposed(
+    dst: &mut [f32],
+    acc: crate::matmul::Acc,
+    src: &[f32],
+    rows: usize,
+    cols: usize,
+) {
+    if acc == crate::matmul::Acc::Add {
+        add_transposed(dst, src, rows, cols);
+        return;
+    }
+    const BLOCK: usize = 64;
+    for j0 in (0..cols).step_by(BLOCK) {
+        let j1 = (j0 + BLOCK).min(cols);
+        for (r, row) in dst.chunks_exact_mut(cols).enumerate() {
+            for (j, d) in (j0..j1).zip(&mut row[j0..j1]) {
+                *d = src[j * rows + r];
+            }
+        }
+    }
 }
 
 /// The recurrent product of one step, `dst[B, G] += hp[B, H] · W_hhᵀ`
@@ -529,22 +561,58 @@ fn recurrent_gemm(
 }
 
 /// The state gradient of one step, `dst[B, H] (+)= dpre[B, G] · W_hh[G, H]`.
-/// Cut along G into one piece per thread: piece p writes its partial product
-/// into `partials[p]` (`[pieces, B, H]` scratch), then the partials are added
-/// into `dst` in piece order (a fixed combination for a fixed thread count).
+///
+/// With a packed `W_hhᵀ` (see [`Recurrent::new_transposed`]) our kernel
+/// computes `W_hhᵀ · dpreᵀ` `[H, B]` into `partials` (cut along H, one block
+/// per thread: no partial sums), which is then stored transposed into `dst`.
+/// Otherwise faer, cut along G into one piece per thread: piece p writes its
+/// partial product into `partials[p]` (`[pieces, B, H]` scratch), then the
+/// partials are added into `dst` in piece order (a fixed combination for a
+/// fixed thread count).
 #[allow(clippy::too_many_arguments)]
 fn state_grad_gemm(
     dst: &mut [f32],
     acc: crate::matmul::Acc,
     partials: &mut [f32],
     dpre: &[f32],
-    w_hh: &[f32],
+    rec: &Recurrent<'_>,
     b: usize,
     g: usize,
     h: usize,
     par: faer::Par,
 ) {
     let parts = pieces(par, g);
+    if let Some(pa) = &rec.packed {
+        assert!(
+            pa.shape() == (h, g) && dpre.len() == b * g && partials.len() >= b * h && dst.len() == b * h,
+            "state_grad_gemm: packed W_hhᵀ {:?} for [H, G] = [{h}, {g}]; dpre {} for [B, G] = [{b}, {g}]; partials {} < B·H = {}; dst {}",
+            pa.shape(),
+            dpre.len(),
+            partials.len(),
+            b * h,
+            dst.len()
+        );
+        // SAFETY: shapes checked above; `partials` is a distinct &mut slice.
+        unsafe {
+            crate::sgemm::sgemm_packed(
+                pa,
+                b,
+                1.0,
+                crate::sgemm::Strided {
+                    ptr: dpre.as_ptr(),
+                    rs: 1,
+                    cs: g,
+                },
+                partials.as_mut_ptr(),
+                b,
+                false,
+                parts,
+            );
+        }
+        store_transposed(dst, acc, &partials[..b * h], b, h);
+        return;
+    }
+    let w_hh = rec.w_hh;
     if parts == 1 {
         crate::matmul::gemm(
             dst,
@@ -789,6 +857,7 @@ pub fn lstm_seq_bwd(
         return;
     }
     let par = crate::par::faer_par(b * h * g);
+    let rec = Recurrent::new_transposed(w_hh, g, h, b, t_len >= PACK_MIN_STEPS);
     for t in (0..t_len).rev() {
         let c_last = if t == 0 {
             c0
@@ -835,7 +904,7 @@ pub fn lstm_seq_bwd(
             crate::matmul::Acc::Replace,
             partials,
             dg,
-            w_hh,
+            &rec,
             b,
             g,
             h,
@@ -990,6 +1059,7 @@ pub fn gru_seq_bwd(
         return;
     }
     let par = crate::par::faer_par(b * h * g);
+    let rec = Recurrent::new_transposed(w_hh, g, h, b, t_len >= PACK_MIN_STEPS);
     for t in (0..t_len).rev() {
         let a_t = &act[t * b * g..(t + 1) * b * g];
         let (gn_t, hp_t) = (&ghn[t * bh..(t + 1) * bh], &hprev[t * bh..(t + 1) * bh]);
@@ -1032,7 +1102,7 @@ pub fn gru_seq_bwd(
             crate::matmul::Acc::Add,
             partials,
             dgh_t,
-            w_hh,
+            &rec,
             b,
             g,
             h,
@@ -1123,24 +1193,34 @@ mod tests {
                 recurrent_gemm(&mut dst, &mut scratch, &hp, &rec, b, h, g, par);
                 close(&dst, &want);
             }
+            // faer pieces, then our kernel on a packed W_hhᵀ.
             let prod = matmul_naive(&dpre, false, &w, false, b, g, h);
-            let mut partials = vec![0.0; SEQ_PIECES_MAX * b * h];
-            let mut dh = vec![f32::NAN; b * h];
-            state_grad_gemm(
-                &mut dh,
-                Acc::Replace,
-                &mut partials,
-                &dpre,
-                &w,
-                b,
-                g,
-                h,
-                par,
-            );
-            close(&dh, &prod);
-            state_grad_gemm(&mut dh, Acc::Add, &mut partials, &dpre, &w, b, g, h, par);
-            let twice: Vec<f32> = prod.iter().map(|p| 2.0 * p).collect();
-            close(&dh, &twice);
+            let mut rec = Recurrent::new_transposed(&w, g, h, b, false);
+            for packed in [false, true] {
+                if packed {
+                    if !crate::sgemm::available() {
+                        break;
+                    }
+                    rec.packed = Some(crate::sgemm::PackedA::from_col_major(&w, h, g));
+                }
+                let mut partials = vec![0.0; SEQ_PIECES_MAX * b * h];
+                let mut dh = vec![f32::NAN; b * h];
+                state_grad_gemm(
+                    &mut dh,
+                    Acc::Replace,
+                    &mut partials,
+                    &dpre,
+                    &rec,
+                    b,
+                    g,
+                    h,
+                    par,
+                );
+                close(&dh, &prod);
+                state_grad_gemm(&mut dh, Acc::Add, &mut partials, &dpre, &rec, b, g, h, par);
+                let twice: Vec<f32> = prod.iter().map(|p| 2.0 * p).collect();
+                close(&dh, &twice);
+            }
         });
     }
 

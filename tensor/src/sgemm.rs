@@ -149,6 +149,35 @@ impl PackedA {
         pa
     }
 
+    /// `A` `[m, k]` stored column-major (i.e. `a` is `Aᵀ` `[k, m]`
+    /// row-major), packed: a row-major weight `W` `[k, m]` packed as `Wᵀ`.
+    ///
+    /// # Panics
+    /// If `a` does not hold `m · k` elements.
+    #[track_caller]
+    pub fn from_col_major(a: &[f32], m: usize, k: usize) -> Self {
+        assert_eq!(
+            a.len(),
+            m * k,
+            "PackedA::from_col_major: {} elements for [{m}, {k}]",
+            a.len()
+        );
+        let mut pa = Self::new();
+        // SAFETY: `a` holds exactly `[m, k]` column-major (checked above).
+        unsafe {
+            pa.pack(
+                Strided {
+                    ptr: a.as_ptr(),
+                    rs: 1,
+                    cs: m,
+                },
+                m,
+                k,
+            )
+        };
+        pa
+    }
+
     /// Rows and inner dimension of the packed matrix.
     pub fn shape(&self) -> (usize, usize) {
         (self.m, self.k)
