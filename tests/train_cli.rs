@@ -23,6 +23,37 @@ fn smoke(out: &Path, extra: &[&str]) -> Output {
     smoke_train("r2d2", out, extra)
 }
 
+/// The run folder names the commit the binary was built from, also when the
+/// binary is started from a folder outside the repository.
+#[test]
+fn config_names_the_binarys_commit_from_any_folder() {
+    let head = std::process::Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .expect("git runs");
+    assert!(head.status.success(), "the tests run from a git checkout");
+    let head = String::from_utf8_lossy(&head.stdout).trim().to_string();
+    let cwd = tmp("cwd");
+    std::fs::create_dir_all(&cwd).unwrap();
+    let cfg = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/smoke.toml");
+    let o = ether()
+        .current_dir(&cwd)
+        .args([
+            "train", "--agent", "r2d2", "--quiet", "--out", "run", "--config",
+        ])
+        .arg(cfg)
+        .output()
+        .expect("runs");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = std::fs::read_to_string(cwd.join("run/config.toml")).unwrap();
+    let first = text.lines().next().unwrap_or_default();
+    assert!(
+        first == format!("# git commit {head}") || first == format!("# git commit {head}-dirty"),
+        "{first:?} does not name HEAD {head}"
+    );
+}
+
 #[test]
 fn smoke_run_writes_the_run_folder_and_is_reproducible() {
     let a = tmp("a");

@@ -182,14 +182,10 @@ fn paper_config(cfg: &Config) -> PaperConfig {
     }
 }
 
-fn git_commit() -> String {
-    std::process::Command::new("git")
-        .args(["rev-parse", "HEAD"])
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-        .unwrap_or_else(|| "unknown".into())
+/// The commit this binary was built from (`build.rs`), `-dirty` if tracked
+/// files differed from it.
+pub fn git_commit() -> &'static str {
+    env!("ETHER_GIT_COMMIT")
 }
 
 /// Goal encodings of the current goals, each distinct goal encoded once and

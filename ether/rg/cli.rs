@@ -110,8 +110,15 @@ pub fn run(args: RgArgs) -> Result<()> {
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("runs/rg-{name}-{}", cfg.seed)));
     prepare_dir(&out)?;
-    std::fs::write(out.join("config.toml"), cfg.to_toml())
-        .with_context(|| format!("cannot write {}", out.join("config.toml").display()))?;
+    std::fs::write(
+        out.join("config.toml"),
+        format!(
+            "# git commit {}\n{}",
+            crate::r2d2::train::git_commit(),
+            cfg.to_toml()
+        ),
+    )
+    .with_context(|| format!("cannot write {}", out.join("config.toml").display()))?;
 
     let pc = paper_config(&cfg);
     let (channels, side) = (3 * pc.frame_stack, pc.obs_size);
