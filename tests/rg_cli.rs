@@ -64,6 +64,18 @@ fn rg_smoke_writes_a_run_folder() {
         m.contains("\"rg_val/accuracy\"") && m.contains("\"rg/all_object\""),
         "{m}"
     );
+    // "(len L, N distinct messages of G)": 1 ≤ N ≤ G, and the same N logged.
+    let tail = stdout.split(" distinct messages of ").collect::<Vec<_>>();
+    assert_eq!(tail.len(), 2, "{stdout}");
+    let n: usize = tail[0].rsplit(' ').next().unwrap().parse().unwrap();
+    let g: usize = tail[1].split(')').next().unwrap().parse().unwrap();
+    assert!((1..=g).contains(&n), "{n} of {g}");
+    assert!(
+        m.contains(&format!("\"rg_val/distinct_messages\":{n}.0")),
+        "{m}"
+    );
+    let cfg = std::fs::read_to_string(out.join("config.toml")).unwrap();
+    assert!(cfg.starts_with("# git commit "), "{cfg}");
     std::fs::remove_dir_all(&out).ok();
 }
 

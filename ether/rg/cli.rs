@@ -189,7 +189,7 @@ pub fn run(args: RgArgs) -> Result<()> {
         };
         println!(
             "epoch {epoch}: train acc {:.3} (loss {:.4}, len {:.2}, {} updates, {:.0} ms/update) | \
-             val acc {:.3} (len {:.2}) | val alignment %: {} [{:.1}s]",
+             val acc {:.3} (len {:.2}, {} distinct messages of {}) | val alignment %: {} [{:.1}s]",
             tr.accuracy(),
             tr.loss / tr.batches.max(1) as f64,
             tr.mean_length(),
@@ -197,6 +197,8 @@ pub fn run(args: RgArgs) -> Result<()> {
             tr.ms_per_batch(),
             va.accuracy(),
             va.mean_length(),
+            va.messages.len(),
+            va.games,
             al(&va),
             t0.elapsed().as_secs_f64()
         );

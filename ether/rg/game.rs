@@ -49,6 +49,10 @@ pub struct PassStats {
     pub lengths: [usize; GOAL_LEN],
     pub entropy: [f64; GOAL_LEN],
     pub alignment: Alignment,
+    /// The distinct greedy messages of the pass (how many different things
+    /// the speaker says: a language that names fewer messages than there are
+    /// distinguishable stimuli caps the accuracy).
+    pub messages: std::collections::HashSet<[u32; GOAL_LEN]>,
     /// Wall time of the pass's batches (assembly, forward, backward, step), seconds.
     pub seconds: f64,
 }
@@ -100,6 +104,10 @@ impl PassStats {
                 self.mean(self.sup_acc),
             ),
             (format!("{area}/mean_length"), self.mean_length()),
+            (
+                format!("{area}/distinct_messages"),
+                self.messages.len() as f64,
+            ),
         ];
         for (l, e) in self.entropy.iter().enumerate() {
             r.push((format!("{area}/entropy_{l}"), self.mean(*e)));
@@ -353,6 +361,7 @@ impl RgModel {
         }
         for (row, &t) in out.ids.iter().zip(&b.targets) {
             stats.alignment.add(tok, row, data.view(t));
+            stats.messages.insert(*row);
         }
         if train {
             let grads = tape.backward(total);
