@@ -33,11 +33,11 @@ fn rel(a: &Tensor, b: &Tensor) -> f64 {
 
 /// Assert agreement and return the error, printed for the report.
 #[track_caller]
-fn agree(what: &str, a: &Tensor, b: &Tensor) -> f64 {
+fn agree(what: &str, a: &Tensor, b: &Tensor, tol: f64) -> f64 {
     let e = rel(a, b);
     eprintln!("FUSED {what} {e:.3e}");
     assert!(
-        e <= TOL,
+        e <= tol,
         "{what}: fused and composed differ by {e:.3e} (rel)"
     );
     e
@@ -90,19 +90,34 @@ where
     F: Fn(&mut Tape, &Params, &[Var]) -> Vec<Var>,
     G: Fn(&mut Tape, &Params, &[Var]) -> Vec<Var>,
 {
+    compare_tol(what, TOL, params, inputs, fused, composed)
+}
+
+/// [`compare`] to `tol`.
+fn compare_tol<F, G>(
+    what: &str,
+    tol: f64,
+    params: &Params,
+    inputs: &[Tensor],
+    fused: F,
+    composed: G,
+) where
+    F: Fn(&mut Tape, &Params, &[Var]) -> Vec<Var>,
+    G: Fn(&mut Tape, &Params, &[Var]) -> Vec<Var>,
+{
     let (yf, gf, pf) = run(params, inputs, fused);
     let (yc, gc, pc) = run(params, inputs, composed);
     let mut worst = 0.0f64;
     for (k, (a, b)) in yf.iter().zip(&yc).enumerate() {
-        worst = worst.max(agree(&format!("{what} output {k}"), a, b));
+        worst = worst.max(agree(&format!("{what} output {k}"), a, b, tol));
     }
     for (k, (a, b)) in gf.iter().zip(&gc).enumerate() {
-        worst = worst.max(agree(&format!("{what} d input {k}"), a, b));
+        worst = worst.max(agree(&format!("{what} d input {k}"), a, b, tol));
     }
     for id in params.trainable_ids() {
         let (a, b) = (pf.param(id), pc.param(id));
         let (a, b) = (a.expect("fused grad"), b.expect("composed grad"));
-        worst = worst.max(agree(&format!("{what} d {}", params.name(id)), a, b));
+        worst = worst.max(agree(&format!("{what} d {}", params.name(id)), a, b, tol));
     }
     eprintln!("FUSED {what} worst {worst:.3e}");
 }
@@ -345,8 +360,8 @@ fn gumbel_st_matches_composed_soft_path() {
     assert_eq!(yf[0], yc[1], "ST forward is not onehot(argmax(soft))");
     // The composed run projects [soft, hard] but `hard` carries no gradient, and
     // the ST run projects its one output with the weights the soft one got.
-    agree("gumbel_softmax_st d logits", &gf[0], &gc[0]);
-    agree("gumbel_softmax_st d tau", &gf[1], &gc[1]);
+    agree("gumbel_softmax_st d logits", &gf[0], &gc[0], TOL);
+    agree("gumbel_softmax_st d tau", &gf[1], &gc[1], TOL);
 }
 
 /// The whole-sequence LSTM (`lstm_seq`, BPTT inside one node) against the
@@ -355,17 +370,27 @@ fn gumbel_st_matches_composed_soft_path() {
 /// one full SIMD vector and a tail.
 #[test]
 fn lstm_seq_matches_composed_steps_with_resets() {
-    lstm_seq_case("lstm_seq", 3, 5, 12, 4);
+    lstm_seq_case("lstm_seq", 3, 5, 12, 4, TOL);
 }
 
 /// At B = 8, H = 128 the step GEMMs are big enough to be cut into per-thread
 /// pieces (with 2 rayon threads), so that path is checked end to end too.
 #[test]
 fn lstm_seq_matches_composed_at_a_split_size() {
-    lstm_seq_case("lstm_seq split", 8, 16, 128, 4);
+    lstm_seq_case("lstm_seq split", 8, 16, 128, 4, TOL);
 }
 
-fn lstm_seq_case(what: &str, b: usize, i: usize, h: usize, steps: usize) {
+/// At B = 64, T = 8, H = 128 the recurrent weight gradient (4H·T·B·H = 2^25
+/// multiply-adds) runs on our GEMM kernel where the CPU has AVX-512, which
+/// reads dpre transposed in place. Its sums run over T·B = 512 rows (32× the
+/// other cases), so float rounding alone reaches ~1e-5: the bound is 3e-5.
+#[test]
+fn lstm_seq_matches_composed_at_a_kernel_size() {
+    assert!(tensor::matmul::SGEMM_MIN <= 4 * 128 * 8 * 64 * 128);
+    lstm_seq_case("lstm_seq kernel", 64, 16, 128, 8, 3e-5);
+}
+
+fn lstm_seq_case(what: &str, b: usize, i: usize, h: usize, steps: usize, tol: f64) {
     let mut p = Params::new();
     let ids = [
         p.add("seq.w_ih", rnd(&[4 * h, i], -0.6, 0.6, 61)),
@@ -405,7 +430,7 @@ fn lstm_seq_case(what: &str, b: usize, i: usize, h: usize, steps: usize) {
         let all = t.concat(&hs, 0);
         vec![all, hh, c]
     };
-    compare(what, &p, &inputs, fused, composed);
+    compare_tol(what, tol, &p, &inputs, fused, composed);
 }
 
 /// The whole-sequence GRU (`gru_seq`) against the composed per-step cell.

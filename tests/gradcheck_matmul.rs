@@ -68,3 +68,34 @@ fn linear_with_and_without_bias() {
     };
     check(&p, &[x], f, &CheckOptions::default()).assert_ok("linear");
 }
+
+/// The weight gradient of `linear` (`Gᵀ · x`) at sizes that take each GEMM
+/// route: faer with a transposed view, faer after materialising `Gᵀ`, and
+/// (where the CPU has AVX-512) our kernel reading `G` transposed in place;
+/// against an f64 product.
+#[test]
+fn linear_weight_gradient_on_every_gemm_route() {
+    for (rows, fin, fout) in [(16, 24, 40), (256, 128, 768), (256, 128, 1024)] {
+        let (x, gy) = (rnd(&[rows, fin], 7), rnd(&[rows, fout], 8));
+        let mut p = Params::new();
+        let w = p.add("w", rnd(&[fout, fin], 9));
+        let mut t = Tape::new();
+        let xv = t.input(x.clone());
+        let wv = t.param(&p, w);
+        let y = t.linear(xv, wv, None);
+        let g = t.backward_with(y, gy.clone());
+        let got = g.param(w).expect("dW");
+        for o in 0..fout {
+            for i in 0..fin {
+                let want: f64 = (0..rows)
+                    .map(|r| gy.data()[r * fout + o] as f64 * x.data()[r * fin + i] as f64)
+                    .sum();
+                let v = got.data()[o * fin + i] as f64;
+                assert!(
+                    (v - want).abs() <= 1e-4 * want.abs().max(1.0),
+                    "[{rows}, {fin}] -> {fout}: dW[{o}, {i}] = {v}, want {want}"
+                );
+            }
+        }
+    }
+}

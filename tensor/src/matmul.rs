@@ -33,6 +33,13 @@ pub const SGEMM_MIN: usize = 1 << 25;
 /// of the product (A is packed whole for every call).
 pub const SGEMM_MIN_N: usize = 96;
 
+/// Whether [`gemm`] sends an `[m, k] · [k, n]` product to our kernel, which
+/// packs a transposed operand at about the speed of a plain one (so callers
+/// need not materialise a transpose for it, as they do for faer).
+pub fn uses_sgemm(m: usize, k: usize, n: usize) -> bool {
+    crate::sgemm::available() && m * n * k >= SGEMM_MIN && n >= SGEMM_MIN_N
+}
+
 /// `dst[m, n] (+)= alpha · op(a)[m, k] · op(b)[k, n]`, all row-major.
 ///
 /// `ta`: `a` is stored as `[k, m]` (use its transpose); `tb`: `b` is stored
@@ -76,7 +83,7 @@ pub fn gemm(
     if m == 0 || n == 0 {
         return;
     }
-    if crate::sgemm::available() && m * n * k >= SGEMM_MIN && n >= SGEMM_MIN_N {
+    if uses_sgemm(m, k, n) {
         let threads = match par {
             faer::Par::Seq => 1,
             faer::Par::Rayon(t) => t.get(),

@@ -256,7 +256,9 @@ fn backward_linear(ctx: &mut BackwardCtx, g: &Tensor, x: Var, w: Var, bias: Opti
         // faer runs a transposed long-k left operand at about half speed
         // (see `tensor::matmul::transpose`).
         let xv = ctx.value(x).data();
-        if nrow * fin * fout >= TRANSPOSE_FIRST_MIN {
+        // (Our kernel packs the transposed G directly: no copy for it.)
+        if nrow * fin * fout >= TRANSPOSE_FIRST_MIN && !tensor::matmul::uses_sgemm(fout, nrow, fin)
+        {
             let mut gt = ctx.alloc(&[fout, nrow]);
             tensor::matmul::transpose(gt.data_mut(), g.data(), nrow, fout);
             let dw = ctx.grad_mut(w).expect("needs(w)");

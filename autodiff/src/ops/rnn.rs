@@ -431,7 +431,24 @@ fn recurrent_weight_grads(
     let (rows, g) = (dpre.shape()[0], dpre.shape()[1]);
     let hp = ctx.value(hprev);
     let h = hp.shape()[1];
-    if ctx.needs(w_hh) {
+    if ctx.needs(w_hh) && tensor::matmul::uses_sgemm(g, rows, h) {
+        // Our kernel packs the transposed dpre directly.
+        let dw = ctx.grad_mut(w_hh).expect("needs(w_hh)");
+        let par = faer_par(rows * g * h);
+        gemm(
+            dw,
+            Acc::Add,
+            dpre.data(),
+            true,
+            hp.data(),
+            false,
+            g,
+            rows,
+            h,
+            1.0,
+            par,
+        );
+    } else if ctx.needs(w_hh) {
         // dpreᵀ materialised: faer runs the plain orientation ~1.7× faster.
         let mut dt = ctx.alloc(&[g, rows]);
         tensor::matmul::transpose(dt.data_mut(), dpre.data(), rows, g);
