@@ -386,7 +386,7 @@ fn lstm_seq_matches_composed_at_a_split_size() {
 /// other cases), so float rounding alone reaches ~1e-5: the bound is 3e-5.
 #[test]
 fn lstm_seq_matches_composed_at_a_kernel_size() {
-    assert!(tensor::matmul::SGEMM_MIN <= 4 * 128 * 8 * 64 * 128);
+    const { assert!(tensor::matmul::SGEMM_MIN <= 4 * 128 * 8 * 64 * 128) };
     lstm_seq_case("lstm_seq kernel", 64, 16, 128, 8, 3e-5);
 }
 
