@@ -54,6 +54,29 @@ fn config_names_the_binarys_commit_from_any_folder() {
     );
 }
 
+/// Resuming with a binary of another commit than the run's says so.
+#[test]
+fn resume_warns_when_the_commit_differs() {
+    let d = tmp("commit");
+    let o = smoke(&d, &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let cp = d.join("config.toml");
+    let text = std::fs::read_to_string(&cp).unwrap();
+    let body = text.split_once('\n').unwrap().1;
+    std::fs::write(&cp, format!("# git commit 0123abc\n{body}")).unwrap();
+    let o = ether()
+        .args(["train", "--quiet", "--budget", "720", "--resume"])
+        .arg(&*d)
+        .output()
+        .expect("runs");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(
+        err.contains("warning: resuming a run started by commit 0123abc with a binary built from"),
+        "{err}"
+    );
+}
+
 #[test]
 fn smoke_run_writes_the_run_folder_and_is_reproducible() {
     let a = tmp("a");

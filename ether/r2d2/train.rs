@@ -397,6 +397,26 @@ fn load_checkpoint(dir: &Path, learner: &mut Learner) -> Result<RunState> {
     Ok(state)
 }
 
+/// Why a resume with this binary may not continue the run bit for bit: the
+/// run folder's config (`text`) names another commit than the binary's, or
+/// either was built from modified sources. `None` when they match.
+pub fn commit_mismatch(text: &str) -> Option<String> {
+    let run = text
+        .lines()
+        .next()
+        .and_then(|l| l.strip_prefix("# git commit "))
+        .unwrap_or("unknown")
+        .trim();
+    let ours = git_commit();
+    let unsure = |c: &str| c == "unknown" || c.ends_with("-dirty");
+    (run != ours || unsure(ours)).then(|| {
+        format!(
+            "resuming a run started by commit {run} with a binary built from {ours}: \
+             the continuation is bit-identical to an uninterrupted run only with the same code"
+        )
+    })
+}
+
 /// Resolve the config and the run folder from the arguments, then train.
 ///
 /// # Errors
@@ -421,6 +441,9 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         if let Some(b) = args.budget {
             cfg.budget_obs = b;
             cfg.validate()?;
+        }
+        if let Some(w) = commit_mismatch(&std::fs::read_to_string(&cp).unwrap_or_default()) {
+            eprintln!("warning: {w}");
         }
         return train(&cfg, dir, true, args.quiet);
     }
@@ -895,4 +918,26 @@ fn write_plot(dir: &Path, agent: AgentKind) -> Result<()> {
     );
     std::fs::write(dir.join("learning_curve.svg"), svg)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn commit_mismatch_is_silent_only_for_the_same_clean_commit() {
+        let ours = git_commit();
+        let same = format!("# git commit {ours}\nseed = 1\n");
+        // A clean build (CI's fresh clone) resumes its own runs silently.
+        assert_eq!(
+            commit_mismatch(&same).is_none(),
+            ours != "unknown" && !ours.ends_with("-dirty"),
+            "{ours}"
+        );
+        let other = commit_mismatch("# git commit 0123abc\nseed = 1\n").expect("differs");
+        assert!(other.contains("0123abc") && other.contains(ours), "{other}");
+        assert!(commit_mismatch("seed = 1\n")
+            .expect("no commit line")
+            .contains("unknown"));
+    }
 }
