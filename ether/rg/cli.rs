@@ -179,6 +179,8 @@ pub fn run(args: RgArgs) -> Result<()> {
         log.record("time/rg_update_ms", tr.ms_per_batch());
         log.record("time/rg_val_batch_ms", va.ms_per_batch());
         log.dump(epoch as u64)?;
+        // Every epoch reaches the disk (an epoch of a paper-size run takes minutes).
+        log.flush()?;
         let al = |s: &crate::rg::PassStats| {
             s.alignment
                 .percent()
