@@ -409,17 +409,105 @@ fn check_seq(op: &str, d: SeqDims, bufs: &[(&str, usize, usize)]) {
     }
 }
 
-/// `dst[r, j] += src[j, r]` for `dst` `[rows, cols]`, `src` `[cols, rows]`,
-/// in column blocks so the strided reads of `src` stay in L1.
+/// `dst[r, j] += src[j, r]` for `dst` `[rows, cols]`, `src` `[cols, rows]`.
 fn add_transposed(dst: &mut [f32], src: &[f32], rows: usize, cols: usize) {
-    const BLOCK: usize = 64;
-    for j0 in (0..cols).step_by(BLOCK) {
-        let j1 = (j0 + BLOCK).min(cols);
-        for (r, row) in dst.chunks_exact_mut(cols).enumerate() {
-            for (j, d) in (j0..j1).zip(&mut row[j0..j1]) {
-                *d += src[j * rows + r];
+    transpose_into(dst, true, src, rows, cols);
+}
+
+/// `dst[r, j] (+)= src[j, r]` for `dst` `[rows, cols]`, `src` `[cols, rows]`:
+/// 8×8 blocks through AVX2 registers where the build has AVX2 (the project's
+/// `x86-64-v3` target), the tails (and other targets) element by element,
+/// in column blocks so the strided reads of `src` stay in L1.
+fn transpose_into(dst: &mut [f32], add: bool, src: &[f32], rows: usize, cols: usize) {
+    assert!(
+        dst.len() == rows * cols && src.len() == rows * cols,
+        "transpose_into: dst {} and src {} for [{rows}, {cols}]",
+        dst.len(),
+        src.len()
+    );
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+    let (r8, c8) = (rows / 8 * 8, cols / 8 * 8);
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
+    let (r8, c8) = (0, 0);
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+    {
+        for j0 in (0..c8).step_by(8) {
+            for r0 in (0..r8).step_by(8) {
+                // SAFETY: rows r0..r0+8 of dst and src rows j0..j0+8 at
+                // columns r0..r0+8 are in bounds (r0 + 8 ≤ rows, j0 + 8 ≤ cols,
+                // lengths checked above); AVX2 is enabled at compile time.
+                unsafe { block8(dst.as_mut_ptr(), cols, src.as_ptr(), rows, r0, j0, add) };
             }
         }
+    }
+    let mut scalar = |r_lo: usize, r_hi: usize, j_lo: usize, j_hi: usize| {
+        const BLOCK: usize = 64;
+        for jb in (j_lo..j_hi).step_by(BLOCK) {
+            let je = (jb + BLOCK).min(j_hi);
+            for r in r_lo..r_hi {
+                let row = &mut dst[r * cols..(r + 1) * cols];
+                for (j, d) in (jb..je).zip(&mut row[jb..je]) {
+                    let v = src[j * rows + r];
+                    *d = if add { *d + v } else { v };
+                }
+            }
+        }
+    };
+    // Columns past the 8-blocks for every row, then rows past them.
+    scalar(0, rows, c8, cols);
+    scalar(r8, rows, 0, c8);
+}
+
+/// One 8×8 block of [`transpose_into`]: dst rows `r0..r0+8`, columns
+/// `j0..j0+8` from src rows `j0..j0+8`, columns `r0..r0+8`.
+///
+/// # Safety
+/// Both blocks must be in bounds (`ldd`, `lds` the row lengths).
+#[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+#[inline(always)]
+unsafe fn block8(
+    dst: *mut f32,
+    ldd: usize,
+    src: *const f32,
+    lds: usize,
+    r0: usize,
+    j0: usize,
+    add: bool,
+) {
+    use std::arch::x86_64::*;
+    let ld = |i: usize| _mm256_loadu_ps(src.add((j0 + i) * lds + r0));
+    let (a0, a1, a2, a3) = (ld(0), ld(1), ld(2), ld(3));
+    let (a4, a5, a6, a7) = (ld(4), ld(5), ld(6), ld(7));
+    let (t0, t1) = (_mm256_unpacklo_ps(a0, a1), _mm256_unpackhi_ps(a0, a1));
+    let (t2, t3) = (_mm256_unpacklo_ps(a2, a3), _mm256_unpackhi_ps(a2, a3));
+    let (t4, t5) = (_mm256_unpacklo_ps(a4, a5), _mm256_unpackhi_ps(a4, a5));
+    let (t6, t7) = (_mm256_unpacklo_ps(a6, a7), _mm256_unpackhi_ps(a6, a7));
+    let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+    let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+    let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+    let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+    let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+    let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+    let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+    let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+    let out = [
+        _mm256_permute2f128_ps::<0x20>(u0, u4),
+        _mm256_permute2f128_ps::<0x20>(u1, u5),
+        _mm256_permute2f128_ps::<0x20>(u2, u6),
+        _mm256_permute2f128_ps::<0x20>(u3, u7),
+        _mm256_permute2f128_ps::<0x31>(u0, u4),
+        _mm256_permute2f128_ps::<0x31>(u1, u5),
+        _mm256_permute2f128_ps::<0x31>(u2, u6),
+        _mm256_permute2f128_ps::<0x31>(u3, u7),
+    ];
+    for (i, v) in out.into_iter().enumerate() {
+        let d = dst.add((r0 + i) * ldd + j0);
+        let v = if add {
+            _mm256_add_ps(_mm256_loadu_ps(d), v)
+        } else {
+            v
+        };
+        _mm256_storeu_ps(d, v);
     }
 }
 
@@ -473,19 +561,7 @@ fn store_transposed(
     rows: usize,
     cols: usize,
 ) {
-    if acc == crate::matmul::Acc::Add {
-        add_transposed(dst, src, rows, cols);
-        return;
-    }
-    const BLOCK: usize = 64;
-    for j0 in (0..cols).step_by(BLOCK) {
-        let j1 = (j0 + BLOCK).min(cols);
-        for (r, row) in dst.chunks_exact_mut(cols).enumerate() {
-            for (j, d) in (j0..j1).zip(&mut row[j0..j1]) {
-                *d = src[j * rows + r];
-            }
-        }
-    }
+    transpose_into(dst, acc == crate::matmul::Acc::Add, src, rows, cols);
 }
 
 /// The recurrent product of one step, `dst[B, G] += hp[B, H] · W_hhᵀ`
@@ -1222,6 +1298,31 @@ mod tests {
                 close(&dh, &twice);
             }
         });
+    }
+
+    /// The 8×8-block transpose and its scalar tails, both modes, against
+    /// the index swap, at shapes with and without tails.
+    #[test]
+    fn transpose_into_matches_index_swap() {
+        for (rows, cols) in [(8, 8), (64, 4096), (13, 21), (5, 3), (16, 9)] {
+            let src: Vec<f32> = (0..rows * cols).map(|k| (k as f32 * 0.37).sin()).collect();
+            let base: Vec<f32> = (0..rows * cols).map(|k| (k as f32 * 0.11).cos()).collect();
+            for add in [false, true] {
+                let mut dst = base.clone();
+                transpose_into(&mut dst, add, &src, rows, cols);
+                for r in 0..rows {
+                    for j in 0..cols {
+                        let v = src[j * rows + r];
+                        let want = if add { base[r * cols + j] + v } else { v };
+                        assert_eq!(
+                            dst[r * cols + j],
+                            want,
+                            "[{rows}, {cols}] add {add} at ({r}, {j})"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
