@@ -264,8 +264,18 @@ fn tiny_game_trains_and_validates() {
         .params
         .get(m.params.id("listener.lstm.w_ih").unwrap())
         .clone();
-    let tr = m.pass(&data, &tok, Split::Train, &mut rng);
+    let mut calls = Vec::new();
+    let tr = m.pass_with(
+        &data,
+        &tok,
+        Split::Train,
+        &mut rng,
+        &mut |done, total, s| calls.push((done, total, s.games)),
+    );
+    // 12 train targets in batches of 4: one call per batch, in order.
+    assert_eq!(calls, [(1, 3, 4), (2, 3, 8), (3, 3, 12)]);
     assert_eq!(tr.games, 12);
+    assert!((1..=12).contains(&tr.messages.len()));
     assert!(tr.loss.is_finite() && tr.co > 0.0 && tr.sup > 0.0);
     assert_ne!(
         &before,

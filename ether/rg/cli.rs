@@ -170,7 +170,21 @@ pub fn run(args: RgArgs) -> Result<()> {
     let (mut tr_curve, mut va_curve) = (Vec::new(), Vec::new());
     for epoch in 1..=cfg.rg.epochs {
         let t0 = std::time::Instant::now();
-        let tr = model.pass(&data, &tok, Split::Train, &mut rng);
+        // A line on stderr every 10 s inside an epoch (a paper-size epoch takes minutes).
+        let mut last = std::time::Instant::now();
+        let mut tell = |done: usize, total: usize, s: &crate::rg::PassStats| {
+            if last.elapsed().as_secs() >= 10 && done < total {
+                last = std::time::Instant::now();
+                let ms = s.ms_per_batch();
+                eprintln!(
+                    "epoch {epoch}: {done}/{total} updates, train acc so far {:.3}, {ms:.0} ms/update, \
+                     train pass ends in ≈ {:.0} s",
+                    s.accuracy(),
+                    ms * (total - done) as f64 / 1e3
+                );
+            }
+        };
+        let tr = model.pass_with(&data, &tok, Split::Train, &mut rng, &mut tell);
         let va = model.pass(&data, &tok, Split::Validation, &mut rng);
         for (k, v) in tr.rows("rg").into_iter().chain(va.rows("rg_val")) {
             log.record(&k, v);

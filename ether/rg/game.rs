@@ -379,10 +379,27 @@ impl RgModel {
         split: Split,
         rng: &mut R,
     ) -> PassStats {
+        self.pass_with(data, tok, split, rng, &mut |_, _, _| {})
+    }
+
+    /// [`RgModel::pass`], calling `progress(batches done, batches in the
+    /// pass, stats so far)` after every batch (for progress lines).
+    pub fn pass_with<R: Rng>(
+        &mut self,
+        data: &Stimuli,
+        tok: &Tokenizer,
+        split: Split,
+        rng: &mut R,
+        progress: &mut dyn FnMut(usize, usize, &PassStats),
+    ) -> PassStats {
         let mut order: Vec<usize> = data.targets(split).collect();
         order.shuffle(rng);
         let train = split == Split::Train;
         let mut stats = PassStats::default();
+        let total = order
+            .chunks(self.cfg.batch_size)
+            .filter(|c| c.len() >= 2)
+            .count();
         for chunk in order.chunks(self.cfg.batch_size) {
             if chunk.len() < 2 {
                 continue;
@@ -393,6 +410,7 @@ impl RgModel {
             let b = self.assemble(data, split, chunk, rng);
             self.batch(data, tok, &b, train, lazy_on, &mut stats, rng);
             stats.seconds += t0.elapsed().as_secs_f64();
+            progress(stats.batches, total, &stats);
         }
         stats
     }
