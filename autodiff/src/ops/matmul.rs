@@ -252,45 +252,53 @@ fn backward_linear(ctx: &mut BackwardCtx, g: &Tensor, x: Var, w: Var, bias: Opti
         );
     }
     if ctx.needs(w) {
-        // dW = Gᵀ · x  [out, in]. For big products Gᵀ is materialised first:
-        // faer runs a transposed long-k left operand at about half speed
-        // (see `tensor::matmul::transpose`).
+        // dW = Gᵀ · x  [out, in].
         let xv = ctx.value(x).data();
-        // (Our kernel packs the transposed G directly: no copy for it.)
-        if nrow * fin * fout >= TRANSPOSE_FIRST_MIN && !tensor::matmul::uses_sgemm(fout, nrow, fin)
-        {
-            let mut gt = ctx.alloc(&[fout, nrow]);
-            tensor::matmul::transpose(gt.data_mut(), g.data(), nrow, fout);
-            let dw = ctx.grad_mut(w).expect("needs(w)");
-            gemm(
-                dw,
-                Acc::Add,
-                gt.data(),
-                false,
-                xv,
-                false,
-                fout,
-                nrow,
-                fin,
-                1.0,
-                par,
-            );
-            ctx.recycle(gt);
-        } else {
-            let dw = ctx.grad_mut(w).expect("needs(w)");
-            gemm(
-                dw,
-                Acc::Add,
-                g.data(),
-                true,
-                xv,
-                false,
-                fout,
-                nrow,
-                fin,
-                1.0,
-                par,
-            );
-        }
+        add_weight_grad(ctx, w, g.data(), xv, nrow, fout, fin, TRANSPOSE_FIRST_MIN);
+    }
+}
+
+/// `∂w += Gᵀ · X` for a weight `w` `[out, inp]` from `g` `[rows, out]` and
+/// `x` `[rows, inp]`. Our kernel reads G transposed in place (it packs A
+/// anyway); for faer, products of at least `materialise_min` multiply-adds
+/// transpose G first, since faer runs a transposed long-k left operand at
+/// about half speed (see `tensor::matmul::transpose`).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn add_weight_grad(
+    ctx: &mut BackwardCtx,
+    w: Var,
+    g: &[f32],
+    x: &[f32],
+    rows: usize,
+    out: usize,
+    inp: usize,
+    materialise_min: usize,
+) {
+    let par = faer_par(rows * out * inp);
+    if rows * out * inp >= materialise_min && !tensor::matmul::uses_sgemm(out, rows, inp) {
+        let mut gt = ctx.alloc(&[out, rows]);
+        tensor::matmul::transpose(gt.data_mut(), g, rows, out);
+        let dw = ctx
+            .grad_mut(w)
+            .expect("add_weight_grad: w needs a gradient");
+        gemm(
+            dw,
+            Acc::Add,
+            gt.data(),
+            false,
+            x,
+            false,
+            out,
+            rows,
+            inp,
+            1.0,
+            par,
+        );
+        ctx.recycle(gt);
+    } else {
+        let dw = ctx
+            .grad_mut(w)
+            .expect("add_weight_grad: w needs a gradient");
+        gemm(dw, Acc::Add, g, true, x, false, out, rows, inp, 1.0, par);
     }
 }

@@ -30,8 +30,6 @@
 
 use crate::backward::BackwardCtx;
 use crate::tape::{Op, Tape, Var};
-use tensor::matmul::{gemm, Acc};
-use tensor::par::faer_par;
 use tensor::rnn as k;
 use tensor::rnn::SeqDims;
 use tensor::Tensor;
@@ -431,43 +429,9 @@ fn recurrent_weight_grads(
     let (rows, g) = (dpre.shape()[0], dpre.shape()[1]);
     let hp = ctx.value(hprev);
     let h = hp.shape()[1];
-    if ctx.needs(w_hh) && tensor::matmul::uses_sgemm(g, rows, h) {
-        // Our kernel packs the transposed dpre directly.
-        let dw = ctx.grad_mut(w_hh).expect("needs(w_hh)");
-        let par = faer_par(rows * g * h);
-        gemm(
-            dw,
-            Acc::Add,
-            dpre.data(),
-            true,
-            hp.data(),
-            false,
-            g,
-            rows,
-            h,
-            1.0,
-            par,
-        );
-    } else if ctx.needs(w_hh) {
-        // dpreᵀ materialised: faer runs the plain orientation ~1.7× faster.
-        let mut dt = ctx.alloc(&[g, rows]);
-        tensor::matmul::transpose(dt.data_mut(), dpre.data(), rows, g);
-        let dw = ctx.grad_mut(w_hh).expect("needs(w_hh)");
-        let par = faer_par(rows * g * h);
-        gemm(
-            dw,
-            Acc::Add,
-            dt.data(),
-            false,
-            hp.data(),
-            false,
-            g,
-            rows,
-            h,
-            1.0,
-            par,
-        );
-        ctx.recycle(dt);
+    if ctx.needs(w_hh) {
+        // Always materialised for faer: it runs the plain orientation ~1.7× faster.
+        super::matmul::add_weight_grad(ctx, w_hh, dpre.data(), hp.data(), rows, g, h, 0);
     }
     if let Some(db) = b_hh.and_then(|b| ctx.grad_mut(b)) {
         k::col_sums_add(db, dpre.data(), g);
