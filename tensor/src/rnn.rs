@@ -409,11 +409,6 @@ fn check_seq(op: &str, d: SeqDims, bufs: &[(&str, usize, usize)]) {
     }
 }
 
-/// `dst[r, j] += src[j, r]` for `dst` `[rows, cols]`, `src` `[cols, rows]`.
-fn add_transposed(dst: &mut [f32], src: &[f32], rows: usize, cols: usize) {
-    transpose_into(dst, true, src, rows, cols);
-}
-
 /// `dst[r, j] (+)= src[j, r]` for `dst` `[rows, cols]`, `src` `[cols, rows]`:
 /// 8×8 blocks through AVX2 registers where the build has AVX2 (the project's
 /// `x86-64-v3` target), the tails (and other targets) element by element,
@@ -553,17 +548,6 @@ impl<'a> Recurrent<'a> {
     }
 }
 
-/// `dst[r, c] (+)= src[c, r]` for `dst` `[rows, cols]`, `src` `[cols, rows]`.
-fn store_transposed(
-    dst: &mut [f32],
-    acc: crate::matmul::Acc,
-    src: &[f32],
-    rows: usize,
-    cols: usize,
-) {
-    transpose_into(dst, acc == crate::matmul::Acc::Add, src, rows, cols);
-}
-
 /// The recurrent product of one step, `dst[B, G] += hp[B, H] · W_hhᵀ`
 /// (`w_hh` `[G, H]`). It is computed as `(W_hh · hpᵀ)` `[G, B]` into
 /// `scratch`, then added transposed: this orientation runs about 1.4×
@@ -609,7 +593,7 @@ fn recurrent_gemm(
                 parts,
             );
         }
-        add_transposed(dst, scratch, b, g);
+        transpose_into(dst, true, &scratch[..g * b], b, g);
         return;
     }
     let w_hh = rec.w_hh;
@@ -633,7 +617,7 @@ fn recurrent_gemm(
                 faer::Par::Seq,
             );
         });
-    add_transposed(dst, scratch, b, g);
+    transpose_into(dst, true, &scratch[..g * b], b, g);
 }
 
 /// The state gradient of one step, `dst[B, H] (+)= dpre[B, G] · W_hh[G, H]`.
@@ -685,7 +669,13 @@ fn state_grad_gemm(
                 parts,
             );
         }
-        store_transposed(dst, acc, &partials[..b * h], b, h);
+        transpose_into(
+            dst,
+            acc == crate::matmul::Acc::Add,
+            &partials[..b * h],
+            b,
+            h,
+        );
         return;
     }
     let w_hh = rec.w_hh;
