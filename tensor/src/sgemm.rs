@@ -127,26 +127,7 @@ impl PackedA {
     /// If `a` does not hold `m · k` elements.
     #[track_caller]
     pub fn from_row_major(a: &[f32], m: usize, k: usize) -> Self {
-        assert_eq!(
-            a.len(),
-            m * k,
-            "PackedA::from_row_major: {} elements for [{m}, {k}]",
-            a.len()
-        );
-        let mut pa = Self::new();
-        // SAFETY: `a` holds exactly `[m, k]` row-major (checked above).
-        unsafe {
-            pa.pack(
-                Strided {
-                    ptr: a.as_ptr(),
-                    rs: k,
-                    cs: 1,
-                },
-                m,
-                k,
-            )
-        };
-        pa
+        Self::from_slice("from_row_major", a, m, k, true)
     }
 
     /// `A` `[m, k]` stored column-major (i.e. `a` is `Aᵀ` `[k, m]`
@@ -156,20 +137,27 @@ impl PackedA {
     /// If `a` does not hold `m · k` elements.
     #[track_caller]
     pub fn from_col_major(a: &[f32], m: usize, k: usize) -> Self {
+        Self::from_slice("from_col_major", a, m, k, false)
+    }
+
+    #[track_caller]
+    fn from_slice(op: &str, a: &[f32], m: usize, k: usize, row_major: bool) -> Self {
         assert_eq!(
             a.len(),
             m * k,
-            "PackedA::from_col_major: {} elements for [{m}, {k}]",
+            "PackedA::{op}: {} elements for [{m}, {k}]",
             a.len()
         );
+        let (rs, cs) = if row_major { (k, 1) } else { (1, m) };
         let mut pa = Self::new();
-        // SAFETY: `a` holds exactly `[m, k]` column-major (checked above).
+        // SAFETY: `a` holds exactly the `m · k` elements of `[m, k]` in the
+        // layout `(rs, cs)` describes (checked above).
         unsafe {
             pa.pack(
                 Strided {
                     ptr: a.as_ptr(),
-                    rs: 1,
-                    cs: m,
+                    rs,
+                    cs,
                 },
                 m,
                 k,
