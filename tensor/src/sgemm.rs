@@ -360,9 +360,10 @@ unsafe fn seq(
     });
 }
 
-/// `dst[c·ds + r] = src[r·ss + c]` for `r < rows`, `c < cols` (portable
-/// fallback; never on the hot path, see [`available`]).
-#[cfg(not(target_arch = "x86_64"))]
+/// `dst[c·ds + r] = src[r·ss + c]` for `r < rows`, `c < cols`: on x86-64,
+/// 4×4 blocks transposed in SSE registers; the edges (and everything on
+/// other targets, where this is never on the hot path, see [`available`])
+/// element by element.
 unsafe fn transpose_into(
     dst: *mut f32,
     ds: usize,
@@ -371,25 +372,11 @@ unsafe fn transpose_into(
     rows: usize,
     cols: usize,
 ) {
-    for r in 0..rows {
-        for c in 0..cols {
-            *dst.add(c * ds + r) = *src.add(r * ss + c);
-        }
-    }
-}
-
-/// `dst[c·ds + r] = src[r·ss + c]` for `r < rows`, `c < cols`: 4×4 blocks
-/// transposed in SSE registers, scalar edges.
-#[cfg(target_arch = "x86_64")]
-unsafe fn transpose_into(
-    dst: *mut f32,
-    ds: usize,
-    src: *const f32,
-    ss: usize,
-    rows: usize,
-    cols: usize,
-) {
+    #[cfg(target_arch = "x86_64")]
     let (r4, c4) = (rows / 4 * 4, cols / 4 * 4);
+    #[cfg(not(target_arch = "x86_64"))]
+    let (r4, c4) = (0, 0);
+    #[cfg(target_arch = "x86_64")]
     for r in (0..r4).step_by(4) {
         for c in (0..c4).step_by(4) {
             let s = src.add(r * ss + c);
@@ -407,10 +394,11 @@ unsafe fn transpose_into(
             _mm_storeu_ps(d.add(2 * ds), _mm_movelh_ps(t2, t3));
             _mm_storeu_ps(d.add(3 * ds), _mm_movehl_ps(t3, t2));
         }
+    }
+    // Columns past the blocks for the blocked rows, then the remaining rows.
+    for r in 0..r4 {
         for c in c4..cols {
-            for q in r..r + 4 {
-                *dst.add(c * ds + q) = *src.add(q * ss + c);
-            }
+            *dst.add(c * ds + r) = *src.add(r * ss + c);
         }
     }
     for r in r4..rows {
