@@ -68,8 +68,21 @@ fn rg_smoke_writes_a_run_folder() {
     let tail = stdout.split(" distinct messages of ").collect::<Vec<_>>();
     assert_eq!(tail.len(), 2, "{stdout}");
     let n: usize = tail[0].rsplit(' ').next().unwrap().parse().unwrap();
-    let g: usize = tail[1].split(')').next().unwrap().parse().unwrap();
+    let g: usize = tail[1].split(',').next().unwrap().parse().unwrap();
     assert!((1..=g).contains(&n), "{n} of {g}");
+    // "…of G, F first tokens)": 1 ≤ F ≤ N, logged too
+    let f: usize = tail[1]
+        .split(", ")
+        .nth(1)
+        .and_then(|t| t.split(' ').next())
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!((1..=n).contains(&f), "{f} first tokens, {n} messages");
+    assert!(
+        m.contains(&format!("\"rg_val/distinct_first_tokens\":{f}.0")),
+        "{m}"
+    );
     assert!(
         m.contains(&format!("\"rg_val/distinct_messages\":{n}.0")),
         "{m}"

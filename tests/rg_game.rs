@@ -281,6 +281,27 @@ fn tiny_game_trains_and_validates() {
         &before,
         m.params.get(m.params.id("listener.lstm.w_ih").unwrap())
     );
+    // τ_l = 1/(softplus(·) + 0.2) ∈ (0, 5]; max_w p_l(w) ∈ [1/64, 1]; batch means, summed over 3 batches
+    for l in 0..10 {
+        let (t, p) = (tr.tau[l] / 3.0, tr.max_prob[l] / 3.0);
+        assert!(t > 0.0 && t <= 5.0, "position {l}: τ {t}");
+        assert!(
+            (1.0 / 64.0 - 1e-6..=1.0).contains(&p),
+            "position {l}: max p {p}"
+        );
+    }
+    assert!((tr.mean_temperature() - tr.tau.iter().sum::<f64>() / 30.0).abs() < 1e-12);
+    let first = tr.distinct_first_tokens();
+    assert!((1..=tr.messages.len()).contains(&first));
+    let rows = tr.rows("rg");
+    for key in [
+        "rg/temperature",
+        "rg/max_prob",
+        "rg/distinct_first_tokens",
+        "rg/temperature_9",
+    ] {
+        assert!(rows.iter().any(|(k, _)| k == key), "{key} missing");
+    }
     let va = m.pass(&data, &tok, Split::Validation, &mut rng);
     assert_eq!(va.games, 4);
     assert!((0.0..=1.0).contains(&va.accuracy()));

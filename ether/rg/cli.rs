@@ -204,17 +204,20 @@ pub fn run(args: RgArgs) -> Result<()> {
                 .join(", ")
         };
         println!(
-            "epoch {epoch}: train acc {:.3} (loss {:.4}, len {:.2}, {} updates, {:.0} ms/update) | \
-             val acc {:.3} (len {:.2}, {} distinct messages of {}) | val alignment %: {} [{:.1}s]",
+            "epoch {epoch}: train acc {:.3} (loss {:.4}, len {:.2}, τ {:.2}, max p {:.2}, {} updates, {:.0} ms/update) | \
+             val acc {:.3} (len {:.2}, {} distinct messages of {}, {} first tokens) | val alignment %: {} [{:.1}s]",
             tr.accuracy(),
             tr.loss / tr.batches.max(1) as f64,
             tr.mean_length(),
+            tr.mean_temperature(),
+            tr.mean_max_prob(),
             tr.batches,
             tr.ms_per_batch(),
             va.accuracy(),
             va.mean_length(),
             va.messages.len(),
             va.games,
+            va.distinct_first_tokens(),
             al(&va),
             t0.elapsed().as_secs_f64()
         );

@@ -48,6 +48,12 @@ pub struct PassStats {
     pub sup_acc: f64,
     pub lengths: [usize; GOAL_LEN],
     pub entropy: [f64; GOAL_LEN],
+    /// STGS temperature τ_l per position: batch means, summed over batches.
+    pub tau: [f64; GOAL_LEN],
+    /// Largest decoder probability max_w p_l(w) per position: batch means,
+    /// summed over batches (how sharp the speaker's choices are; the training
+    /// message is a sample, so a low value means a noisy channel).
+    pub max_prob: [f64; GOAL_LEN],
     pub alignment: Alignment,
     /// The distinct greedy messages of the pass (how many different things
     /// the speaker says: a language that names fewer messages than there are
@@ -81,6 +87,24 @@ impl PassStats {
         }
     }
 
+    /// τ_l averaged over positions and batches.
+    pub fn mean_temperature(&self) -> f64 {
+        self.mean(self.tau.iter().sum::<f64>()) / GOAL_LEN as f64
+    }
+
+    /// max_w p_l(w) averaged over positions and batches.
+    pub fn mean_max_prob(&self) -> f64 {
+        self.mean(self.max_prob.iter().sum::<f64>()) / GOAL_LEN as f64
+    }
+
+    /// Distinct first tokens among the pass's greedy messages (the first
+    /// position is the one the listener reads first; few values there
+    /// mean the speaker's first choice ignores the stimulus).
+    pub fn distinct_first_tokens(&self) -> usize {
+        let first: std::collections::HashSet<u32> = self.messages.iter().map(|m| m[0]).collect();
+        first.len()
+    }
+
     /// Mean wall time of one batch (for a training pass: one RG update), milliseconds.
     pub fn ms_per_batch(&self) -> f64 {
         1e3 * self.mean(self.seconds)
@@ -108,9 +132,21 @@ impl PassStats {
                 format!("{area}/distinct_messages"),
                 self.messages.len() as f64,
             ),
+            (
+                format!("{area}/distinct_first_tokens"),
+                self.distinct_first_tokens() as f64,
+            ),
+            (format!("{area}/temperature"), self.mean_temperature()),
+            (format!("{area}/max_prob"), self.mean_max_prob()),
         ];
         for (l, e) in self.entropy.iter().enumerate() {
             r.push((format!("{area}/entropy_{l}"), self.mean(*e)));
+        }
+        for (l, t) in self.tau.iter().enumerate() {
+            r.push((format!("{area}/temperature_{l}"), self.mean(*t)));
+        }
+        for (l, p) in self.max_prob.iter().enumerate() {
+            r.push((format!("{area}/max_prob_{l}"), self.mean(*p)));
         }
         for (l, c) in self.lengths.iter().enumerate() {
             r.push((format!("{area}/length_{}", l + 1), *c as f64));
@@ -358,6 +394,16 @@ impl RgModel {
             .zip(metrics::position_entropy(&out.ids))
         {
             *e += v;
+        }
+        for (l, (&tau, &p)) in out.tau.iter().zip(&out.probs).enumerate() {
+            let tv = tape.value(tau).data();
+            stats.tau[l] += tv.iter().map(|&v| v as f64).sum::<f64>() / g as f64;
+            let pv = tape.value(p).data();
+            stats.max_prob[l] += pv
+                .chunks_exact(pv.len() / g)
+                .map(|r| r.iter().fold(0.0f32, |m, &v| m.max(v)) as f64)
+                .sum::<f64>()
+                / g as f64;
         }
         for (row, &t) in out.ids.iter().zip(&b.targets) {
             stats.alignment.add(tok, row, data.view(t));
