@@ -12,8 +12,7 @@
 use anyhow::{bail, Context, Result};
 use ether::config::Config;
 use ether::env::cli::Policy;
-use ether::rg::cli::{paper_config, rollout};
-use ether::rg::data::Stimuli;
+use ether::rg::cli::{collect_stimuli, paper_config};
 
 fn main() -> Result<()> {
     let a: Vec<String> = std::env::args().skip(1).collect();
@@ -33,16 +32,8 @@ fn main() -> Result<()> {
         seed,
         ..Config::default()
     };
+    let data = collect_stimuli(policy, episodes, &cfg);
     let pc = paper_config(&cfg);
-    let mut data = Stimuli::new(pc.obs_len(), cfg.rg.capacity, cfg.rg.train_frac);
-    let mut buf = vec![0.0f32; pc.obs_len()];
-    rollout(policy, episodes, pc.clone(), cfg.seed, |env, done| {
-        env.write_obs(&mut buf);
-        data.push(&buf, *env.goal(), *env.symbolic());
-        if done {
-            data.end_episode();
-        }
-    });
     let (bytes, _, _, _) = data.parts();
     std::fs::write(&a[3], bytes).with_context(|| format!("cannot write {}", a[3]))?;
     println!(

@@ -88,6 +88,22 @@ pub fn rollout(
     }
 }
 
+/// D_RG for `ether rg`: the successor frame of every step of `episodes`
+/// episodes under `policy` (with its goal and symbolic view), episodes marked.
+pub fn collect_stimuli(policy: Policy, episodes: usize, cfg: &Config) -> Stimuli {
+    let pc = paper_config(cfg);
+    let mut data = Stimuli::new(pc.obs_len(), cfg.rg.capacity, cfg.rg.train_frac);
+    let mut buf = vec![0.0f32; pc.obs_len()];
+    rollout(policy, episodes, pc, cfg.seed, |env, done| {
+        env.write_obs(&mut buf);
+        data.push(&buf, *env.goal(), *env.symbolic());
+        if done {
+            data.end_episode();
+        }
+    });
+    data
+}
+
 /// Runs `ether rg`.
 ///
 /// # Errors
@@ -122,21 +138,7 @@ pub fn run(args: RgArgs) -> Result<()> {
 
     let pc = paper_config(&cfg);
     let (channels, side) = (3 * pc.frame_stack, pc.obs_size);
-    let mut data = Stimuli::new(pc.obs_len(), cfg.rg.capacity, cfg.rg.train_frac);
-    let mut buf = vec![0.0f32; pc.obs_len()];
-    rollout(
-        args.stimuli,
-        args.episodes,
-        pc.clone(),
-        cfg.seed,
-        |env, done| {
-            env.write_obs(&mut buf);
-            data.push(&buf, *env.goal(), *env.symbolic());
-            if done {
-                data.end_episode();
-            }
-        },
-    );
+    let data = collect_stimuli(args.stimuli, args.episodes, &cfg);
     let n_train = data.n_train();
     let n_val = data.len() - n_train;
     // the object-centric game also keeps the listener's copy and the
