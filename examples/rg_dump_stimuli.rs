@@ -9,7 +9,8 @@
 //! paper's wrapper; the first `train_frac · N` slots are the training split.
 //! A line on stdout gives N, the split and the shape.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
+use clap::ValueEnum;
 use ether::config::Config;
 use ether::env::cli::Policy;
 use ether::rg::cli::{collect_stimuli, paper_config};
@@ -19,11 +20,8 @@ fn main() -> Result<()> {
     if a.len() != 4 {
         bail!("usage: rg_dump_stimuli expert|random EPISODES SEED OUT_FILE");
     }
-    let policy = match a[0].as_str() {
-        "expert" => Policy::Expert,
-        "random" => Policy::Random,
-        p => bail!("policy {p:?}: expected expert or random"),
-    };
+    let policy = Policy::from_str(&a[0], false)
+        .map_err(|_| anyhow!("policy {:?}: expected expert or random", a[0]))?;
     let episodes: usize = a[1]
         .parse()
         .with_context(|| format!("episodes {:?}", a[1]))?;
