@@ -7,7 +7,7 @@
 //! metrics. To add a loss term: compute it in [`RgModel::batch`] and
 //! add it to the total and to [`PassStats`].
 
-use crate::env::tokenizer::{Tokenizer, GOAL_LEN};
+use crate::env::tokenizer::{Tokenizer, GOAL_LEN, VOCAB};
 use crate::nets::encoder::Encoder;
 use crate::rg::augment::augment;
 use crate::rg::config::{CoMode, RgConfig};
@@ -400,7 +400,7 @@ impl RgModel {
             stats.tau[l] += tv.iter().map(|&v| v as f64).sum::<f64>() / g as f64;
             let pv = tape.value(p).data();
             stats.max_prob[l] += pv
-                .chunks_exact(pv.len() / g)
+                .chunks_exact(VOCAB)
                 .map(|r| r.iter().fold(0.0f32, |m, &v| m.max(v)) as f64)
                 .sum::<f64>()
                 / g as f64;
