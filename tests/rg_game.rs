@@ -3,13 +3,14 @@
 //! losses, message length and decisions, and the §8 alignment metrics on
 //! hand-made utterances and views; plus one tiny train + validation pass.
 
-use autodiff::{Tape, Tensor};
+use autodiff::gradcheck::{check, CheckOptions};
+use autodiff::{Params, Tape, Tensor, Var};
 use ether::env::tokenizer::{Tokenizer, EOS, GOAL_LEN, VOCAB};
 use ether::env::view::VIEW_BYTES;
 use ether::rg::augment::{augment, blur_plane, gaussian_kernel};
 use ether::rg::losses::{
-    cooccurrence_loss, cooccurrence_targets, impatient_hinge, lazy_loss, supervised_accuracy,
-    supervised_loss,
+    cooccurrence_loss, cooccurrence_targets, impatient_hinge, information_loss, lazy_loss,
+    supervised_accuracy, supervised_loss,
 };
 use ether::rg::metrics::{
     decisions, length_histogram, message_length, position_entropy, Alignment,
@@ -109,6 +110,89 @@ fn lazy_loss_matches_the_hand_sum() {
     let got = lazy_loss(&mut t, &probs);
     let g = t.value(got).item() as f64;
     assert!((g - want).abs() < 1e-4 * want, "{g} vs {want}");
+}
+
+/// `−(1/L) Σ_l [H(mean_b p) − mean_b H(p)]` in f64, rows of `VOCAB`.
+fn information_by_hand(positions: &[Vec<f32>]) -> f64 {
+    let h = |q: &[f64]| -q.iter().map(|&x| x * (x + 1e-8).ln()).sum::<f64>();
+    let mut total = 0.0;
+    for p in positions {
+        let rows: Vec<Vec<f64>> = p
+            .chunks_exact(VOCAB)
+            .map(|r| r.iter().map(|&x| x as f64).collect())
+            .collect();
+        let b = rows.len() as f64;
+        let marginal: Vec<f64> = (0..VOCAB)
+            .map(|w| rows.iter().map(|r| r[w]).sum::<f64>() / b)
+            .collect();
+        let per_sample = rows.iter().map(|r| h(r)).sum::<f64>() / b;
+        total += h(&marginal) - per_sample;
+    }
+    -total / positions.len() as f64
+}
+
+#[test]
+fn information_loss_values_at_the_extremes_and_by_hand() {
+    let value = |positions: &[Vec<f32>]| {
+        let mut t = Tape::new();
+        let vars: Vec<Var> = positions
+            .iter()
+            .map(|p| t.input(Tensor::from_vec(&[p.len() / VOCAB, VOCAB], p.clone())))
+            .collect();
+        let l = information_loss(&mut t, &vars);
+        t.value(l).item() as f64
+    };
+    let b = 4;
+    // every stimulus gets the same distribution: no information, loss 0
+    let same: Vec<f32> = (0..b * VOCAB).map(|k| ((k % VOCAB) + 1) as f32).collect();
+    let norm = (1..=VOCAB).sum::<usize>() as f32;
+    let same: Vec<f32> = same.iter().map(|x| x / norm).collect();
+    assert!(value(&[same.clone(), same.clone()]).abs() < 1e-6);
+    // distinct one-hot rows: H(marginal) = ln B, per-sample H = 0
+    let mut onehot = vec![0.0f32; b * VOCAB];
+    for i in 0..b {
+        onehot[i * VOCAB + 3 * i + 1] = 1.0;
+    }
+    let got = value(&[onehot.clone(), same.clone()]);
+    let want = -(b as f64).ln() / 2.0;
+    assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+    // arbitrary rows against the f64 hand sum
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let rows: Vec<Vec<f32>> = (0..GOAL_LEN)
+        .map(|_| {
+            let raw = Tensor::uniform(&[b, VOCAB], 0.01, 1.0, &mut rng);
+            raw.data()
+                .chunks_exact(VOCAB)
+                .flat_map(|r| {
+                    let s: f32 = r.iter().sum();
+                    r.iter().map(move |x| x / s).collect::<Vec<_>>()
+                })
+                .collect()
+        })
+        .collect();
+    let (got, want) = (value(&rows), information_by_hand(&rows));
+    assert!(got <= 0.0 && (got - want).abs() < 1e-5, "{got} vs {want}");
+}
+
+#[test]
+fn information_loss_gradient_through_the_softmax() {
+    // Distributions from logits, as the decoder makes them (interior, so the
+    // log's 1e-8 never matters); two positions, batch 3, all 64 words.
+    let z: Vec<Tensor> = (0..2)
+        .map(|s| {
+            Tensor::uniform(
+                &[3, VOCAB],
+                -2.0,
+                2.0,
+                &mut ChaCha8Rng::seed_from_u64(20 + s),
+            )
+        })
+        .collect();
+    let f = |t: &mut Tape, _: &Params, v: &[Var]| {
+        let probs: Vec<Var> = v.iter().map(|&z| t.softmax(z, 1)).collect();
+        information_loss(t, &probs)
+    };
+    check(&Params::new(), &z, f, &CheckOptions::default()).assert_ok("information_loss");
 }
 
 #[test]

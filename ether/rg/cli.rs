@@ -206,13 +206,14 @@ pub fn run(args: RgArgs) -> Result<()> {
                 .join(", ")
         };
         println!(
-            "epoch {epoch}: train acc {:.3} (loss {:.4}, len {:.2}, τ {:.2}, max p {:.2}, {} updates, {:.0} ms/update) | \
+            "epoch {epoch}: train acc {:.3} (loss {:.4}, len {:.2}, τ {:.2}, max p {:.2}, MI {:.2}, {} updates, {:.0} ms/update) | \
              val acc {:.3} (len {:.2}, {} distinct messages of {}, {} first tokens) | val alignment %: {} [{:.1}s]",
             tr.accuracy(),
             tr.loss / tr.batches.max(1) as f64,
             tr.mean_length(),
             tr.mean_temperature(),
             tr.mean_max_prob(),
+            tr.mean_information(),
             tr.batches,
             tr.ms_per_batch(),
             va.accuracy(),

@@ -108,6 +108,12 @@ pub struct RgConfig {
     pub co_lambda: f64,
     /// ε_noise ~ U[0, co_eps_max].
     pub co_eps_max: f64,
+    /// Weight λ of the information bonus `λ·L_info` (`losses::information_loss`):
+    /// minus the batch mutual information between stimulus and token per
+    /// position, added to the training loss. Our deviation [O] against the
+    /// speaker's language collapsing onto a few messages; 0 (the paper and
+    /// the original code) leaves it out.
+    pub info_weight: f64,
     /// Also train the speaker with the supervised CE on (stimulus, goal) (§5.2).
     pub supervised: bool,
 }
@@ -153,6 +159,7 @@ impl Default for RgConfig {
             cooccurrence: CoMode::Off,
             co_lambda: 100.0,
             co_eps_max: 0.2,
+            info_weight: 0.0,
             supervised: false,
         }
     }
@@ -249,6 +256,10 @@ impl RgConfig {
                     .into(),
             ),
             (self.co_lambda >= 0.0, "rg.co_lambda must be >= 0".into()),
+            (
+                self.info_weight >= 0.0 && self.info_weight.is_finite(),
+                format!("rg.info_weight must be >= 0, got {}", self.info_weight),
+            ),
             (
                 (0.0..1.0).contains(&self.co_eps_max),
                 "rg.co_eps_max must be in [0, 1)".into(),

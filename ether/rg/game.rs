@@ -44,6 +44,9 @@ pub struct PassStats {
     pub hinge: f64,
     pub lazy: f64,
     pub co: f64,
+    /// −`L_info` (nats): the batch estimate of the mutual information
+    /// between stimulus and token, averaged over positions.
+    pub info: f64,
     pub sup: f64,
     pub sup_acc: f64,
     pub lengths: [usize; GOAL_LEN],
@@ -97,6 +100,12 @@ impl PassStats {
         self.mean(self.max_prob.iter().sum::<f64>()) / GOAL_LEN as f64
     }
 
+    /// The batch mutual-information estimate −`L_info` (nats), averaged over
+    /// positions and batches (0: every stimulus gets the same distributions).
+    pub fn mean_information(&self) -> f64 {
+        self.mean(self.info)
+    }
+
     /// Distinct first tokens among the pass's greedy messages (the first
     /// position is the one the listener reads first; few values there
     /// mean the speaker's first choice ignores the stimulus).
@@ -122,6 +131,7 @@ impl PassStats {
             (format!("{area}/hinge"), self.mean(self.hinge)),
             (format!("{area}/lazy"), self.mean(self.lazy)),
             (format!("{area}/cooccurrence"), self.mean(self.co)),
+            (format!("{area}/information"), self.mean(self.info)),
             (format!("{area}/supervised"), self.mean(self.sup)),
             (
                 format!("{area}/supervised_accuracy"),
@@ -328,6 +338,12 @@ impl RgModel {
                 .forward_with(&mut tape, p, Some(&self.encoder), out.message, stim, mode);
         let hinge = losses::impatient_hinge(&mut tape, scores, &b.label);
         let mut total = hinge;
+        let info = losses::information_loss(&mut tape, &out.probs);
+        stats.info -= tape.value(info).item() as f64;
+        if train && self.cfg.info_weight > 0.0 {
+            let l = tape.scale(info, self.cfg.info_weight as f32);
+            total = tape.add(total, l);
+        }
         let lazy = losses::lazy_loss(&mut tape, &out.probs);
         stats.lazy += tape.value(lazy).item() as f64;
         if lazy_on {

@@ -1,8 +1,9 @@
 //! Losses of the referential game and the instruction generator
 //! (spec §5.2, §5.3, §5.5, §5.6), each a scalar `[]` on the tape:
 //! impatient hinge over the 10 positions, the lazy speaker's length
-//! penalty, the supervised cross-entropy with teacher forcing, and ETHER+'s
-//! co-occurrence grounding of the prior cosines. To add a loss: a function
+//! penalty, the supervised cross-entropy with teacher forcing, ETHER+'s
+//! co-occurrence grounding of the prior cosines, and our optional
+//! information bonus against the speaker's language collapsing. To add a loss: a function
 //! here taking the tape and the speaker / listener outputs, and a test in
 //! `tests/rg_game.rs` against a hand computation.
 
@@ -42,6 +43,47 @@ pub fn lazy_loss(tape: &mut Tape, probs: &[Var]) -> Var {
         });
     }
     total.expect("lazy_loss: at least two positions")
+}
+
+/// The information bonus of `rg.info_weight` (our deviation [O], not in the
+/// paper or the original code): `L_info = −(1/L) Σ_l [H(p̄_l) − mean_b H(p_l)]`
+/// over the decoder distributions p_l [B, 64] of all L positions, where
+/// p̄_l = mean_b p_l is the batch marginal and H(q) = −Σ_w q_w·log(q_w + 1e-8).
+/// It is minus a batch estimate of the mutual information between the
+/// stimulus and the token at each position: low when the speaker says
+/// different things for different stimuli (marginal spread) and says each
+/// one sharply (per-sample entropy low). Bounded by `−ln min(B, 64)` below
+/// and 0 above; 0 when every row is the same distribution. Unweighted: the
+/// caller applies `rg.info_weight`.
+///
+/// # Panics
+/// If `probs` is empty.
+pub fn information_loss(tape: &mut Tape, probs: &[Var]) -> Var {
+    assert!(!probs.is_empty(), "information_loss: no positions");
+    let mut total = None;
+    for &p in probs {
+        let b = tape.shape(p)[0] as f32;
+        // Σ_w p̄ log p̄ = −H(p̄)
+        let m = tape.mean_dim(p, 0, false);
+        let me = tape.add_scalar(m, 1e-8);
+        let lm = tape.log(me);
+        let mlm = tape.mul(m, lm);
+        let neg_h_marginal = tape.sum_all(mlm);
+        // (1/B) Σ_b Σ_w p log p = −mean_b H(p_b)
+        let pe = tape.add_scalar(p, 1e-8);
+        let lp = tape.log(pe);
+        let plp = tape.mul(p, lp);
+        let s = tape.sum_all(plp);
+        let neg_h_sample = tape.scale(s, 1.0 / b);
+        // −(H(p̄) − mean H(p)) = neg_h_marginal − neg_h_sample
+        let d = tape.sub(neg_h_marginal, neg_h_sample);
+        let term = tape.scale(d, 1.0 / probs.len() as f32);
+        total = Some(match total {
+            Some(t) => tape.add(t, term),
+            None => term,
+        });
+    }
+    total.expect("non-empty")
 }
 
 /// `L_sup = mean_b (1/10) Σ_l CE(z_l, g_l)` over all 10 positions (EoS padding
