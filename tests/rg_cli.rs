@@ -100,6 +100,12 @@ fn rg_bad_input_is_an_error() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("raise --episodes"));
     let o = run_rg("5", &["--set", "rg.k_trian=3"], &out);
     assert!(String::from_utf8_lossy(&o.stderr).contains("rg.k_trian"));
+    let o = run_rg("5", &["--set", "rg.info_weight=-1"], &out);
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("rg.info_weight must be >= 0"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     std::fs::remove_dir_all(&out).ok();
 }
 

@@ -392,6 +392,53 @@ fn tiny_game_trains_and_validates() {
 }
 
 #[test]
+fn info_weight_enters_the_training_loss_only() {
+    // Same seed, same data: rg.info_weight changes the loss and the update
+    // of a training pass; the information estimate is logged either way and
+    // lies in [0, ln batch].
+    let run = |w: f64| {
+        let cfg = RgConfig {
+            speaker_mlp: vec![8, 6],
+            token_embed: 5,
+            speaker_hidden: 8,
+            listener_channels: [2, 3, 3],
+            listener_converter: [5, 4, 6],
+            listener_embed: 4,
+            k_train: 3,
+            k_val: 2,
+            batch_size: 4,
+            info_weight: w,
+            ..RgConfig::default()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let mut m = RgModel::new(&cfg, 12, 16, [2, 2, 3], &mut rng);
+        let data = buffer(16, 12 * 16 * 16);
+        let tok = Tokenizer::new(false);
+        let va = m.pass(&data, &tok, Split::Validation, &mut rng);
+        let tr = m.pass(&data, &tok, Split::Train, &mut rng);
+        let w_ih = m
+            .params
+            .get(m.params.id("speaker.gru.w_ih").unwrap())
+            .clone();
+        (va, tr, w_ih)
+    };
+    let (va0, tr0, w0) = run(0.0);
+    let (va1, tr1, w1) = run(2.0);
+    assert_eq!(
+        va0.loss, va1.loss,
+        "validation loss must not carry the bonus"
+    );
+    assert_eq!(va0.info, va1.info);
+    assert_ne!(tr0.loss, tr1.loss);
+    assert_ne!(w0, w1);
+    for s in [&va0, &tr0, &tr1] {
+        let i = s.mean_information();
+        assert!((0.0..=(4f64).ln() + 1e-6).contains(&i), "information {i}");
+    }
+    assert!(tr0.rows("rg").iter().any(|(k, _)| k == "rg/information"));
+}
+
+#[test]
 fn blur_matches_a_direct_2d_convolution_with_reflect_padding() {
     let side = 7;
     let w = gaussian_kernel(5, 0.8);

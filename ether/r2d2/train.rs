@@ -875,8 +875,14 @@ fn progress(
     let secs = start.elapsed().as_secs_f64().max(1e-9);
     let sps = (state.observations - start_obs) as f64 / secs;
     let left = budget.saturating_sub(state.observations) as f64 / sps.max(1e-9);
+    // NaN until a 256-episode block has finished since this (re)start
+    let success = if success.is_nan() {
+        "- (no block finished since start)".to_string()
+    } else {
+        format!("{success:.3} (last block)")
+    };
     eprintln!(
-        "obs {}/{budget} | updates {updates} | success {success:.3} (last block) | {sps:.0} obs/s | ETA {:.0} min",
+        "obs {}/{budget} | updates {updates} | success {success} | {sps:.0} obs/s | ETA {:.0} min",
         state.observations,
         left / 60.0
     );
