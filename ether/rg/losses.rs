@@ -3,9 +3,9 @@
 //! impatient hinge over the 10 positions, the lazy speaker's length
 //! penalty, the supervised cross-entropy with teacher forcing, ETHER+'s
 //! co-occurrence grounding of the prior cosines, and our optional
-//! information bonus against the speaker's language collapsing. To add a loss: a function
-//! here taking the tape and the speaker / listener outputs, and a test in
-//! `tests/rg_game.rs` against a hand computation.
+//! information bonus against the speaker's language collapsing. To add a
+//! loss: a function here taking the tape and the speaker / listener
+//! outputs, and a test in `tests/rg_game.rs` against a hand computation.
 
 use crate::env::tokenizer::{EOS, GOAL_LEN, VOCAB};
 use crate::rg::config::CoMode;
