@@ -323,8 +323,9 @@ fn alignment_on_hand_made_utterances() {
     assert_eq!(p[5], ("all_object", 100.0 / 3.0));
 }
 
-#[test]
-fn tiny_game_trains_and_validates() {
+/// Tiny game sizes (12 × 16 × 16 stimuli, K = 3 / 2, batch 4) with `extra`'s
+/// other fields; the model from seed 4, 16 stimuli, the tokenizer.
+fn tiny_game(extra: RgConfig) -> (RgModel, Stimuli, Tokenizer, ChaCha8Rng) {
     let cfg = RgConfig {
         speaker_mlp: vec![8, 6],
         token_embed: 5,
@@ -335,15 +336,21 @@ fn tiny_game_trains_and_validates() {
         k_train: 3,
         k_val: 2,
         batch_size: 4,
+        ..extra
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let m = RgModel::new(&cfg, 12, 16, [2, 2, 3], &mut rng);
+    (m, buffer(16, 12 * 16 * 16), Tokenizer::new(false), rng)
+}
+
+#[test]
+fn tiny_game_trains_and_validates() {
+    let (mut m, data, tok, mut rng) = tiny_game(RgConfig {
         cooccurrence: CoMode::Dual,
         supervised: true,
         descriptive: true,
         ..RgConfig::default()
-    };
-    let mut rng = ChaCha8Rng::seed_from_u64(4);
-    let mut m = RgModel::new(&cfg, 12, 16, [2, 2, 3], &mut rng);
-    let data = buffer(16, 12 * 16 * 16);
-    let tok = Tokenizer::new(false);
+    });
     let before = m
         .params
         .get(m.params.id("listener.lstm.w_ih").unwrap())
@@ -397,23 +404,10 @@ fn info_weight_enters_the_training_loss_only() {
     // of a training pass; the information estimate is logged either way and
     // lies in [0, ln batch].
     let run = |w: f64| {
-        let cfg = RgConfig {
-            speaker_mlp: vec![8, 6],
-            token_embed: 5,
-            speaker_hidden: 8,
-            listener_channels: [2, 3, 3],
-            listener_converter: [5, 4, 6],
-            listener_embed: 4,
-            k_train: 3,
-            k_val: 2,
-            batch_size: 4,
+        let (mut m, data, tok, mut rng) = tiny_game(RgConfig {
             info_weight: w,
             ..RgConfig::default()
-        };
-        let mut rng = ChaCha8Rng::seed_from_u64(4);
-        let mut m = RgModel::new(&cfg, 12, 16, [2, 2, 3], &mut rng);
-        let data = buffer(16, 12 * 16 * 16);
-        let tok = Tokenizer::new(false);
+        });
         let va = m.pass(&data, &tok, Split::Validation, &mut rng);
         let tr = m.pass(&data, &tok, Split::Train, &mut rng);
         let w_ih = m
