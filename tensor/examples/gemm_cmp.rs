@@ -47,11 +47,8 @@ fn main() -> Result<(), String> {
         .and_then(|s| s.parse().ok())
         .unwrap_or(2);
     let packed = std::env::var_os("PACKED").is_some();
-    if !tensor::sgemm::available() {
-        return Err(
-            "this CPU has no AVX-512F (or ETHER_GEMM_FAER is set): nothing to compare".into(),
-        );
-    }
+    // Without AVX-512F (or with ETHER_GEMM_FAER set) only faer is timed.
+    let ours = tensor::sgemm::available();
     for (m, k, n, ta, tb) in parse(&spec)? {
         let a: Vec<f32> = (0..m * k).map(|i| ((i * 7 % 13) as f32) * 0.1).collect();
         let b: Vec<f32> = (0..k * n).map(|i| ((i * 5 % 11) as f32) * 0.1).collect();
@@ -74,8 +71,10 @@ fn main() -> Result<(), String> {
             cs: if tb { k } else { 1 },
         };
         let mut pa = PackedA::new();
-        // SAFETY: `a` holds [m, k] under the strides of `sa`.
-        unsafe { pa.pack(sa, m, k) };
+        if ours {
+            // SAFETY: `a` holds [m, k] under the strides of `sa`.
+            unsafe { pa.pack(sa, m, k) };
+        }
         let mut best = [f64::MAX; 2];
         for _ in 0..3 {
             let t = Instant::now();
@@ -94,6 +93,9 @@ fn main() -> Result<(), String> {
                 faer::linalg::matmul::matmul(cv, faer::Accum::Replace, av, bv, 1.0, par);
             }
             best[0] = best[0].min(t.elapsed().as_secs_f64() / reps as f64);
+            if !ours {
+                continue;
+            }
             let t = Instant::now();
             for _ in 0..reps {
                 // SAFETY: operands bounded as above; `c2` is [m, n].
@@ -106,6 +108,14 @@ fn main() -> Result<(), String> {
                 }
             }
             best[1] = best[1].min(t.elapsed().as_secs_f64() / reps as f64);
+        }
+        if !ours {
+            println!(
+                "{m}x{k}x{n} ta={ta} tb={tb}: faer {:.3} ms {:.0} GFLOP/s (no AVX-512F: faer only)",
+                best[0] * 1e3,
+                flops / best[0] / 1e9
+            );
+            continue;
         }
         let err = c
             .iter()
