@@ -1,5 +1,7 @@
 //! faer against our AVX-512 kernel (`tensor::sgemm`) on given GEMM shapes,
 //! best of three timed loops each, with the largest relative difference.
+//! Where our kernel is off (no AVX-512F, or `ETHER_GEMM_FAER` set) it times
+//! faer alone.
 //!
 //! ```sh
 //! cargo run --release -p tensor --example gemm_cmp -- '2048,2048,2048;1024,1024,64,n,t'
@@ -111,7 +113,7 @@ fn main() -> Result<(), String> {
         }
         if !ours {
             println!(
-                "{m}x{k}x{n} ta={ta} tb={tb}: faer {:.3} ms {:.0} GFLOP/s (no AVX-512F: faer only)",
+                "{m}x{k}x{n} ta={ta} tb={tb}: faer {:.3} ms {:.0} GFLOP/s (our kernel off: faer only)",
                 best[0] * 1e3,
                 flops / best[0] / 1e9
             );
