@@ -10,3 +10,4 @@ pub mod logging;
 pub mod nets;
 pub mod r2d2;
 pub mod rg;
+pub mod run_folder;

@@ -1,5 +1,6 @@
 //! `ether rg` end to end at smoke sizes: collects expert frames, trains one
-//! epoch, writes the run folder; bad input is an error naming the problem.
+//! epoch, writes the run folder, resumes bit for bit; bad input is an error
+//! naming the problem.
 //! The full smoke run (`--episodes 200`, 6 epochs, about 70 s optimised) is
 //! `cargo test --test rg_cli -- --ignored`.
 
@@ -55,7 +56,8 @@ fn rg_smoke_writes_a_run_folder() {
         "config.toml",
         "metrics.jsonl",
         "accuracy.svg",
-        "checkpoint.safetensors",
+        "checkpoint/model.safetensors",
+        "checkpoint/state.json",
     ] {
         assert!(out.join(f).exists(), "{f} missing");
     }
@@ -172,4 +174,133 @@ fn rg_same_seed_same_metrics() {
     );
     std::fs::remove_dir_all(&a).ok();
     std::fs::remove_dir_all(&b).ok();
+}
+
+fn rg_resume(dir: &PathBuf, extra: &[&str]) -> std::process::Output {
+    ether()
+        .arg("rg")
+        .arg("--resume")
+        .arg(dir)
+        .args(extra)
+        .output()
+        .expect("ether runs")
+}
+
+fn ok(o: &std::process::Output) {
+    assert!(
+        o.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+#[test]
+fn rg_resume_continues_bit_for_bit() {
+    let (a, b) = (tmp("resume-a"), tmp("resume-b"));
+    let tiny = ["--set", "rg.capacity=80"];
+    ok(&run_rg(
+        "30",
+        &[&tiny[..], &["--set", "rg.epochs=3"]].concat(),
+        &a,
+    ));
+    ok(&run_rg(
+        "30",
+        &[&tiny[..], &["--set", "rg.epochs=1"]].concat(),
+        &b,
+    ));
+    // What a kill in the middle of epoch 2 leaves: a row past the checkpoint.
+    let mp = b.join("metrics.jsonl");
+    let mut m = std::fs::read(&mp).unwrap();
+    m.extend_from_slice(b"{\"step\":2,\"rg/accur");
+    std::fs::write(&mp, m).unwrap();
+    let o = rg_resume(&b, &["--set", "rg.epochs=3"]);
+    ok(&o);
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("resuming at epoch 2 of 3"),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    let read = |d: &PathBuf, f: &str| std::fs::read(d.join(f)).unwrap();
+    assert_eq!(
+        read(&a, "metrics.jsonl"),
+        read(&b, "metrics.jsonl"),
+        "a resumed run's metrics differ from an uninterrupted run's"
+    );
+    // The same weights and Adam moments: the data past the safetensors
+    // header (whose metadata order differs from process to process).
+    let tensor_bytes = |d: &PathBuf| {
+        let f = read(d, "checkpoint/model.safetensors");
+        let h = u64::from_le_bytes(f[..8].try_into().unwrap()) as usize;
+        f[8 + h..].to_vec()
+    };
+    assert!(
+        tensor_bytes(&a) == tensor_bytes(&b),
+        "the resumed run's weights differ"
+    );
+    // The folder's config now says 3 epochs and still names the starting commit.
+    let cfg = String::from_utf8(read(&b, "config.toml")).unwrap();
+    assert!(
+        cfg.starts_with("# git commit ") && cfg.contains("epochs = 3"),
+        "{cfg}"
+    );
+    // Finished: resuming again without more epochs is refused, nothing changes.
+    let o = rg_resume(&b, &[]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("already finished its 3 epochs"), "{err}");
+    assert_eq!(read(&a, "metrics.jsonl"), read(&b, "metrics.jsonl"));
+    std::fs::remove_dir_all(&a).ok();
+    std::fs::remove_dir_all(&b).ok();
+}
+
+#[test]
+fn rg_run_folder_bad_input_is_an_error_and_overwrites_nothing() {
+    let out = tmp("folder");
+    let tiny = ["--set", "rg.capacity=80", "--set", "rg.epochs=1"];
+    ok(&run_rg("30", &tiny, &out));
+    let before = std::fs::read(out.join("metrics.jsonl")).unwrap();
+    let err = |o: std::process::Output| {
+        assert!(!o.status.success());
+        String::from_utf8_lossy(&o.stderr).to_string()
+    };
+    // a new run into an existing folder
+    let e = err(run_rg("30", &tiny, &out));
+    assert!(
+        e.contains("already exists") && e.contains("--resume"),
+        "{e}"
+    );
+    // a resume that would change the config
+    let e = err(rg_resume(
+        &out,
+        &["--set", "rg.k_train=3", "--set", "rg.epochs=2"],
+    ));
+    assert!(
+        e.contains("rg.k_train=3") && e.contains("only rg.epochs"),
+        "{e}"
+    );
+    // an early-stopped run goes on only with a higher threshold
+    let e = err(rg_resume(
+        &out,
+        &["--set", "rg.epochs=2", "--set", "rg.early_stop_acc=0"],
+    ));
+    assert!(e.contains("rg.early_stop_acc"), "{e}");
+    assert_eq!(std::fs::read(out.join("metrics.jsonl")).unwrap(), before);
+    // a corrupt model: the error names the file, the run folder is left as it was
+    let mp = out.join("checkpoint/model.safetensors");
+    let mut bytes = std::fs::read(&mp).unwrap();
+    let n = bytes.len();
+    bytes[n - 3] ^= 0x55;
+    std::fs::write(&mp, &bytes).unwrap();
+    let e = err(rg_resume(&out, &["--set", "rg.epochs=2"]));
+    assert!(e.contains("model.safetensors"), "{e}");
+    assert_eq!(std::fs::read(out.join("metrics.jsonl")).unwrap(), before);
+    // no checkpoint at all
+    std::fs::remove_dir_all(out.join("checkpoint")).unwrap();
+    let e = err(rg_resume(&out, &["--set", "rg.epochs=2"]));
+    assert!(e.contains("state.json"), "{e}");
+    // not a run folder
+    let e = err(rg_resume(&tmp("nowhere"), &[]));
+    assert!(e.contains("config.toml"), "{e}");
+    std::fs::remove_dir_all(&out).ok();
 }

@@ -44,6 +44,8 @@ use crate::rg::game::RgModel;
 use crate::rg::losses;
 use crate::rg::metrics::message_length;
 use crate::rg::speaker::{argmax, one_hot_ids, MessageMode};
+pub use crate::run_folder::RngState;
+use crate::run_folder::{rng_from, rng_state};
 use anyhow::{bail, Context, Result};
 use autodiff::{Gradients, ParamId, Params, Tape, Tensor, Var};
 use nn::{Adam, AdamConfig, Mode, BN_MOMENTUM};
@@ -53,20 +55,6 @@ use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::time::Instant;
-
-/// ChaCha8 (seed, stream, word position).
-pub type RngState = ([u8; 32], u64, u128);
-
-fn rng_state(r: &ChaCha8Rng) -> RngState {
-    (r.get_seed(), r.get_stream(), r.get_word_pos())
-}
-
-fn rng_from(s: &RngState) -> ChaCha8Rng {
-    let mut r = ChaCha8Rng::from_seed(s.0);
-    r.set_stream(s.1);
-    r.set_word_pos(s.2);
-    r
-}
 
 /// What the loop records per step for hindsight: the symbolic view of the
 /// successor observation s_{t+1} and the object picked at t (ground truth,

@@ -40,6 +40,9 @@ use crate::env::wrappers::{Outcome, PaperConfig};
 use crate::her::{preset_sets, AgentKind, Hindsight, Preset};
 use crate::logging::plot::{line_chart_svg, Series};
 use crate::logging::Logger;
+use crate::run_folder::{
+    checkpoint_dir, rng_from, rng_state, swap_in_checkpoint, write_atomic, RngState,
+};
 use anyhow::{bail, Context, Result};
 use autodiff::{Params, Tape, Tensor};
 use nn::Mode;
@@ -118,8 +121,8 @@ struct RunState {
     next_checkpoint_obs: u64,
     evals: u64,
     /// ChaCha8 (seed, stream, word position) of the ε-greedy and replay RNGs.
-    act_rng: ([u8; 32], u64, u128),
-    replay_rng: ([u8; 32], u64, u128),
+    act_rng: RngState,
+    replay_rng: RngState,
     /// The open block of training episodes and the loop's accumulators.
     block: Block,
     since_cycle: usize,
@@ -130,17 +133,6 @@ struct RunState {
     /// Env steps in `actions.bin` and bytes of `metrics.jsonl` at the checkpoint.
     action_steps: u64,
     metrics_bytes: u64,
-}
-
-fn rng_state(r: &ChaCha8Rng) -> ([u8; 32], u64, u128) {
-    (r.get_seed(), r.get_stream(), r.get_word_pos())
-}
-
-fn rng_from(s: &([u8; 32], u64, u128)) -> ChaCha8Rng {
-    let mut r = ChaCha8Rng::from_seed(s.0);
-    r.set_stream(s.1);
-    r.set_word_pos(s.2);
-    r
 }
 
 /// Success / wrong-pickup / timeout counts and lengths of a block of episodes.
@@ -300,10 +292,8 @@ fn zero_row(t: &mut Tensor, i: usize) {
     t.data_mut()[i * w..(i + 1) * w].fill(0.0);
 }
 
-/// Write a checkpoint into `dir/checkpoint`. Each file is replaced
-/// atomically (temporary file + rename) and `state.json` goes last, but the
-/// three files are not one transaction: a crash between them can leave
-/// parameters one checkpoint newer than `state.json`.
+/// Write a checkpoint into `dir/checkpoint` (a fresh folder swapped in by
+/// [`swap_in_checkpoint`]; `state.json` goes last).
 fn save_checkpoint(
     dir: &Path,
     learner: &Learner,
@@ -319,63 +309,32 @@ fn save_checkpoint(
     her: Option<&Hindsight>,
 ) -> Result<()> {
     let (replay, deques, episodes, h, c) = actors;
-    let ck = dir.join("checkpoint.new");
-    if ck.exists() {
-        std::fs::remove_dir_all(&ck).with_context(|| format!("cannot clear {}", ck.display()))?;
-    }
-    std::fs::create_dir_all(&ck).with_context(|| format!("cannot create {}", ck.display()))?;
-    let tmp = ck.join("actions.tmp");
-    std::fs::write(&tmp, action_log).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, ck.join("actions.bin"))?;
-    write_snapshot(
-        &ck.join("snapshot.bin"),
-        replay,
-        deques,
-        episodes,
-        h.data(),
-        c.data(),
-    )?;
-    let meta = BTreeMap::from([("observations".to_string(), state.observations.to_string())]);
-    nn::checkpoint::save(
-        &ck.join("online.safetensors"),
-        &learner.online,
-        Some(&learner.adam),
-        &meta,
-    )?;
-    nn::checkpoint::save(&ck.join("target.safetensors"), &learner.target, None, &meta)?;
-    if let Some(h) = her {
-        h.save(&ck)?;
-    }
-    let tmp = ck.join("state.json.tmp");
-    std::fs::write(&tmp, serde_json::to_string_pretty(state)?)
-        .with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, ck.join("state.json"))?;
-    // Swap directories: at every moment `checkpoint` or `checkpoint.old`
-    // holds a complete checkpoint.
-    let (cur, old) = (dir.join("checkpoint"), dir.join("checkpoint.old"));
-    if old.exists() {
-        std::fs::remove_dir_all(&old)?;
-    }
-    if cur.exists() {
-        std::fs::rename(&cur, &old)?;
-    }
-    std::fs::rename(&ck, &cur)?;
-    if old.exists() {
-        std::fs::remove_dir_all(&old)?;
-    }
-    Ok(())
-}
-
-/// The folder of the last complete checkpoint (`checkpoint`, or
-/// `checkpoint.old` if a kill interrupted the swap).
-fn checkpoint_dir(dir: &Path) -> PathBuf {
-    let cur = dir.join("checkpoint");
-    let old = dir.join("checkpoint.old");
-    if !cur.exists() && old.exists() {
-        old
-    } else {
-        cur
-    }
+    swap_in_checkpoint(dir, |ck| {
+        write_atomic(&ck.join("actions.bin"), action_log)?;
+        write_snapshot(
+            &ck.join("snapshot.bin"),
+            replay,
+            deques,
+            episodes,
+            h.data(),
+            c.data(),
+        )?;
+        let meta = BTreeMap::from([("observations".to_string(), state.observations.to_string())]);
+        nn::checkpoint::save(
+            &ck.join("online.safetensors"),
+            &learner.online,
+            Some(&learner.adam),
+            &meta,
+        )?;
+        nn::checkpoint::save(&ck.join("target.safetensors"), &learner.target, None, &meta)?;
+        if let Some(h) = her {
+            h.save(ck)?;
+        }
+        write_atomic(
+            &ck.join("state.json"),
+            serde_json::to_string_pretty(state)?.as_bytes(),
+        )
+    })
 }
 
 fn load_checkpoint(dir: &Path, learner: &mut Learner) -> Result<RunState> {

@@ -2,8 +2,10 @@
 //! view of the same frame) from the env under the expert or a random policy,
 //! train the referential game on them, print per-epoch train / validation
 //! accuracy and the alignment metrics, and write a run folder
-//! (`config.toml`, `metrics.jsonl`, TensorBoard events, `accuracy.svg`,
-//! `checkpoint.safetensors`). [`rollout`] is shared with `ether cooccurrence`.
+//! (`config.toml`, `metrics.jsonl`, TensorBoard events, `accuracy.svg`, and
+//! after every epoch `checkpoint/` with the model, Adam and the game's RNG,
+//! from which `ether rg --resume DIR` continues bit for bit). [`rollout`] is
+//! shared with `ether cooccurrence`.
 
 use crate::config::Config;
 use crate::env::cli::Policy;
@@ -16,10 +18,14 @@ use crate::logging::plot::{line_chart_svg, Series};
 use crate::logging::Logger;
 use crate::rg::data::{Split, Stimuli};
 use crate::rg::game::RgModel;
+use crate::run_folder::{
+    checkpoint_dir, rng_from, rng_state, swap_in_checkpoint, write_atomic, RngState,
+};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -33,14 +39,39 @@ pub struct RgArgs {
     #[arg(long, default_value_t = 1000)]
     pub episodes: usize,
     /// TOML preset merged into the defaults.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "resume")]
     pub config: Option<PathBuf>,
-    /// Override a config key, e.g. `--set rg.k_train=15` (repeatable).
+    /// Override a config key, e.g. `--set rg.k_train=15` (repeatable). With
+    /// `--resume` only `rg.epochs` and `rg.early_stop_acc` may change.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
-    /// Run folder (default `runs/rg-<stimuli>-<seed>`).
-    #[arg(long)]
+    /// Run folder (default `runs/rg-<stimuli>-<seed>`); it must not exist yet.
+    #[arg(long, conflicts_with = "resume")]
     pub out: Option<PathBuf>,
+    /// Continue the run in this folder from its last finished epoch (its
+    /// stimuli, episodes and config are the run's own).
+    #[arg(long, value_name = "DIR")]
+    pub resume: Option<PathBuf>,
+}
+
+/// What `checkpoint/state.json` of an `ether rg` run folder holds besides
+/// the model (`checkpoint/model.safetensors`: parameters, BN buffers, Adam).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+struct RgState {
+    /// `expert` or `random`, and how many episodes the stimuli came from.
+    stimuli: String,
+    episodes: usize,
+    /// Epochs finished.
+    epoch: usize,
+    /// The game's RNG (distractors, augmentations, dropout, Gumbel noise)
+    /// after that epoch.
+    rng: RngState,
+    /// (epoch, accuracy) so far, for `accuracy.svg`.
+    train_curve: Vec<(f64, f64)>,
+    val_curve: Vec<(f64, f64)>,
+    /// Bytes of `metrics.jsonl` after that epoch (a resume cuts a killed
+    /// run's partial tail back to it).
+    metrics_bytes: u64,
 }
 
 /// The wrapper settings of a run config.
@@ -104,12 +135,23 @@ pub fn collect_stimuli(policy: Policy, episodes: usize, cfg: &Config) -> Stimuli
     data
 }
 
+fn policy_name(p: Policy) -> &'static str {
+    match p {
+        Policy::Expert => "expert",
+        Policy::Random => "random",
+    }
+}
+
 /// Runs `ether rg`.
 ///
 /// # Errors
-/// Bad config or arguments, too few stimuli for the distractors, or an
-/// unwritable run folder.
+/// Bad config or arguments, too few stimuli for the distractors, an existing
+/// or unwritable run folder, or (with `--resume`) a missing or corrupt
+/// checkpoint.
 pub fn run(args: RgArgs) -> Result<()> {
+    if let Some(dir) = &args.resume {
+        return resume(dir, &args.sets);
+    }
     let cfg = Config::load(args.config.as_deref(), &args.sets)?;
     if args.episodes == 0 {
         bail!("--episodes must be > 0");
@@ -117,28 +159,112 @@ pub fn run(args: RgArgs) -> Result<()> {
     if cfg.rg.object_centric && cfg.rg.descriptive && args.episodes < 2 {
         bail!("the object-centric descriptive game needs --episodes >= 2 (its replacement comes from another episode)");
     }
-    let name = match args.stimuli {
-        Policy::Expert => "expert",
-        Policy::Random => "random",
-    };
+    let name = policy_name(args.stimuli);
     let out = args
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("runs/rg-{name}-{}", cfg.seed)));
+    if out.is_file() {
+        bail!("--out {} is a file, not a directory", out.display());
+    }
+    let non_empty = std::fs::read_dir(&out).is_ok_and(|mut d| d.next().is_some());
+    if non_empty {
+        bail!(
+            "run folder {} already exists; pick another --out or continue it with `ether rg --resume {}`",
+            out.display(),
+            out.display()
+        );
+    }
+    // Collect and check the stimuli before anything is written.
+    let data = collect_checked(args.stimuli, args.episodes, &cfg)?;
     prepare_dir(&out)?;
-    std::fs::write(
-        out.join("config.toml"),
+    write_atomic(
+        &out.join("config.toml"),
         format!(
             "# git commit {}\n{}",
             crate::r2d2::train::git_commit(),
             cfg.to_toml()
-        ),
-    )
-    .with_context(|| format!("cannot write {}", out.join("config.toml").display()))?;
+        )
+        .as_bytes(),
+    )?;
+    train_game(&cfg, &data, (name, args.episodes), &out, None)
+}
 
-    let pc = paper_config(&cfg);
-    let (channels, side) = (3 * pc.frame_stack, pc.obs_size);
-    let data = collect_stimuli(args.stimuli, args.episodes, &cfg);
+/// `ether rg --resume DIR [--set rg.epochs=N] [--set rg.early_stop_acc=X]`.
+fn resume(dir: &Path, sets: &[String]) -> Result<()> {
+    const MAY_CHANGE: [&str; 2] = ["rg.epochs", "rg.early_stop_acc"];
+    for s in sets {
+        let key = s.split('=').next().unwrap_or("").trim();
+        if !MAY_CHANGE.contains(&key) {
+            bail!(
+                "--resume: `--set {s}` would change the run's config; only {} may change \
+                 when a run continues",
+                MAY_CHANGE.join(" and ")
+            );
+        }
+    }
+    let cp = dir.join("config.toml");
+    let text = std::fs::read_to_string(&cp).with_context(|| {
+        format!(
+            "--resume: cannot read {} (not an `ether rg` run folder?)",
+            cp.display()
+        )
+    })?;
+    let cfg = Config::load(Some(&cp), sets)
+        .with_context(|| format!("--resume: cannot use {}", cp.display()))?;
+    let sp = checkpoint_dir(dir).join("state.json");
+    let st: RgState = serde_json::from_str(&std::fs::read_to_string(&sp).with_context(|| {
+        format!(
+            "--resume: cannot read {} (did the run finish an epoch?)",
+            sp.display()
+        )
+    })?)
+    .with_context(|| format!("--resume: {} is corrupt", sp.display()))?;
+    let policy = match st.stimuli.as_str() {
+        "expert" => Policy::Expert,
+        "random" => Policy::Random,
+        other => bail!(
+            "--resume: {} names stimuli `{other}` (expected expert or random)",
+            sp.display()
+        ),
+    };
+    let last_val = st.val_curve.last().map_or(0.0, |p| p.1);
+    if st.epoch > 0 && last_val >= cfg.rg.early_stop_acc {
+        bail!(
+            "--resume: the run in {} stopped at epoch {} with validation accuracy {last_val:.3} ≥ \
+             rg.early_stop_acc = {}; raise it with --set rg.early_stop_acc=X to go on",
+            dir.display(),
+            st.epoch,
+            cfg.rg.early_stop_acc
+        );
+    }
+    if st.epoch >= cfg.rg.epochs {
+        bail!(
+            "--resume: the run in {} already finished its {} epochs (rg.epochs = {}); \
+             continue it with --set rg.epochs=N, N > {}",
+            dir.display(),
+            st.epoch,
+            cfg.rg.epochs,
+            st.epoch
+        );
+    }
+    if let Some(w) = crate::r2d2::train::commit_mismatch(&text) {
+        eprintln!("warning: {w}");
+    }
+    let data = collect_checked(policy, st.episodes, &cfg)?;
+    if !sets.is_empty() {
+        // The folder's config says what the continued run uses; the first
+        // line still names the commit that started it.
+        let first = text.lines().next().unwrap_or("");
+        write_atomic(&cp, format!("{first}\n{}", cfg.to_toml()).as_bytes())?;
+    }
+    let episodes = st.episodes;
+    train_game(&cfg, &data, (policy_name(policy), episodes), dir, Some(st))
+}
+
+/// [`collect_stimuli`], then check there are enough for the distractors.
+fn collect_checked(policy: Policy, episodes: usize, cfg: &Config) -> Result<Stimuli> {
+    let data = collect_stimuli(policy, episodes, cfg);
     let n_train = data.n_train();
     let n_val = data.len() - n_train;
     // the object-centric game also keeps the listener's copy and the
@@ -150,27 +276,61 @@ pub fn run(args: RgArgs) -> Result<()> {
         || data.len() <= cfg.rg.k_val + spare
     {
         bail!(
-            "{} stimuli from {} episodes: the train split ({n_train}) must exceed rg.k_train = {} \
+            "{} stimuli from {episodes} episodes: the train split ({n_train}) must exceed rg.k_train = {} \
              (+ {spare} in the object-centric game) and the validation split ({n_val}) must hold 2; \
              raise --episodes or lower rg.k_train",
             data.len(),
-            args.episodes,
             cfg.rg.k_train
         );
     }
     println!(
-        "rg: {} stimuli ({n_train} train, {n_val} validation) from {} {name} episodes",
+        "rg: {} stimuli ({n_train} train, {n_val} validation) from {episodes} {} episodes",
         data.len(),
-        args.episodes
+        policy_name(policy)
     );
+    Ok(data)
+}
 
+/// Train the game on `data` into the run folder `out`, from scratch or from
+/// the checkpoint whose state is `from`; a checkpoint after every epoch.
+fn train_game(
+    cfg: &Config,
+    data: &Stimuli,
+    (name, episodes): (&str, usize),
+    out: &Path,
+    from: Option<RgState>,
+) -> Result<()> {
+    let pc = paper_config(cfg);
+    let (channels, side) = (3 * pc.frame_stack, pc.obs_size);
     let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(cfg.seed, "rg_init", 0));
     let mut model = RgModel::new(&cfg.rg, channels, side, cfg.net.encoder_channels, &mut rng);
     let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(cfg.seed, "rg_train", 0));
-    let tok = Tokenizer::new(cfg.env.truncate_last_goal_word);
-    let mut log = Logger::open(&out, cfg.log.tensorboard)?;
     let (mut tr_curve, mut va_curve) = (Vec::new(), Vec::new());
-    for epoch in 1..=cfg.rg.epochs {
+    let mut first = 1;
+    if let Some(st) = from {
+        let mp = checkpoint_dir(out).join("model.safetensors");
+        nn::checkpoint::load(&mp, &mut model.params, Some(&mut model.adam))
+            .context("--resume: cannot load the model")?;
+        rng = rng_from(&st.rng);
+        (tr_curve, va_curve) = (st.train_curve, st.val_curve);
+        first = st.epoch + 1;
+        // Drop the rows a killed run wrote after its last checkpoint.
+        let mp = out.join("metrics.jsonl");
+        std::fs::OpenOptions::new()
+            .write(true)
+            .open(&mp)
+            .and_then(|f| f.set_len(st.metrics_bytes))
+            .with_context(|| {
+                format!(
+                    "--resume: cannot cut {} back to its checkpoint",
+                    mp.display()
+                )
+            })?;
+        println!("resuming at epoch {first} of {}", cfg.rg.epochs);
+    }
+    let tok = Tokenizer::new(cfg.env.truncate_last_goal_word);
+    let mut log = Logger::open(out, cfg.log.tensorboard)?;
+    for epoch in first..=cfg.rg.epochs {
         let t0 = std::time::Instant::now();
         // A line on stderr every 10 s inside an epoch (a paper-size epoch takes minutes).
         let mut last = std::time::Instant::now();
@@ -226,12 +386,40 @@ pub fn run(args: RgArgs) -> Result<()> {
         );
         tr_curve.push((epoch as f64, tr.accuracy()));
         va_curve.push((epoch as f64, va.accuracy()));
+        let state = RgState {
+            stimuli: name.to_string(),
+            episodes,
+            epoch,
+            rng: rng_state(&rng),
+            train_curve: tr_curve.clone(),
+            val_curve: va_curve.clone(),
+            metrics_bytes: std::fs::metadata(out.join("metrics.jsonl"))
+                .with_context(|| format!("cannot stat {}", out.join("metrics.jsonl").display()))?
+                .len(),
+        };
+        let meta = BTreeMap::from([("epoch".to_string(), epoch.to_string())]);
+        swap_in_checkpoint(out, |ck| {
+            let mp = ck.join("model.safetensors");
+            nn::checkpoint::save(&mp, &model.params, Some(&model.adam), &meta)
+                .with_context(|| format!("cannot write {}", mp.display()))?;
+            write_atomic(
+                &ck.join("state.json"),
+                serde_json::to_string_pretty(&state)?.as_bytes(),
+            )
+        })?;
+        write_curves(out, name, &tr_curve, &va_curve)?;
         if va.accuracy() >= cfg.rg.early_stop_acc {
             println!("validation accuracy ≥ {}: stopping", cfg.rg.early_stop_acc);
             break;
         }
     }
     log.flush()?;
+    println!("run folder: {}", out.display());
+    Ok(())
+}
+
+/// `accuracy.svg`: train and validation accuracy against the epoch.
+fn write_curves(out: &Path, name: &str, train: &[(f64, f64)], val: &[(f64, f64)]) -> Result<()> {
     let svg = line_chart_svg(
         &format!("referential game ({name} stimuli)"),
         "epoch",
@@ -239,23 +427,15 @@ pub fn run(args: RgArgs) -> Result<()> {
         &[
             Series {
                 name: "train",
-                points: &tr_curve,
+                points: train,
             },
             Series {
                 name: "validation",
-                points: &va_curve,
+                points: val,
             },
         ],
     );
-    std::fs::write(out.join("accuracy.svg"), svg).context("cannot write accuracy.svg")?;
-    let mut meta = BTreeMap::new();
-    meta.insert("stimuli".to_string(), name.to_string());
-    meta.insert("episodes".to_string(), args.episodes.to_string());
-    let ck = out.join("checkpoint.safetensors");
-    nn::checkpoint::save(&ck, &model.params, Some(&model.adam), &meta)
-        .with_context(|| format!("cannot write {}", ck.display()))?;
-    println!("run folder: {}", out.display());
-    Ok(())
+    write_atomic(&out.join("accuracy.svg"), svg.as_bytes())
 }
 
 /// Create the run folder; refuse a path that is a file.
