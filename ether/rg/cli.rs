@@ -346,8 +346,8 @@ fn train_game(
                 );
             }
         };
-        let tr = model.pass_with(&data, &tok, Split::Train, &mut rng, &mut tell);
-        let va = model.pass(&data, &tok, Split::Validation, &mut rng);
+        let tr = model.pass_with(data, &tok, Split::Train, &mut rng, &mut tell);
+        let va = model.pass(data, &tok, Split::Validation, &mut rng);
         for (k, v) in tr.rows("rg").into_iter().chain(va.rows("rg_val")) {
             log.record(&k, v);
         }
