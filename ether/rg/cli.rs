@@ -330,6 +330,7 @@ fn train_game(
     }
     let tok = Tokenizer::new(cfg.env.truncate_last_goal_word);
     let mut log = Logger::open(out, cfg.log.tensorboard)?;
+    let run_t0 = std::time::Instant::now();
     for epoch in first..=cfg.rg.epochs {
         let t0 = std::time::Instant::now();
         // A line on stderr every 10 s inside an epoch (a paper-size epoch takes minutes).
@@ -367,7 +368,7 @@ fn train_game(
         };
         println!(
             "epoch {epoch}: train acc {:.3} (loss {:.4}, len {:.2}, τ {:.2}, max p {:.2}, MI {:.2}, {} updates, {:.0} ms/update) | \
-             val acc {:.3} (len {:.2}, {} distinct messages of {}, {} first tokens) | val alignment %: {} [{:.1}s]",
+             val acc {:.3} (len {:.2}, {} distinct messages of {}, {} first tokens) | val alignment %: {} [{:.1}s{}]",
             tr.accuracy(),
             tr.loss / tr.batches.max(1) as f64,
             tr.mean_length(),
@@ -382,7 +383,8 @@ fn train_game(
             va.games,
             va.distinct_first_tokens(),
             al(&va),
-            t0.elapsed().as_secs_f64()
+            t0.elapsed().as_secs_f64(),
+            eta(epoch, cfg.rg.epochs, run_t0.elapsed().as_secs_f64() / (epoch + 1 - first) as f64)
         );
         tr_curve.push((epoch as f64, tr.accuracy()));
         va_curve.push((epoch as f64, va.accuracy()));
@@ -416,6 +418,18 @@ fn train_game(
     log.flush()?;
     println!("run folder: {}", out.display());
     Ok(())
+}
+
+/// `"; epoch 60 in ≈ 1.9 h"`: when the last epoch ends at `per_epoch`
+/// seconds an epoch (empty after the last one).
+fn eta(epoch: usize, epochs: usize, per_epoch: f64) -> String {
+    let left = epochs.saturating_sub(epoch) as f64 * per_epoch;
+    match left {
+        _ if epoch >= epochs => String::new(),
+        l if l < 120.0 => format!("; epoch {epochs} in ≈ {l:.0} s"),
+        l if l < 7200.0 => format!("; epoch {epochs} in ≈ {:.0} min", l / 60.0),
+        l => format!("; epoch {epochs} in ≈ {:.1} h", l / 3600.0),
+    }
 }
 
 /// `accuracy.svg`: train and validation accuracy against the epoch.
@@ -504,4 +518,17 @@ pub fn run_cooccurrence(args: CooccurrenceArgs) -> Result<()> {
     );
     println!("wrote {} and {} SVG charts", csv.display(), co.goals.len());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::eta;
+
+    #[test]
+    fn eta_names_the_last_epoch_and_a_readable_unit() {
+        assert_eq!(eta(60, 60, 200.0), "");
+        assert_eq!(eta(59, 60, 90.0), "; epoch 60 in ≈ 90 s");
+        assert_eq!(eta(50, 60, 200.0), "; epoch 60 in ≈ 33 min");
+        assert_eq!(eta(6, 60, 200.0), "; epoch 60 in ≈ 3.0 h");
+    }
 }
