@@ -260,31 +260,20 @@ fn rg_run_folder_bad_input_is_an_error_and_overwrites_nothing() {
     let tiny = ["--set", "rg.capacity=80", "--set", "rg.epochs=1"];
     ok(&run_rg("30", &tiny, &out));
     let before = std::fs::read(out.join("metrics.jsonl")).unwrap();
-    let err = |o: std::process::Output| {
+    // Refused with a message holding every one of `needles`.
+    let refused = |o: std::process::Output, needles: &[&str]| {
         assert!(!o.status.success());
-        String::from_utf8_lossy(&o.stderr).to_string()
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(needles.iter().all(|n| e.contains(n)), "{e}");
     };
     // a new run into an existing folder
-    let e = err(run_rg("30", &tiny, &out));
-    assert!(
-        e.contains("already exists") && e.contains("--resume"),
-        "{e}"
-    );
+    refused(run_rg("30", &tiny, &out), &["already exists", "--resume"]);
     // a resume that would change the config
-    let e = err(rg_resume(
-        &out,
-        &["--set", "rg.k_train=3", "--set", "rg.epochs=2"],
-    ));
-    assert!(
-        e.contains("rg.k_train=3") && e.contains("only rg.epochs"),
-        "{e}"
-    );
+    let sets = ["--set", "rg.k_train=3", "--set", "rg.epochs=2"];
+    refused(rg_resume(&out, &sets), &["rg.k_train=3", "only rg.epochs"]);
     // an early-stopped run goes on only with a higher threshold
-    let e = err(rg_resume(
-        &out,
-        &["--set", "rg.epochs=2", "--set", "rg.early_stop_acc=0"],
-    ));
-    assert!(e.contains("rg.early_stop_acc"), "{e}");
+    let sets = ["--set", "rg.epochs=2", "--set", "rg.early_stop_acc=0"];
+    refused(rg_resume(&out, &sets), &["rg.early_stop_acc"]);
     assert_eq!(std::fs::read(out.join("metrics.jsonl")).unwrap(), before);
     // a corrupt model: the error names the file, the run folder is left as it was
     let mp = out.join("checkpoint/model.safetensors");
@@ -292,15 +281,15 @@ fn rg_run_folder_bad_input_is_an_error_and_overwrites_nothing() {
     let n = bytes.len();
     bytes[n - 3] ^= 0x55;
     std::fs::write(&mp, &bytes).unwrap();
-    let e = err(rg_resume(&out, &["--set", "rg.epochs=2"]));
-    assert!(e.contains("model.safetensors"), "{e}");
+    refused(
+        rg_resume(&out, &["--set", "rg.epochs=2"]),
+        &["model.safetensors"],
+    );
     assert_eq!(std::fs::read(out.join("metrics.jsonl")).unwrap(), before);
     // no checkpoint at all
     std::fs::remove_dir_all(out.join("checkpoint")).unwrap();
-    let e = err(rg_resume(&out, &["--set", "rg.epochs=2"]));
-    assert!(e.contains("state.json"), "{e}");
+    refused(rg_resume(&out, &["--set", "rg.epochs=2"]), &["state.json"]);
     // not a run folder
-    let e = err(rg_resume(&tmp("nowhere"), &[]));
-    assert!(e.contains("config.toml"), "{e}");
+    refused(rg_resume(&tmp("nowhere"), &[]), &["config.toml"]);
     std::fs::remove_dir_all(&out).ok();
 }
