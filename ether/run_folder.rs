@@ -83,6 +83,24 @@ pub fn write_atomic(path: &Path, text: &[u8]) -> Result<()> {
         .with_context(|| format!("cannot rename {} to {}", tmp.display(), path.display()))
 }
 
+/// On resume: cut `path` (a run's `metrics.jsonl`) back to the `len` bytes
+/// it had at the checkpoint, dropping what a killed run wrote after it.
+///
+/// # Errors
+/// The file cannot be opened or shortened (the message names it).
+pub fn cut_back(path: &Path, len: u64) -> Result<()> {
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(path)
+        .and_then(|f| f.set_len(len))
+        .with_context(|| {
+            format!(
+                "--resume: cannot cut {} back to its checkpoint",
+                path.display()
+            )
+        })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -41,7 +41,7 @@ use crate::her::{preset_sets, AgentKind, Hindsight, Preset};
 use crate::logging::plot::{line_chart_svg, Series};
 use crate::logging::Logger;
 use crate::run_folder::{
-    checkpoint_dir, rng_from, rng_state, swap_in_checkpoint, write_atomic, RngState,
+    checkpoint_dir, cut_back, rng_from, rng_state, swap_in_checkpoint, write_atomic, RngState,
 };
 use anyhow::{bail, Context, Result};
 use autodiff::{Params, Tape, Tensor};
@@ -563,12 +563,7 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
         (since_cycle, stored) = (state.since_cycle, state.stored);
         (loss_sum, gn_sum, n_upd) = (state.loss_sum, state.gn_sum, state.n_upd);
         // Drop the rows written after the checkpoint (a killed run's tail).
-        let mp = dir.join("metrics.jsonl");
-        let f = std::fs::OpenOptions::new()
-            .write(true)
-            .open(&mp)
-            .with_context(|| format!("--resume: cannot open {}", mp.display()))?;
-        f.set_len(state.metrics_bytes)?;
+        cut_back(&dir.join("metrics.jsonl"), state.metrics_bytes)?;
     }
     let mut log = Logger::open(dir, cfg.log.tensorboard)?;
     let mut update_secs = 0.0f64;

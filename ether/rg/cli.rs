@@ -16,10 +16,11 @@ use crate::env::wrappers::Shared;
 use crate::env::{Action, PaperConfig, PaperEnv};
 use crate::logging::plot::{line_chart_svg, Series};
 use crate::logging::Logger;
+use crate::rg::cooccurrence::policy_name;
 use crate::rg::data::{Split, Stimuli};
 use crate::rg::game::RgModel;
 use crate::run_folder::{
-    checkpoint_dir, rng_from, rng_state, swap_in_checkpoint, write_atomic, RngState,
+    checkpoint_dir, cut_back, rng_from, rng_state, swap_in_checkpoint, write_atomic, RngState,
 };
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -135,13 +136,6 @@ pub fn collect_stimuli(policy: Policy, episodes: usize, cfg: &Config) -> Stimuli
     data
 }
 
-fn policy_name(p: Policy) -> &'static str {
-    match p {
-        Policy::Expert => "expert",
-        Policy::Random => "random",
-    }
-}
-
 /// Runs `ether rg`.
 ///
 /// # Errors
@@ -220,12 +214,15 @@ fn resume(dir: &Path, sets: &[String]) -> Result<()> {
         )
     })?)
     .with_context(|| format!("--resume: {} is corrupt", sp.display()))?;
-    let policy = match st.stimuli.as_str() {
-        "expert" => Policy::Expert,
-        "random" => Policy::Random,
-        other => bail!(
-            "--resume: {} names stimuli `{other}` (expected expert or random)",
-            sp.display()
+    let policy = match [Policy::Expert, Policy::Random]
+        .into_iter()
+        .find(|&p| policy_name(p) == st.stimuli)
+    {
+        Some(p) => p,
+        None => bail!(
+            "--resume: {} names stimuli `{}` (expected expert or random)",
+            sp.display(),
+            st.stimuli
         ),
     };
     let last_val = st.val_curve.last().map_or(0.0, |p| p.1);
@@ -315,17 +312,7 @@ fn train_game(
         (tr_curve, va_curve) = (st.train_curve, st.val_curve);
         first = st.epoch + 1;
         // Drop the rows a killed run wrote after its last checkpoint.
-        let mp = out.join("metrics.jsonl");
-        std::fs::OpenOptions::new()
-            .write(true)
-            .open(&mp)
-            .and_then(|f| f.set_len(st.metrics_bytes))
-            .with_context(|| {
-                format!(
-                    "--resume: cannot cut {} back to its checkpoint",
-                    mp.display()
-                )
-            })?;
+        cut_back(&out.join("metrics.jsonl"), st.metrics_bytes)?;
         println!("resuming at epoch {first} of {}", cfg.rg.epochs);
     }
     let tok = Tokenizer::new(cfg.env.truncate_last_goal_word);
@@ -482,7 +469,7 @@ pub struct CooccurrenceArgs {
 /// # Errors
 /// Zero episodes or an unwritable output folder.
 pub fn run_cooccurrence(args: CooccurrenceArgs) -> Result<()> {
-    use crate::rg::cooccurrence::{bar_chart_svg, goal_name, policy_name, Cooccurrence};
+    use crate::rg::cooccurrence::{bar_chart_svg, goal_name, Cooccurrence};
     if args.episodes == 0 {
         bail!("--episodes must be > 0");
     }
