@@ -158,9 +158,7 @@ pub fn run(args: RgArgs) -> Result<()> {
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from(format!("runs/rg-{name}-{}", cfg.seed)));
-    if out.is_file() {
-        bail!("--out {} is a file, not a directory", out.display());
-    }
+    // (`prepare_dir` below refuses a path that is a file.)
     let non_empty = std::fs::read_dir(&out).is_ok_and(|mut d| d.next().is_some());
     if non_empty {
         bail!(
