@@ -13,7 +13,8 @@ use ether::rg::losses::{
     supervised_accuracy, supervised_loss,
 };
 use ether::rg::metrics::{
-    decisions, length_histogram, message_length, position_entropy, Alignment,
+    class_ceiling, decisions, length_histogram, lookalike_ceiling, message_length,
+    position_entropy, Alignment,
 };
 use ether::rg::{CoMode, RgConfig, RgModel, Split, Stimuli};
 use rand::SeedableRng;
@@ -393,9 +394,55 @@ fn tiny_game_trains_and_validates() {
     ] {
         assert!(rows.iter().any(|(k, _)| k == key), "{key} missing");
     }
+    assert_eq!(tr.messages.values().sum::<usize>(), 12);
+    assert_eq!(tr.k, 3);
+    let ceiling = rows.iter().find(|(k, _)| k == "rg/message_ceiling").unwrap().1;
+    assert_eq!(ceiling, tr.message_ceiling());
+    // at worst every candidate shares the target's message: 1 / (K + 1)
+    assert!((0.25 - 1e-12..=1.0 + 1e-12).contains(&ceiling), "{ceiling}");
     let va = m.pass(&data, &tok, Split::Validation, &mut rng);
     assert_eq!(va.games, 4);
     assert!((0.0..=1.0).contains(&va.accuracy()));
+}
+
+#[test]
+fn lookalike_ceiling_by_hand() {
+    // nothing alike: always right; everything alike: a guess among k + 1
+    assert!((lookalike_ceiling(0, 10, 3) - 1.0).abs() < 1e-12);
+    assert!((lookalike_ceiling(10, 10, 3) - 0.25).abs() < 1e-12);
+    // 1 look-alike among 2 others, 1 distractor: drawn w.p. ½ → ½·1 + ½·½
+    assert!((lookalike_ceiling(1, 2, 1) - 0.75).abs() < 1e-12);
+    // 2 of 4 alike, 2 distractors: P(X = 0, 1, 2) = 1/6, 4/6, 1/6
+    let want = 1.0 / 6.0 + 4.0 / 6.0 / 2.0 + 1.0 / 6.0 / 3.0;
+    assert!((lookalike_ceiling(2, 4, 2) - want).abs() < 1e-12);
+    // 3 of 4 alike, 2 distractors: X ≥ 1; P(X = 1, 2) = 3/6, 3/6
+    let want = 0.5 / 2.0 + 0.5 / 3.0;
+    assert!((lookalike_ceiling(3, 4, 2) - want).abs() < 1e-12);
+    // classes {a, a, b}, 1 distractor: each a is fooled w.p. ½, b never
+    let want = (2.0 * 0.75 + 1.0) / 3.0;
+    assert!((class_ceiling([2, 1], 1) - want).abs() < 1e-12);
+    // all distinct, and fewer stimuli than K + 1 (k capped at n − 1)
+    assert!((class_ceiling([1, 1, 1], 31) - 1.0).abs() < 1e-12);
+    assert!((class_ceiling([3], 31) - 1.0 / 3.0).abs() < 1e-12);
+}
+
+#[test]
+fn duplicate_ceiling_counts_identical_frames_in_the_pool() {
+    // 8 slots, train = 0..6, validation targets 6..8, validation pool = all
+    let mut s = Stimuli::new(2, 8, 0.75);
+    for i in 0..8 {
+        // slots 0, 1, 6 hold one frame; the rest are distinct
+        let v = if [0, 1, 6].contains(&i) { 0.0 } else { i as f32 / 10.0 };
+        s.push(&[v, v], [2; GOAL_LEN], [0; VIEW_BYTES]);
+    }
+    assert_eq!(s.distinct(Split::Train), 5);
+    assert_eq!(s.distinct(Split::Validation), 6);
+    // train, k = 1, 5 others: slots 0 and 1 have 1 twin each (fooled w.p. 1/5 · ½)
+    let want = (2.0 * (1.0 - 0.1) + 4.0) / 6.0;
+    assert!((s.duplicate_ceiling(Split::Train, 1) - want).abs() < 1e-12);
+    // validation, k = 1, 7 others: slot 6 has 2 twins, slot 7 none
+    let want = ((1.0 - 2.0 / 7.0 * 0.5) + 1.0) / 2.0;
+    assert!((s.duplicate_ceiling(Split::Validation, 1) - want).abs() < 1e-12);
 }
 
 #[test]

@@ -283,6 +283,17 @@ fn collect_checked(policy: Policy, episodes: usize, cfg: &Config) -> Result<Stim
         data.len(),
         policy_name(policy)
     );
+    println!(
+        "rg: {} distinct frames in the train pool, {} in the validation pool (train ∪ validation); \
+         a listener that must guess among identical frames is capped at {:.3} (train, K = {}) \
+         and {:.3} (validation, K = {})",
+        data.distinct(Split::Train),
+        data.distinct(Split::Validation),
+        data.duplicate_ceiling(Split::Train, cfg.rg.k_train),
+        cfg.rg.k_train,
+        data.duplicate_ceiling(Split::Validation, cfg.rg.k_val),
+        cfg.rg.k_val
+    );
     Ok(data)
 }
 
@@ -353,7 +364,7 @@ fn train_game(
         };
         println!(
             "epoch {epoch}: train acc {:.3} (loss {:.4}, len {:.2}, τ {:.2}, max p {:.2}, MI {:.2}, {} updates, {:.0} ms/update) | \
-             val acc {:.3} (len {:.2}, {} distinct messages of {}, {} first tokens) | val alignment %: {} [{:.1}s{}]",
+             val acc {:.3} (len {:.2}, {} distinct messages of {}, {} first tokens, message ceiling {:.3}) | val alignment %: {} [{:.1}s{}]",
             tr.accuracy(),
             tr.loss / tr.batches.max(1) as f64,
             tr.mean_length(),
@@ -367,6 +378,7 @@ fn train_game(
             va.messages.len(),
             va.games,
             va.distinct_first_tokens(),
+            va.message_ceiling(),
             al(&va),
             t0.elapsed().as_secs_f64(),
             eta(epoch, cfg.rg.epochs, run_t0.elapsed().as_secs_f64() / (epoch + 1 - first) as f64)

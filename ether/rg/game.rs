@@ -58,10 +58,14 @@ pub struct PassStats {
     /// message is a sample, so a low value means a noisy channel).
     pub max_prob: [f64; GOAL_LEN],
     pub alignment: Alignment,
-    /// The distinct greedy messages of the pass (how many different things
-    /// the speaker says: a language that names fewer messages than there are
-    /// distinguishable stimuli caps the accuracy).
-    pub messages: std::collections::HashSet<[u32; GOAL_LEN]>,
+    /// The distinct messages of the pass's targets with how often each was
+    /// said (greedy in validation, the sampled message in training; every
+    /// position after the first EoS is EoS). A language that names fewer
+    /// messages than there are distinguishable stimuli caps the accuracy:
+    /// [`PassStats::message_ceiling`].
+    pub messages: std::collections::HashMap<[u32; GOAL_LEN], usize>,
+    /// Distractors per game of the pass (for the ceiling).
+    pub k: usize,
     /// Wall time of the pass's batches (assembly, forward, backward, step), seconds.
     pub seconds: f64,
 }
@@ -110,8 +114,19 @@ impl PassStats {
     /// position is the one the listener reads first; few values there
     /// mean the speaker's first choice ignores the stimulus).
     pub fn distinct_first_tokens(&self) -> usize {
-        let first: std::collections::HashSet<u32> = self.messages.iter().map(|m| m[0]).collect();
+        let first: std::collections::HashSet<u32> = self.messages.keys().map(|m| m[0]).collect();
         first.len()
+    }
+
+    /// The accuracy a listener could reach if it told apart every pair of
+    /// candidates with different messages and guessed among those with the
+    /// target's message ([`metrics::class_ceiling`] over the message
+    /// counts, K = [`PassStats::k`]). An estimate: it takes the pass's own
+    /// targets as the distractor pool, while validation also draws
+    /// distractors from the train split, whose messages follow the same
+    /// speaker. Far below 1: the speaker's vocabulary is what limits the game.
+    pub fn message_ceiling(&self) -> f64 {
+        metrics::class_ceiling(self.messages.values().copied(), self.k)
     }
 
     /// Mean wall time of one batch (for a training pass: one RG update), milliseconds.
@@ -142,6 +157,7 @@ impl PassStats {
                 format!("{area}/distinct_messages"),
                 self.messages.len() as f64,
             ),
+            (format!("{area}/message_ceiling"), self.message_ceiling()),
             (
                 format!("{area}/distinct_first_tokens"),
                 self.distinct_first_tokens() as f64,
@@ -423,7 +439,7 @@ impl RgModel {
         }
         for (row, &t) in out.ids.iter().zip(&b.targets) {
             stats.alignment.add(tok, row, data.view(t));
-            stats.messages.insert(*row);
+            *stats.messages.entry(*row).or_insert(0) += 1;
         }
         if train {
             let grads = tape.backward(total);
@@ -457,7 +473,10 @@ impl RgModel {
         let mut order: Vec<usize> = data.targets(split).collect();
         order.shuffle(rng);
         let train = split == Split::Train;
-        let mut stats = PassStats::default();
+        let mut stats = PassStats {
+            k: self.k(split),
+            ..PassStats::default()
+        };
         let total = order
             .chunks(self.cfg.batch_size)
             .filter(|c| c.len() >= 2)

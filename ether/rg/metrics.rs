@@ -2,7 +2,9 @@
 //! the greedy ids, the listener's decision at that length, accuracy, the
 //! length histogram, per-position token entropy of the greedy ids, and the
 //! Any/All-Colour, Any/All-Shape, Any/All-Object alignment of utterances with
-//! the symbolic view of the same frame. To add a metric: a function over ids
+//! the symbolic view of the same frame, and the look-alike ceiling (how
+//! accurate a listener can be when it must guess among candidates it cannot
+//! tell apart: the same greedy message, or the same frame). To add a metric: a function over ids
 //! / views here, a field in [`Alignment`] or a key where the CLI logs.
 
 use crate::env::tokenizer::{Tokenizer, EOS, GOAL_LEN, VOCAB};
@@ -56,6 +58,54 @@ pub fn position_entropy(ids: &[[u32; GOAL_LEN]]) -> [f64; GOAL_LEN] {
             .sum();
     }
     e
+}
+
+/// `ln C(n, r)` (0 for r = 0); `r` is a distractor count, so small.
+fn ln_choose(n: usize, r: usize) -> f64 {
+    (0..r)
+        .map(|i| ((n - i) as f64 / (r - i) as f64).ln())
+        .sum()
+}
+
+/// `E[1 / (1 + X)]`, where X counts a target's look-alikes among `k`
+/// distractors drawn uniformly without replacement from `others` slots of
+/// which `alike` are look-alikes (hypergeometric X): the accuracy on that
+/// target of a listener that tells every other candidate apart and guesses
+/// uniformly among the look-alikes. 1 when nothing looks alike,
+/// `1 / (k + 1)` when everything does.
+///
+/// # Panics
+/// If `alike > others` or `k > others`.
+#[track_caller]
+pub fn lookalike_ceiling(alike: usize, others: usize, k: usize) -> f64 {
+    assert!(
+        alike <= others && k <= others,
+        "lookalike_ceiling: {alike} look-alikes and {k} distractors among {others} slots"
+    );
+    let total = ln_choose(others, k);
+    let lo = k.saturating_sub(others - alike);
+    (lo..=k.min(alike))
+        .map(|x| {
+            let p = (ln_choose(alike, x) + ln_choose(others - alike, k - x) - total).exp();
+            p / (1 + x) as f64
+        })
+        .sum()
+}
+
+/// The mean [`lookalike_ceiling`] over the members of classes of look-alikes
+/// of the given `sizes`, the distractors drawn from all members but the
+/// target (`Σ sizes − 1` slots; `k` is capped there).
+pub fn class_ceiling(sizes: impl IntoIterator<Item = usize> + Clone, k: usize) -> f64 {
+    let n: usize = sizes.clone().into_iter().sum();
+    if n < 2 {
+        return 1.0;
+    }
+    let k = k.min(n - 1);
+    sizes
+        .into_iter()
+        .map(|c| c as f64 * lookalike_ceiling(c - 1, n - 1, k))
+        .sum::<f64>()
+        / n as f64
 }
 
 /// Alignment hit counts (spec §8); percentages via [`Alignment::percent`].
