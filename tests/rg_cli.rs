@@ -108,6 +108,12 @@ fn rg_bad_input_is_an_error() {
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
+    let o = run_rg("5", &["--set", "rg.collision_weight=-0.5"], &out);
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("rg.collision_weight must be >= 0, got -0.5"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     std::fs::remove_dir_all(&out).ok();
 }
 

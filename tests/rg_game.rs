@@ -9,8 +9,8 @@ use ether::env::tokenizer::{Tokenizer, EOS, GOAL_LEN, VOCAB};
 use ether::env::view::VIEW_BYTES;
 use ether::rg::augment::{augment, blur_plane, gaussian_kernel};
 use ether::rg::losses::{
-    cooccurrence_loss, cooccurrence_targets, impatient_hinge, information_loss, lazy_loss,
-    supervised_accuracy, supervised_loss,
+    collision_loss, cooccurrence_loss, cooccurrence_targets, impatient_hinge, information_loss,
+    lazy_loss, supervised_accuracy, supervised_loss,
 };
 use ether::rg::metrics::{
     class_ceiling, decisions, length_histogram, lookalike_ceiling, message_length,
@@ -194,6 +194,91 @@ fn information_loss_gradient_through_the_softmax() {
         information_loss(t, &probs)
     };
     check(&Params::new(), &z, f, &CheckOptions::default()).assert_ok("information_loss");
+}
+
+/// Rows of one-hot (or given) distributions, one [B, 64] per position.
+fn positions(rows: &[Vec<Vec<(u32, f32)>>]) -> Vec<Tensor> {
+    let b = rows.len();
+    let l = rows[0].len();
+    (0..l)
+        .map(|pos| {
+            let mut v = vec![0.0f32; b * VOCAB];
+            for (r, row) in rows.iter().enumerate() {
+                for &(w, p) in &row[pos] {
+                    v[r * VOCAB + w as usize] = p;
+                }
+            }
+            Tensor::from_vec(&[b, VOCAB], v)
+        })
+        .collect()
+}
+
+fn collision_of(p: &[Tensor]) -> f32 {
+    let mut t = Tape::no_grad();
+    let v: Vec<Var> = p.iter().map(|x| t.input(x.clone())).collect();
+    let c = collision_loss(&mut t, &v);
+    t.value(c).item()
+}
+
+#[test]
+fn collision_loss_by_hand() {
+    let (a, b, c) = (5u32, 6u32, 7u32);
+    let one = |w: u32| vec![(w, 1.0f32)];
+    // [a EoS], [a b], [EoS c]: no two agree through their first EoS
+    let p = positions(&[
+        vec![one(a), one(EOS)],
+        vec![one(a), one(b)],
+        vec![one(EOS), one(c)],
+    ]);
+    assert_eq!(collision_of(&p), 0.0);
+    // [a EoS] twice: one pair of three collides, both orders of it: 2 / 6
+    let p = positions(&[
+        vec![one(a), one(EOS)],
+        vec![one(a), one(b)],
+        vec![one(a), one(EOS)],
+    ]);
+    assert!((collision_of(&p) - 2.0 / 6.0).abs() < 1e-6);
+    // words after the first EoS are not read: [EoS b] and [EoS c] are one message
+    let p = positions(&[vec![one(EOS), one(b)], vec![one(EOS), one(c)]]);
+    assert!((collision_of(&p) - 1.0).abs() < 1e-6);
+    // full length, all equal
+    let p = positions(&[vec![one(a), one(b)], vec![one(a), one(b)]]);
+    assert!((collision_of(&p) - 1.0).abs() < 1e-6);
+    // soft, one position: ½ a + ½ EoS for both → ⟨p0, p1⟩ = ½
+    let half = vec![(a, 0.5), (EOS, 0.5)];
+    let p = positions(&[vec![half.clone()], vec![half.clone()]]);
+    assert!((collision_of(&p) - 0.5).abs() < 1e-6);
+    // soft, two positions: both stop at 1 w.p. ¼; both say a w.p. ¼, and then
+    // position 2 agrees w.p. ⟨q0, q1⟩ = ½ → ¼ + ¼·½
+    let q = vec![(b, 0.5), (c, 0.5)];
+    let p = positions(&[vec![half.clone(), q.clone()], vec![half, q]]);
+    assert!((collision_of(&p) - (0.25 + 0.125)).abs() < 1e-6);
+}
+
+#[test]
+fn collision_loss_gradient_through_the_softmax() {
+    let z: Vec<Tensor> = (0..3)
+        .map(|s| {
+            Tensor::uniform(
+                &[3, VOCAB],
+                -2.0,
+                2.0,
+                &mut ChaCha8Rng::seed_from_u64(40 + s),
+            )
+        })
+        .collect();
+    let f = |t: &mut Tape, _: &Params, v: &[Var]| {
+        // sharpen, so that collisions are not all ≈ 1/64^L
+        let probs: Vec<Var> = v
+            .iter()
+            .map(|&z| {
+                let s = t.scale(z, 3.0);
+                t.softmax(s, 1)
+            })
+            .collect();
+        collision_loss(t, &probs)
+    };
+    check(&Params::new(), &z, f, &CheckOptions::default()).assert_ok("collision_loss");
 }
 
 #[test]
@@ -396,7 +481,11 @@ fn tiny_game_trains_and_validates() {
     }
     assert_eq!(tr.messages.values().sum::<usize>(), 12);
     assert_eq!(tr.k, 3);
-    let ceiling = rows.iter().find(|(k, _)| k == "rg/message_ceiling").unwrap().1;
+    let ceiling = rows
+        .iter()
+        .find(|(k, _)| k == "rg/message_ceiling")
+        .unwrap()
+        .1;
     assert_eq!(ceiling, tr.message_ceiling());
     // at worst every candidate shares the target's message: 1 / (K + 1)
     assert!((0.25 - 1e-12..=1.0 + 1e-12).contains(&ceiling), "{ceiling}");
@@ -432,7 +521,11 @@ fn duplicate_ceiling_counts_identical_frames_in_the_pool() {
     let mut s = Stimuli::new(2, 8, 0.75);
     for i in 0..8 {
         // slots 0, 1, 6 hold one frame; the rest are distinct
-        let v = if [0, 1, 6].contains(&i) { 0.0 } else { i as f32 / 10.0 };
+        let v = if [0, 1, 6].contains(&i) {
+            0.0
+        } else {
+            i as f32 / 10.0
+        };
         s.push(&[v, v], [2; GOAL_LEN], [0; VIEW_BYTES]);
     }
     assert_eq!(s.distinct(Split::Train), 5);
@@ -477,6 +570,34 @@ fn info_weight_enters_the_training_loss_only() {
         assert!((0.0..=(4f64).ln() + 1e-6).contains(&i), "information {i}");
     }
     assert!(tr0.rows("rg").iter().any(|(k, _)| k == "rg/information"));
+}
+
+#[test]
+fn collision_weight_enters_the_training_loss_only() {
+    // As rg.info_weight: the penalty changes the training loss and update,
+    // never validation; the collision probability is logged either way.
+    let run = |w: f64| {
+        let (mut m, data, tok, mut rng) = tiny_game(RgConfig {
+            collision_weight: w,
+            ..RgConfig::default()
+        });
+        let va = m.pass(&data, &tok, Split::Validation, &mut rng);
+        let tr = m.pass(&data, &tok, Split::Train, &mut rng);
+        let w_ih = m
+            .params
+            .get(m.params.id("speaker.gru.w_ih").unwrap())
+            .clone();
+        (va, tr, w_ih)
+    };
+    let (va0, tr0, w0) = run(0.0);
+    let (va1, tr1, w1) = run(5.0);
+    assert_eq!(va0.loss, va1.loss);
+    assert_eq!(va0.collision, va1.collision);
+    assert_ne!(tr0.loss, tr1.loss);
+    assert_ne!(w0, w1);
+    let rows = tr0.rows("rg");
+    let c = rows.iter().find(|(k, _)| k == "rg/collision").unwrap().1;
+    assert!(c > 0.0 && c <= 1.0, "collision {c}");
 }
 
 #[test]

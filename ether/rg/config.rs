@@ -114,6 +114,13 @@ pub struct RgConfig {
     /// speaker's language collapsing onto a few messages; 0 (the paper and
     /// the original code) leaves it out.
     pub info_weight: f64,
+    /// Weight of the collision penalty `losses::collision_loss`: the batch
+    /// probability that two stimuli get the same message (through the first
+    /// EoS), added to the training loss. Our deviation [O]: the listener
+    /// sits at the ceiling the speaker's few messages allow
+    /// (`rg_val/message_ceiling`), and this penalty acts on that ceiling
+    /// directly. 0 (the paper and the original code) leaves it out.
+    pub collision_weight: f64,
     /// Also train the speaker with the supervised CE on (stimulus, goal) (§5.2).
     pub supervised: bool,
 }
@@ -160,6 +167,7 @@ impl Default for RgConfig {
             co_lambda: 100.0,
             co_eps_max: 0.2,
             info_weight: 0.0,
+            collision_weight: 0.0,
             supervised: false,
         }
     }
@@ -259,6 +267,13 @@ impl RgConfig {
             (
                 self.info_weight >= 0.0 && self.info_weight.is_finite(),
                 format!("rg.info_weight must be >= 0, got {}", self.info_weight),
+            ),
+            (
+                self.collision_weight >= 0.0 && self.collision_weight.is_finite(),
+                format!(
+                    "rg.collision_weight must be >= 0, got {}",
+                    self.collision_weight
+                ),
             ),
             (
                 (0.0..1.0).contains(&self.co_eps_max),

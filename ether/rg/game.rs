@@ -47,6 +47,8 @@ pub struct PassStats {
     /// −`L_info` (nats): the batch estimate of the mutual information
     /// between stimulus and token, averaged over positions.
     pub info: f64,
+    /// The batch message-collision probability (`losses::collision_loss`).
+    pub collision: f64,
     pub sup: f64,
     pub sup_acc: f64,
     pub lengths: [usize; GOAL_LEN],
@@ -126,7 +128,10 @@ impl PassStats {
     /// distractors from the train split, whose messages follow the same
     /// speaker. Far below 1: the speaker's vocabulary is what limits the game.
     pub fn message_ceiling(&self) -> f64 {
-        metrics::class_ceiling(self.messages.values().copied(), self.k)
+        // sorted: a hash map's order changes from run to run, and so would the f64 sum
+        let mut sizes: Vec<usize> = self.messages.values().copied().collect();
+        sizes.sort_unstable();
+        metrics::class_ceiling(sizes, self.k)
     }
 
     /// Mean wall time of one batch (for a training pass: one RG update), milliseconds.
@@ -147,6 +152,7 @@ impl PassStats {
             (format!("{area}/lazy"), self.mean(self.lazy)),
             (format!("{area}/cooccurrence"), self.mean(self.co)),
             (format!("{area}/information"), self.mean(self.info)),
+            (format!("{area}/collision"), self.mean(self.collision)),
             (format!("{area}/supervised"), self.mean(self.sup)),
             (
                 format!("{area}/supervised_accuracy"),
@@ -359,6 +365,14 @@ impl RgModel {
         if train && self.cfg.info_weight > 0.0 {
             let l = tape.scale(info, self.cfg.info_weight as f32);
             total = tape.add(total, l);
+        }
+        if g >= 2 {
+            let collision = losses::collision_loss(&mut tape, &out.probs);
+            stats.collision += tape.value(collision).item() as f64;
+            if train && self.cfg.collision_weight > 0.0 {
+                let l = tape.scale(collision, self.cfg.collision_weight as f32);
+                total = tape.add(total, l);
+            }
         }
         let lazy = losses::lazy_loss(&mut tape, &out.probs);
         stats.lazy += tape.value(lazy).item() as f64;

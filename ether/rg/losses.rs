@@ -3,7 +3,8 @@
 //! impatient hinge over the 10 positions, the lazy speaker's length
 //! penalty, the supervised cross-entropy with teacher forcing, ETHER+'s
 //! co-occurrence grounding of the prior cosines, and our optional
-//! information bonus against the speaker's language collapsing. To add a
+//! information bonus and collision penalty against the speaker's language
+//! collapsing. To add a
 //! loss: a function here taking the tape and the speaker / listener
 //! outputs, and a test in `tests/rg_game.rs` against a hand computation.
 
@@ -84,6 +85,58 @@ pub fn information_loss(tape: &mut Tape, probs: &[Var]) -> Var {
         });
     }
     total.expect("non-empty")
+}
+
+/// The collision penalty of `rg.collision_weight` (our deviation [O], not in
+/// the paper or the original code): the probability that two different
+/// stimuli of the batch get the same message, averaged over the B(B − 1)
+/// ordered pairs. Messages are compared through their first EoS (the
+/// listener reads no further), each position's token drawn independently
+/// from its decoder distribution p_l [B, 64]:
+/// `P_ij = Σ_l (Π_{m<l} s_m) e_l + Π_m s_m`, with `s_m = Σ_{w≠EoS} p_im(w) p_jm(w)`
+/// (both say the same word, not EoS) and `e_l = p_il(EoS) p_jl(EoS)` (both
+/// stop at l). Two candidates with one message are what caps the listener
+/// (`PassStats::message_ceiling`); the per-position information bonus does
+/// not see that the positions repeat one another, this penalty does.
+/// 1 when every row says one fixed message, 0 when no two can coincide.
+/// Unweighted: the caller applies `rg.collision_weight`.
+///
+/// # Panics
+/// If `probs` is empty or the batch has fewer than 2 rows.
+#[track_caller]
+pub fn collision_loss(tape: &mut Tape, probs: &[Var]) -> Var {
+    assert!(!probs.is_empty(), "collision_loss: no positions");
+    let b = tape.shape(probs[0])[0];
+    assert!(b >= 2, "collision_loss: batch {b}, needs 2 rows");
+    let mut prefix: Option<Var> = None;
+    let mut total: Option<Var> = None;
+    let add = |tape: &mut Tape, acc: Option<Var>, v: Var| match acc {
+        Some(a) => tape.add(a, v),
+        None => v,
+    };
+    for &p in probs {
+        let all = tape.matmul_t(p, false, p, true);
+        let pe = tape.narrow(p, 1, EOS as usize, 1);
+        let e = tape.matmul_t(pe, false, pe, true);
+        let s = tape.sub(all, e);
+        let stop = match prefix {
+            Some(q) => tape.mul(q, e),
+            None => e,
+        };
+        total = Some(add(tape, total, stop));
+        prefix = Some(match prefix {
+            Some(q) => tape.mul(q, s),
+            None => s,
+        });
+    }
+    let full = add(tape, total, prefix.expect("non-empty"));
+    // off-diagonal mean: the pair of a stimulus with itself is no collision
+    let mut off = vec![1.0f32; b * b];
+    off.iter_mut().step_by(b + 1).for_each(|v| *v = 0.0);
+    let mask = tape.input(Tensor::from_vec(&[b, b], off));
+    let m = tape.mul(full, mask);
+    let s = tape.sum_all(m);
+    tape.scale(s, 1.0 / (b * (b - 1)) as f32)
 }
 
 /// `L_sup = mean_b (1/10) Σ_l CE(z_l, g_l)` over all 10 positions (EoS padding

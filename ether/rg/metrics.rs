@@ -62,9 +62,7 @@ pub fn position_entropy(ids: &[[u32; GOAL_LEN]]) -> [f64; GOAL_LEN] {
 
 /// `ln C(n, r)` (0 for r = 0); `r` is a distractor count, so small.
 fn ln_choose(n: usize, r: usize) -> f64 {
-    (0..r)
-        .map(|i| ((n - i) as f64 / (r - i) as f64).ln())
-        .sum()
+    (0..r).map(|i| ((n - i) as f64 / (r - i) as f64).ln()).sum()
 }
 
 /// `E[1 / (1 + X)]`, where X counts a target's look-alikes among `k`
