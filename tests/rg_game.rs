@@ -16,7 +16,7 @@ use ether::rg::metrics::{
     class_ceiling, decisions, length_histogram, lookalike_ceiling, message_length,
     position_entropy, Alignment,
 };
-use ether::rg::{CoMode, RgConfig, RgModel, Split, Stimuli};
+use ether::rg::{CoMode, PassStats, RgConfig, RgModel, Split, Stimuli};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::HashSet;
@@ -538,26 +538,29 @@ fn duplicate_ceiling_counts_identical_frames_in_the_pool() {
     assert!((s.duplicate_ceiling(Split::Validation, 1) - want).abs() < 1e-12);
 }
 
+/// A validation pass, then a training pass of the tiny game under `cfg`:
+/// both passes' stats and the speaker GRU's input weights after them.
+fn validate_then_train(cfg: RgConfig) -> (PassStats, PassStats, Tensor) {
+    let (mut m, data, tok, mut rng) = tiny_game(cfg);
+    let va = m.pass(&data, &tok, Split::Validation, &mut rng);
+    let tr = m.pass(&data, &tok, Split::Train, &mut rng);
+    let w_ih = m
+        .params
+        .get(m.params.id("speaker.gru.w_ih").unwrap())
+        .clone();
+    (va, tr, w_ih)
+}
+
 #[test]
 fn info_weight_enters_the_training_loss_only() {
     // Same seed, same data: rg.info_weight changes the loss and the update
     // of a training pass; the information estimate is logged either way and
     // lies in [0, ln batch].
-    let run = |w: f64| {
-        let (mut m, data, tok, mut rng) = tiny_game(RgConfig {
-            info_weight: w,
-            ..RgConfig::default()
-        });
-        let va = m.pass(&data, &tok, Split::Validation, &mut rng);
-        let tr = m.pass(&data, &tok, Split::Train, &mut rng);
-        let w_ih = m
-            .params
-            .get(m.params.id("speaker.gru.w_ih").unwrap())
-            .clone();
-        (va, tr, w_ih)
-    };
-    let (va0, tr0, w0) = run(0.0);
-    let (va1, tr1, w1) = run(2.0);
+    let (va0, tr0, w0) = validate_then_train(RgConfig::default());
+    let (va1, tr1, w1) = validate_then_train(RgConfig {
+        info_weight: 2.0,
+        ..RgConfig::default()
+    });
     assert_eq!(
         va0.loss, va1.loss,
         "validation loss must not carry the bonus"
@@ -576,21 +579,11 @@ fn info_weight_enters_the_training_loss_only() {
 fn collision_weight_enters_the_training_loss_only() {
     // As rg.info_weight: the penalty changes the training loss and update,
     // never validation; the collision probability is logged either way.
-    let run = |w: f64| {
-        let (mut m, data, tok, mut rng) = tiny_game(RgConfig {
-            collision_weight: w,
-            ..RgConfig::default()
-        });
-        let va = m.pass(&data, &tok, Split::Validation, &mut rng);
-        let tr = m.pass(&data, &tok, Split::Train, &mut rng);
-        let w_ih = m
-            .params
-            .get(m.params.id("speaker.gru.w_ih").unwrap())
-            .clone();
-        (va, tr, w_ih)
-    };
-    let (va0, tr0, w0) = run(0.0);
-    let (va1, tr1, w1) = run(5.0);
+    let (va0, tr0, w0) = validate_then_train(RgConfig::default());
+    let (va1, tr1, w1) = validate_then_train(RgConfig {
+        collision_weight: 5.0,
+        ..RgConfig::default()
+    });
     assert_eq!(va0.loss, va1.loss);
     assert_eq!(va0.collision, va1.collision);
     assert_ne!(tr0.loss, tr1.loss);
