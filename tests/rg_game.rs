@@ -175,20 +175,25 @@ fn information_loss_values_at_the_extremes_and_by_hand() {
     assert!(got <= 0.0 && (got - want).abs() < 1e-5, "{got} vs {want}");
 }
 
-#[test]
-fn information_loss_gradient_through_the_softmax() {
-    // Distributions from logits, as the decoder makes them (interior, so the
-    // log's 1e-8 never matters); two positions, batch 3, all 64 words.
-    let z: Vec<Tensor> = (0..2)
+/// Logits [3, 64] in U[−2, 2] for `positions` positions, seeds `seed`, `seed + 1`, ….
+fn decoder_logits(positions: u64, seed: u64) -> Vec<Tensor> {
+    (0..positions)
         .map(|s| {
             Tensor::uniform(
                 &[3, VOCAB],
                 -2.0,
                 2.0,
-                &mut ChaCha8Rng::seed_from_u64(20 + s),
+                &mut ChaCha8Rng::seed_from_u64(seed + s),
             )
         })
-        .collect();
+        .collect()
+}
+
+#[test]
+fn information_loss_gradient_through_the_softmax() {
+    // Distributions from logits, as the decoder makes them (interior, so the
+    // log's 1e-8 never matters); two positions, batch 3, all 64 words.
+    let z = decoder_logits(2, 20);
     let f = |t: &mut Tape, _: &Params, v: &[Var]| {
         let probs: Vec<Var> = v.iter().map(|&z| t.softmax(z, 1)).collect();
         information_loss(t, &probs)
@@ -257,16 +262,7 @@ fn collision_loss_by_hand() {
 
 #[test]
 fn collision_loss_gradient_through_the_softmax() {
-    let z: Vec<Tensor> = (0..3)
-        .map(|s| {
-            Tensor::uniform(
-                &[3, VOCAB],
-                -2.0,
-                2.0,
-                &mut ChaCha8Rng::seed_from_u64(40 + s),
-            )
-        })
-        .collect();
+    let z = decoder_logits(3, 40);
     let f = |t: &mut Tape, _: &Params, v: &[Var]| {
         // sharpen, so that collisions are not all ≈ 1/64^L
         let probs: Vec<Var> = v
@@ -516,7 +512,7 @@ fn lookalike_ceiling_by_hand() {
 }
 
 #[test]
-fn duplicate_ceiling_counts_identical_frames_in_the_pool() {
+fn duplicates_count_identical_frames_in_the_pool() {
     // 8 slots, train = 0..6, validation targets 6..8, validation pool = all
     let mut s = Stimuli::new(2, 8, 0.75);
     for i in 0..8 {
@@ -528,14 +524,16 @@ fn duplicate_ceiling_counts_identical_frames_in_the_pool() {
         };
         s.push(&[v, v], [2; GOAL_LEN], [0; VIEW_BYTES]);
     }
-    assert_eq!(s.distinct(Split::Train), 5);
-    assert_eq!(s.distinct(Split::Validation), 6);
+    let (tr_distinct, tr_ceiling) = s.duplicates(Split::Train, 1);
+    let (va_distinct, va_ceiling) = s.duplicates(Split::Validation, 1);
+    assert_eq!(tr_distinct, 5);
+    assert_eq!(va_distinct, 6);
     // train, k = 1, 5 others: slots 0 and 1 have 1 twin each (fooled w.p. 1/5 · ½)
     let want = (2.0 * (1.0 - 0.1) + 4.0) / 6.0;
-    assert!((s.duplicate_ceiling(Split::Train, 1) - want).abs() < 1e-12);
+    assert!((tr_ceiling - want).abs() < 1e-12);
     // validation, k = 1, 7 others: slot 6 has 2 twins, slot 7 none
     let want = ((1.0 - 2.0 / 7.0 * 0.5) + 1.0) / 2.0;
-    assert!((s.duplicate_ceiling(Split::Validation, 1) - want).abs() < 1e-12);
+    assert!((va_ceiling - want).abs() < 1e-12);
 }
 
 /// A validation pass, then a training pass of the tiny game under `cfg`:

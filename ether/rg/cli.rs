@@ -283,15 +283,13 @@ fn collect_checked(policy: Policy, episodes: usize, cfg: &Config) -> Result<Stim
         data.len(),
         policy_name(policy)
     );
+    let (tr_distinct, tr_ceiling) = data.duplicates(Split::Train, cfg.rg.k_train);
+    let (va_distinct, va_ceiling) = data.duplicates(Split::Validation, cfg.rg.k_val);
     println!(
-        "rg: {} distinct frames in the train pool, {} in the validation pool (train ∪ validation); \
-         a listener that must guess among identical frames is capped at {:.3} (train, K = {}) \
-         and {:.3} (validation, K = {})",
-        data.distinct(Split::Train),
-        data.distinct(Split::Validation),
-        data.duplicate_ceiling(Split::Train, cfg.rg.k_train),
+        "rg: {tr_distinct} distinct frames in the train pool, {va_distinct} in the validation pool \
+         (train ∪ validation); a listener that must guess among identical frames is capped at \
+         {tr_ceiling:.3} (train, K = {}) and {va_ceiling:.3} (validation, K = {})",
         cfg.rg.k_train,
-        data.duplicate_ceiling(Split::Validation, cfg.rg.k_val),
         cfg.rg.k_val
     );
     Ok(data)

@@ -235,45 +235,36 @@ impl Stimuli {
         &self.views[i]
     }
 
-    /// Distinct stimuli (byte for byte) among `split`'s pool.
-    pub fn distinct(&self, split: Split) -> usize {
-        self.twins(split).len()
-    }
-
-    /// How many slots of `split`'s pool hold each distinct stimulus.
-    fn twins(&self, split: Split) -> std::collections::HashMap<&[u8], usize> {
-        let mut m = std::collections::HashMap::new();
-        for i in self.pool(split) {
-            *m.entry(&self.obs[i * self.obs_len..(i + 1) * self.obs_len])
-                .or_insert(0) += 1;
-        }
-        m
-    }
-
-    /// The accuracy a listener could reach on `split` with `k` distractors
-    /// if it told apart every two different stimuli and guessed among
-    /// identical ones: the mean [`lookalike_ceiling`] over the split's
-    /// targets, a target's look-alikes being the other pool slots that hold
-    /// the same bytes (before augmentation, which draws the same
-    /// distribution for both). Below the accuracy target: no model reaches it
-    /// on these stimuli.
+    /// Distinct stimuli (byte for byte) in `split`'s pool, and the accuracy
+    /// a listener could reach on `split` with `k` distractors if it told
+    /// apart every two different stimuli and guessed among identical ones:
+    /// the mean [`lookalike_ceiling`] over the split's targets, a target's
+    /// look-alikes being the other pool slots that hold the same bytes
+    /// (before augmentation, which draws the same distribution for both).
+    /// A ceiling below the accuracy target: no model reaches it on these
+    /// stimuli.
     ///
     /// [`lookalike_ceiling`]: crate::rg::metrics::lookalike_ceiling
-    pub fn duplicate_ceiling(&self, split: Split, k: usize) -> f64 {
-        let twins = self.twins(split);
+    pub fn duplicates(&self, split: Split, k: usize) -> (usize, f64) {
+        let frame = |i: usize| &self.obs[i * self.obs_len..(i + 1) * self.obs_len];
+        let mut twins = std::collections::HashMap::new();
+        for i in self.pool(split) {
+            *twins.entry(frame(i)).or_insert(0usize) += 1;
+        }
         let others = self.pool(split).len().saturating_sub(1);
         let targets = self.targets(split);
         if targets.is_empty() || others == 0 {
-            return 1.0;
+            return (twins.len(), 1.0);
         }
         let n = targets.len();
-        targets
+        let ceiling = targets
             .map(|t| {
-                let c = twins[&self.obs[t * self.obs_len..(t + 1) * self.obs_len]];
+                let c = twins[frame(t)];
                 crate::rg::metrics::lookalike_ceiling(c - 1, others, k.min(others))
             })
             .sum::<f64>()
-            / n as f64
+            / n as f64;
+        (twins.len(), ceiling)
     }
 
     /// `k` distinct slots of `split`'s pool, none equal to `target`.
