@@ -1,6 +1,6 @@
-//! faer against our AVX-512 kernel (`tensor::sgemm`) on given GEMM shapes,
+//! faer against our kernel (`tensor::sgemm`, AVX-512 or AVX2) on given GEMM shapes,
 //! best of three timed loops each, with the largest relative difference.
-//! Where our kernel is off (no AVX-512F, or `ETHER_GEMM_FAER` set) it times
+//! Where our kernel is off (no AVX2 + FMA, or `ETHER_GEMM_FAER` set) it times
 //! faer alone.
 //!
 //! ```sh
@@ -49,7 +49,7 @@ fn main() -> Result<(), String> {
         .and_then(|s| s.parse().ok())
         .unwrap_or(2);
     let packed = std::env::var_os("PACKED").is_some();
-    // Without AVX-512F (or with ETHER_GEMM_FAER set) only faer is timed.
+    // Without our kernel (or with ETHER_GEMM_FAER set) only faer is timed.
     let ours = tensor::sgemm::available();
     for (m, k, n, ta, tb) in parse(&spec)? {
         let a: Vec<f32> = (0..m * k).map(|i| ((i * 7 % 13) as f32) * 0.1).collect();

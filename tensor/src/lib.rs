@@ -8,8 +8,8 @@
 //! Layout of the crate (one file per kernel family, API + kernel + tests):
 //! - [`tensor`]: the type, constructors and materialising shape ops
 //!   (reshape, permute, narrow, concat, index_select).
-//! - [`matmul`]: GEMM on row-major slices (no copies): [`sgemm`] on AVX-512, faer elsewhere.
-//! - [`sgemm`]: our blocked AVX-512 single-precision GEMM.
+//! - [`matmul`]: GEMM on row-major slices (no copies): [`sgemm`] or faer, per shape and CPU.
+//! - [`sgemm`]: our blocked single-precision GEMM (AVX-512 and AVX2 + FMA kernels).
 //! - [`elementwise`]: SIMD (`wide::f32x8`) maps and zips.
 //! - [`reduce`]: deterministic sums / means / maxima, softmax families.
 //! - [`conv`]: 2-d convolution forward, input-gradient and weight-gradient.

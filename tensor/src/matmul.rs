@@ -25,19 +25,33 @@ fn view(a: &[f32], rows: usize, cols: usize, trans: bool) -> MatRef<'_, f32> {
     }
 }
 
-/// Products with at least this many multiply-adds (m·n·k) go to our AVX-512
-/// kernel ([`crate::sgemm`]) where the CPU has it; smaller ones to faer, whose
-/// small-matrix kernels skip packing. Measured by `examples/gemm_cmp.rs`.
+/// Products with at least this many multiply-adds (m·n·k) go to our kernel
+/// ([`crate::sgemm`]) where [`uses_sgemm`] says so; smaller ones to faer,
+/// whose small-matrix kernels skip packing. Measured by `examples/gemm_cmp.rs`.
 pub const SGEMM_MIN: usize = 1 << 25;
 /// ... and at least this many columns: with fewer, packing A costs too much
 /// of the product (A is packed whole for every call).
 pub const SGEMM_MIN_N: usize = 96;
 
-/// Whether [`gemm`] sends an `[m, k] · [k, n]` product to our kernel, which
-/// packs a transposed operand at about the speed of a plain one (so callers
-/// need not materialise a transpose for it, as they do for faer).
-pub fn uses_sgemm(m: usize, k: usize, n: usize) -> bool {
-    crate::sgemm::available() && m * n * k >= SGEMM_MIN && n >= SGEMM_MIN_N
+/// Whether [`gemm`] sends an `[m, k] · [k, n]` product (`ta`: A read
+/// transposed) to our kernel, which packs a transposed operand at about the
+/// speed of a plain one (so callers need not materialise a transpose for it,
+/// as they do for faer).
+///
+/// With AVX-512 every product above the size thresholds goes to ours. With
+/// AVX2 only those with a transposed A do: there faer runs at half speed
+/// (`[4096, 1280]ᵀ·[1280, 1024]`: ours 177 GFLOP/s, faer 88 on a Zen 3 at
+/// 2 threads), while on plain operands faer's AVX2 kernels are as fast as
+/// ours or faster (0.91–1.00× at `[1280, 3136]·[3136, 256]`, `[640, 1024]·
+/// [1024, 4096]ᵀ`). Products with an A packed once for many calls (LSTM/GRU
+/// W_hh) use ours on either ISA, in `crate::rnn`.
+pub fn uses_sgemm(m: usize, k: usize, n: usize, ta: bool) -> bool {
+    let big = m * n * k >= SGEMM_MIN && n >= SGEMM_MIN_N;
+    match crate::sgemm::isa() {
+        Some(crate::sgemm::Isa::Avx512) => big,
+        Some(crate::sgemm::Isa::Avx2) => big && ta,
+        None => false,
+    }
 }
 
 /// `dst[m, n] (+)= alpha · op(a)[m, k] · op(b)[k, n]`, all row-major.
@@ -83,7 +97,7 @@ pub fn gemm(
     if m == 0 || n == 0 {
         return;
     }
-    if uses_sgemm(m, k, n) {
+    if uses_sgemm(m, k, n, ta) {
         let threads = match par {
             faer::Par::Seq => 1,
             faer::Par::Rayon(t) => t.get(),

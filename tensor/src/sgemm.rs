@@ -1,4 +1,5 @@
-//! Our own single-precision GEMM for CPUs with AVX-512 (BLIS-style blocking).
+//! Our own single-precision GEMM (BLIS-style blocking), with an AVX-512 and
+//! an AVX2 + FMA register kernel.
 //!
 //! `C (+)= alpha · A · B` with arbitrary element strides for `A` and `B` and a
 //! row-major `C`. `A` is packed first, whole ([`PackedA`]: a weight matrix can
@@ -10,10 +11,13 @@
 //!     for each MR panel of A (L1), for each NR panel of B:  the register tile
 //! ```
 //!
-//! The micro-kernel holds a 12×32 tile of C in 24 zmm registers; per step of
-//! the inner dimension it loads two vectors of packed B and broadcasts twelve
-//! values of packed A. Row tails use the same kernel with fewer rows (a const
-//! parameter), column tails masked stores.
+//! The AVX-512 micro-kernel holds a 12×32 tile of C in 24 zmm registers; per
+//! step of the inner dimension it loads two vectors of packed B and
+//! broadcasts twelve values of packed A. The AVX2 kernel is the same with a
+//! 6×16 tile in 12 ymm registers (the most that leaves room for the two B
+//! vectors and the broadcast), and smaller blocks for a 512 KiB L2. Row tails
+//! use the same kernel with fewer rows (a const parameter), column tails
+//! masked stores.
 //!
 //! Threads: the product is cut into contiguous blocks of C rows or columns
 //! (the longer side), one per thread, each a sequential GEMM with its own
@@ -21,41 +25,107 @@
 //! the same order whatever the cut, so the result does not depend on the
 //! thread count.
 //!
-//! Why it exists: faer's kernels reach about half the AVX-512 FMA peak on this
-//! machine's shapes (see `benches/matmul.rs`); this kernel is used where the
-//! CPU has AVX-512F, faer everywhere else ([`crate::matmul::gemm`] decides).
+//! Which kernel runs is decided once per process ([`isa`]): AVX-512F where
+//! the CPU has it, else AVX2 + FMA, else none (then [`available`] is false
+//! and [`crate::matmul::gemm`] sends every product to faer).
+//! `ETHER_GEMM_FAER=1` turns our kernels off; `ETHER_GEMM_ISA=avx2` runs the
+//! AVX2 kernel on an AVX-512 CPU (to compare the two on one machine).
 
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 use std::cell::Cell;
 
-/// Rows of the register tile.
-pub const MR: usize = 12;
-/// Columns of the register tile (two zmm vectors).
-pub const NR: usize = 32;
-/// Depth of a packed block: an A panel (KC·MR floats = 24 KiB) stays in L1.
-const KC: usize = 512;
-/// Columns of a packed B block (KC·NC floats = 1 MiB, stays in L2).
-const NC: usize = 16 * NR;
-/// How many k-steps ahead the micro-kernel prefetches packed B.
+/// The register kernel this process uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Isa {
+    /// 12×32 tile in zmm registers.
+    Avx512,
+    /// 6×16 tile in ymm registers (AVX2 + FMA).
+    Avx2,
+}
+
+/// Tile and block sizes of a kernel: MR × NR register tile, KC-deep blocks
+/// of the inner dimension, NC-wide blocks of packed B.
+#[derive(Clone, Copy, Debug)]
+struct Geom {
+    isa: Isa,
+    mr: usize,
+    nr: usize,
+    kc: usize,
+    nc: usize,
+}
+
+impl Geom {
+    /// AVX-512: an A panel (KC·MR floats = 24 KiB) stays in L1, a packed B
+    /// block (KC·NC floats = 1 MiB) in L2.
+    const AVX512: Geom = Geom {
+        isa: Isa::Avx512,
+        mr: 12,
+        nr: 32,
+        kc: 512,
+        nc: 16 * 32,
+    };
+    /// AVX2: A panel 6 KiB, B block 256 KiB (half of a Zen 3 core's L2).
+    const AVX2: Geom = Geom {
+        isa: Isa::Avx2,
+        mr: 6,
+        nr: 16,
+        kc: 256,
+        nc: 16 * 16,
+    };
+
+    fn of(isa: Isa) -> Geom {
+        match isa {
+            Isa::Avx512 => Geom::AVX512,
+            Isa::Avx2 => Geom::AVX2,
+        }
+    }
+}
+
+/// How many k-steps ahead the micro-kernels prefetch packed B.
 #[cfg(target_arch = "x86_64")]
 const PF: usize = 16;
 
-/// Whether this CPU runs the AVX-512 kernel (checked once).
-pub fn available() -> bool {
+/// The kernel this CPU runs (checked once), `None` where faer does every
+/// product: no AVX2 + FMA, or `ETHER_GEMM_FAER` set.
+pub fn isa() -> Option<Isa> {
     #[cfg(target_arch = "x86_64")]
     {
         use std::sync::OnceLock;
-        static OK: OnceLock<bool> = OnceLock::new();
-        *OK.get_or_init(|| {
-            std::env::var_os("ETHER_GEMM_FAER").is_none()
-                && std::arch::is_x86_feature_detected!("avx512f")
+        static ISA: OnceLock<Option<Isa>> = OnceLock::new();
+        *ISA.get_or_init(|| {
+            if std::env::var_os("ETHER_GEMM_FAER").is_some() {
+                return None;
+            }
+            let force_avx2 = std::env::var("ETHER_GEMM_ISA").is_ok_and(|v| v == "avx2");
+            let avx2 = std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma");
+            if std::arch::is_x86_feature_detected!("avx512f") && !force_avx2 {
+                Some(Isa::Avx512)
+            } else if avx2 {
+                Some(Isa::Avx2)
+            } else {
+                None
+            }
         })
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        false
+        None
     }
+}
+
+/// Whether this CPU runs one of our kernels.
+pub fn available() -> bool {
+    isa().is_some()
+}
+
+/// The geometry of this process's kernel.
+///
+/// # Panics
+/// Where [`available`] is false (callers check it first).
+fn geom() -> Geom {
+    Geom::of(isa().expect("sgemm: no kernel on this CPU (sgemm::available() is false)"))
 }
 
 /// A strided read-only matrix: element `(i, j)` at `ptr[i·rs + j·cs]`.
@@ -189,20 +259,21 @@ impl PackedA {
         if self.data.len() < m * k {
             self.data.resize(m * k, 0.0);
         }
-        let parts = threads.min(m.div_ceil(MR)).max(1);
-        let rows = m.div_ceil(MR).div_ceil(parts) * MR;
-        for pc in (0..k).step_by(KC) {
-            let kc = (k - pc).min(KC);
+        let g = geom();
+        let parts = threads.min(m.div_ceil(g.mr)).max(1);
+        let rows = m.div_ceil(g.mr).div_ceil(parts) * g.mr;
+        for pc in (0..k).step_by(g.kc) {
+            let kc = (k - pc).min(g.kc);
             let block = &mut self.data[pc * m..pc * m + kc * m];
             if parts == 1 {
-                pack_a(block, a, 0, m, pc, kc);
+                pack_a(block, a, g.mr, 0, m, pc, kc);
             } else {
                 use rayon::prelude::*;
                 block
                     .par_chunks_mut(rows * kc)
                     .enumerate()
                     .for_each(|(i, d)| {
-                        pack_a(d, a, i * rows, d.len() / kc, pc, kc);
+                        pack_a(d, a, g.mr, i * rows, d.len() / kc, pc, kc);
                     });
             }
         }
@@ -274,11 +345,12 @@ pub unsafe fn sgemm_packed(
         return;
     }
     let c = OutPtr(c);
+    let g = geom();
     // Cut along the longer side, in whole register tiles.
     let (tiles, unit, by_cols) = if n >= m {
-        (n.div_ceil(NR), NR, true)
+        (n.div_ceil(g.nr), g.nr, true)
     } else {
-        (m.div_ceil(MR), MR, false)
+        (m.div_ceil(g.mr), g.mr, false)
     };
     let parts = threads.min(tiles).max(1);
     if parts == 1 {
@@ -330,7 +402,7 @@ pub unsafe fn sgemm_packed(
 }
 
 /// One thread's share: rows `row0..row0 + rows` of C (`c` points at row
-/// `row0`; `row0` a multiple of MR), all `n` columns.
+/// `row0`; `row0` a multiple of the tile's MR), all `n` columns.
 #[allow(clippy::too_many_arguments)]
 unsafe fn seq(
     pa: &PackedA,
@@ -344,17 +416,18 @@ unsafe fn seq(
     accumulate: bool,
 ) {
     let k = pa.k;
+    let g = geom();
     with_buf(&B_BUF, |vb| {
-        let nc_max = n.min(NC).div_ceil(NR) * NR;
-        let bpack = aligned(vb, k.min(KC) * nc_max);
-        for pc in (0..k).step_by(KC) {
-            let kc = (k - pc).min(KC);
+        let nc_max = n.min(g.nc).div_ceil(g.nr) * g.nr;
+        let bpack = aligned(vb, k.min(g.kc) * nc_max);
+        for pc in (0..k).step_by(g.kc) {
+            let kc = (k - pc).min(g.kc);
             let ablock = pa.block(pc, row0, kc);
             let add = accumulate || pc > 0;
-            for jc in (0..n).step_by(NC) {
-                let nc = (n - jc).min(NC);
-                pack_b(bpack, b, pc, kc, jc, nc);
-                block(ablock, bpack, rows, nc, kc, alpha, c.0.add(jc), ldc, add);
+            for jc in (0..n).step_by(g.nc) {
+                let nc = (n - jc).min(g.nc);
+                pack_b(bpack, b, g.nr, pc, kc, jc, nc);
+                block(g, ablock, bpack, rows, nc, kc, alpha, c.0.add(jc), ldc, add);
             }
         }
     });
@@ -408,29 +481,37 @@ unsafe fn transpose_into(
     }
 }
 
-/// Packs `B[p0..p0+kc, j0..j0+nc]` as NR-wide panels, each `kc × NR`
+/// Packs `B[p0..p0+kc, j0..j0+nc]` as `nr`-wide panels, each `kc × nr`
 /// row-major, the last one zero-padded.
-unsafe fn pack_b(dst: &mut [f32], b: Strided, p0: usize, kc: usize, j0: usize, nc: usize) {
-    for (jp, panel) in (0..nc).step_by(NR).zip(dst.chunks_exact_mut(kc * NR)) {
-        let w = (nc - jp).min(NR);
+unsafe fn pack_b(
+    dst: &mut [f32],
+    b: Strided,
+    nr: usize,
+    p0: usize,
+    kc: usize,
+    j0: usize,
+    nc: usize,
+) {
+    for (jp, panel) in (0..nc).step_by(nr).zip(dst.chunks_exact_mut(kc * nr)) {
+        let w = (nc - jp).min(nr);
         let base = b.ptr.add(p0 * b.rs + (j0 + jp) * b.cs);
         if b.cs == 1 {
             for p in 0..kc {
                 let src = std::slice::from_raw_parts(base.add(p * b.rs), w);
-                let row = &mut panel[p * NR..p * NR + NR];
+                let row = &mut panel[p * nr..p * nr + nr];
                 row[..w].copy_from_slice(src);
                 row[w..].fill(0.0);
             }
         } else {
-            if w < NR {
+            if w < nr {
                 panel.fill(0.0);
             }
             if b.rs == 1 {
-                transpose_into(panel.as_mut_ptr(), NR, base, b.cs, w, kc);
+                transpose_into(panel.as_mut_ptr(), nr, base, b.cs, w, kc);
             } else {
                 for j in 0..w {
                     for p in 0..kc {
-                        *panel.get_unchecked_mut(p * NR + j) = *base.add(j * b.cs + p * b.rs);
+                        *panel.get_unchecked_mut(p * nr + j) = *base.add(j * b.cs + p * b.rs);
                     }
                 }
             }
@@ -438,12 +519,12 @@ unsafe fn pack_b(dst: &mut [f32], b: Strided, p0: usize, kc: usize, j0: usize, n
     }
 }
 
-/// Packs `A[i0..i0+mc, p0..p0+kc]` as MR-tall panels, each `kc × h`
-/// (column of the panel contiguous); the last panel has `h = mc mod MR` rows.
-unsafe fn pack_a(dst: &mut [f32], a: Strided, i0: usize, mc: usize, p0: usize, kc: usize) {
+/// Packs `A[i0..i0+mc, p0..p0+kc]` as `mr`-tall panels, each `kc × h`
+/// (column of the panel contiguous); the last panel has `h = mc mod mr` rows.
+unsafe fn pack_a(dst: &mut [f32], a: Strided, mr: usize, i0: usize, mc: usize, p0: usize, kc: usize) {
     let mut off = 0;
-    for ip in (0..mc).step_by(MR) {
-        let h = (mc - ip).min(MR);
+    for ip in (0..mc).step_by(mr) {
+        let h = (mc - ip).min(mr);
         let panel = &mut dst[off..off + kc * h];
         let base = a.ptr.add((i0 + ip) * a.rs + p0 * a.cs);
         if a.rs == 1 {
@@ -467,6 +548,7 @@ unsafe fn pack_a(dst: &mut [f32], a: Strided, i0: usize, mc: usize, p0: usize, k
 /// All register tiles of one packed `mc × nc` block.
 #[allow(clippy::too_many_arguments)]
 unsafe fn block(
+    g: Geom,
     ap: &[f32],
     bp: &[f32],
     mc: usize,
@@ -478,13 +560,14 @@ unsafe fn block(
     add: bool,
 ) {
     let mut off = 0;
-    for ip in (0..mc).step_by(MR) {
-        let h = (mc - ip).min(MR);
+    for ip in (0..mc).step_by(g.mr) {
+        let h = (mc - ip).min(g.mr);
         let apanel = ap.as_ptr().add(off);
-        for jp in (0..nc).step_by(NR) {
-            let w = (nc - jp).min(NR);
+        for jp in (0..nc).step_by(g.nr) {
+            let w = (nc - jp).min(g.nr);
             let bpanel = bp.as_ptr().add(jp * kc);
             tile(
+                g.isa,
                 h,
                 kc,
                 apanel,
@@ -505,6 +588,7 @@ unsafe fn block(
 /// never reached.
 #[allow(clippy::too_many_arguments)]
 unsafe fn tile(
+    isa: Isa,
     h: usize,
     kc: usize,
     ap: *const f32,
@@ -518,23 +602,26 @@ unsafe fn tile(
     #[cfg(target_arch = "x86_64")]
     {
         macro_rules! go {
-            ($($r:literal)*) => {
+            ($kernel:ident: $($r:literal)*) => {
                 match h {
-                    $($r => kernel::<$r>(kc, ap, bp, c, ldc, alpha, add, w),)*
-                    _ => unreachable!("sgemm tile of {h} rows"),
+                    $($r => $kernel::<$r>(kc, ap, bp, c, ldc, alpha, add, w),)*
+                    _ => unreachable!("sgemm tile of {h} rows ({isa:?})"),
                 }
             };
         }
-        go!(1 2 3 4 5 6 7 8 9 10 11 12)
+        match isa {
+            Isa::Avx512 => go!(kernel: 1 2 3 4 5 6 7 8 9 10 11 12),
+            Isa::Avx2 => go!(kernel_avx2: 1 2 3 4 5 6),
+        }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (h, kc, ap, bp, c, ldc, alpha, add, w);
+        let _ = (isa, h, kc, ap, bp, c, ldc, alpha, add, w);
         unreachable!("sgemm::tile without x86-64: sgemm::available() is false here");
     }
 }
 
-/// The register tile: `C[0..R, 0..w] (+)= alpha · Apanel · Bpanel`.
+/// The AVX-512 register tile: `C[0..R, 0..w] (+)= alpha · Apanel · Bpanel`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
@@ -555,15 +642,15 @@ unsafe fn kernel<const R: usize>(
     for _ in 0..kc {
         let b0 = _mm512_loadu_ps(b);
         let b1 = _mm512_loadu_ps(b.add(16));
-        _mm_prefetch::<_MM_HINT_T0>(b.add(PF * NR) as *const i8);
-        _mm_prefetch::<_MM_HINT_T0>(b.add(PF * NR + 16) as *const i8);
+        _mm_prefetch::<_MM_HINT_T0>(b.add(PF * 32) as *const i8);
+        _mm_prefetch::<_MM_HINT_T0>(b.add(PF * 32 + 16) as *const i8);
         for r in 0..R {
             let x = _mm512_set1_ps(*a.add(r));
             lo[r] = _mm512_fmadd_ps(x, b0, lo[r]);
             hi[r] = _mm512_fmadd_ps(x, b1, hi[r]);
         }
         a = a.add(R);
-        b = b.add(NR);
+        b = b.add(32);
     }
     let va = _mm512_set1_ps(alpha);
     let m0: __mmask16 = if w >= 16 {
@@ -593,6 +680,73 @@ unsafe fn kernel<const R: usize>(
     }
 }
 
+/// The AVX2 register tile: `C[0..R, 0..w] (+)= alpha · Apanel · Bpanel`
+/// (`R ≤ 6`, `w ≤ 16`; B panels 16 wide).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel_avx2<const R: usize>(
+    kc: usize,
+    ap: *const f32,
+    bp: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    alpha: f32,
+    add: bool,
+    w: usize,
+) {
+    let mut lo = [_mm256_setzero_ps(); R];
+    let mut hi = [_mm256_setzero_ps(); R];
+    let mut a = ap;
+    let mut b = bp;
+    for _ in 0..kc {
+        let b0 = _mm256_loadu_ps(b);
+        let b1 = _mm256_loadu_ps(b.add(8));
+        _mm_prefetch::<_MM_HINT_T0>(b.add(PF * 16) as *const i8);
+        for r in 0..R {
+            let x = _mm256_broadcast_ss(&*a.add(r));
+            lo[r] = _mm256_fmadd_ps(x, b0, lo[r]);
+            hi[r] = _mm256_fmadd_ps(x, b1, hi[r]);
+        }
+        a = a.add(R);
+        b = b.add(16);
+    }
+    let va = _mm256_set1_ps(alpha);
+    if w == 16 {
+        for r in 0..R {
+            let row = c.add(r * ldc);
+            let (x0, x1) = if add {
+                (
+                    _mm256_fmadd_ps(lo[r], va, _mm256_loadu_ps(row)),
+                    _mm256_fmadd_ps(hi[r], va, _mm256_loadu_ps(row.add(8))),
+                )
+            } else {
+                (_mm256_mul_ps(lo[r], va), _mm256_mul_ps(hi[r], va))
+            };
+            _mm256_storeu_ps(row, x0);
+            _mm256_storeu_ps(row.add(8), x1);
+        }
+        return;
+    }
+    // Column tail: lanes j < w of the two vectors.
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let m0 = _mm256_cmpgt_epi32(_mm256_set1_epi32(w as i32), lane);
+    let m1 = _mm256_cmpgt_epi32(_mm256_set1_epi32(w as i32 - 8), lane);
+    for r in 0..R {
+        let row = c.add(r * ldc);
+        let (x0, x1) = if add {
+            (
+                _mm256_fmadd_ps(lo[r], va, _mm256_maskload_ps(row, m0)),
+                _mm256_fmadd_ps(hi[r], va, _mm256_maskload_ps(row.add(8), m1)),
+            )
+        } else {
+            (_mm256_mul_ps(lo[r], va), _mm256_mul_ps(hi[r], va))
+        };
+        _mm256_maskstore_ps(row, m0, x0);
+        _mm256_maskstore_ps(row.add(8), m1, x1);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -601,9 +755,10 @@ mod tests {
     #[test]
     fn matches_naive_over_tails_strides_and_threads() {
         if !available() {
-            eprintln!("no AVX-512F: sgemm kernel not tested on this CPU");
+            eprintln!("no AVX2 + FMA (or ETHER_GEMM_FAER set): sgemm kernels not tested here");
             return;
         }
+        eprintln!("sgemm kernel under test: {:?}", isa());
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         for &(m, k, n) in &[
             (1, 1, 1),

@@ -275,7 +275,7 @@ pub(crate) fn add_weight_grad(
     materialise_min: usize,
 ) {
     let par = faer_par(rows * out * inp);
-    if rows * out * inp >= materialise_min && !tensor::matmul::uses_sgemm(out, rows, inp) {
+    if rows * out * inp >= materialise_min && !tensor::matmul::uses_sgemm(out, rows, inp, true) {
         let mut gt = ctx.alloc(&[out, rows]);
         tensor::matmul::transpose(gt.data_mut(), g, rows, out);
         let dw = ctx
