@@ -521,7 +521,15 @@ unsafe fn pack_b(
 
 /// Packs `A[i0..i0+mc, p0..p0+kc]` as `mr`-tall panels, each `kc × h`
 /// (column of the panel contiguous); the last panel has `h = mc mod mr` rows.
-unsafe fn pack_a(dst: &mut [f32], a: Strided, mr: usize, i0: usize, mc: usize, p0: usize, kc: usize) {
+unsafe fn pack_a(
+    dst: &mut [f32],
+    a: Strided,
+    mr: usize,
+    i0: usize,
+    mc: usize,
+    p0: usize,
+    kc: usize,
+) {
     let mut off = 0;
     for ip in (0..mc).step_by(mr) {
         let h = (mc - ip).min(mr);
@@ -712,38 +720,34 @@ unsafe fn kernel_avx2<const R: usize>(
         b = b.add(16);
     }
     let va = _mm256_set1_ps(alpha);
-    if w == 16 {
-        for r in 0..R {
-            let row = c.add(r * ldc);
-            let (x0, x1) = if add {
-                (
-                    _mm256_fmadd_ps(lo[r], va, _mm256_loadu_ps(row)),
-                    _mm256_fmadd_ps(hi[r], va, _mm256_loadu_ps(row.add(8))),
-                )
-            } else {
-                (_mm256_mul_ps(lo[r], va), _mm256_mul_ps(hi[r], va))
-            };
-            _mm256_storeu_ps(row, x0);
-            _mm256_storeu_ps(row.add(8), x1);
-        }
-        return;
-    }
-    // Column tail: lanes j < w of the two vectors.
+    // Full tiles load and store plainly; a column tail uses lanes j < w of the
+    // two vectors (masked moves are slow on some CPUs, so only for tails).
+    let full = w == 16;
     let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
     let m0 = _mm256_cmpgt_epi32(_mm256_set1_epi32(w as i32), lane);
     let m1 = _mm256_cmpgt_epi32(_mm256_set1_epi32(w as i32 - 8), lane);
     for r in 0..R {
-        let row = c.add(r * ldc);
+        let (p0, p1) = (c.add(r * ldc), c.add(r * ldc + 8));
         let (x0, x1) = if add {
+            let (c0, c1) = if full {
+                (_mm256_loadu_ps(p0), _mm256_loadu_ps(p1))
+            } else {
+                (_mm256_maskload_ps(p0, m0), _mm256_maskload_ps(p1, m1))
+            };
             (
-                _mm256_fmadd_ps(lo[r], va, _mm256_maskload_ps(row, m0)),
-                _mm256_fmadd_ps(hi[r], va, _mm256_maskload_ps(row.add(8), m1)),
+                _mm256_fmadd_ps(lo[r], va, c0),
+                _mm256_fmadd_ps(hi[r], va, c1),
             )
         } else {
             (_mm256_mul_ps(lo[r], va), _mm256_mul_ps(hi[r], va))
         };
-        _mm256_maskstore_ps(row, m0, x0);
-        _mm256_maskstore_ps(row.add(8), m1, x1);
+        if full {
+            _mm256_storeu_ps(p0, x0);
+            _mm256_storeu_ps(p1, x1);
+        } else {
+            _mm256_maskstore_ps(p0, m0, x0);
+            _mm256_maskstore_ps(p1, m1, x1);
+        }
     }
 }
 
