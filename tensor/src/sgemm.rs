@@ -97,7 +97,16 @@ pub fn isa() -> Option<Isa> {
             if std::env::var_os("ETHER_GEMM_FAER").is_some() {
                 return None;
             }
-            let force_avx2 = std::env::var("ETHER_GEMM_ISA").is_ok_and(|v| v == "avx2");
+            let force_avx2 = match std::env::var("ETHER_GEMM_ISA") {
+                Ok(v) if v == "avx2" => true,
+                Ok(v) => {
+                    eprintln!(
+                        "ETHER_GEMM_ISA={v:?} is not a kernel name (only \"avx2\" is); ignored"
+                    );
+                    false
+                }
+                Err(_) => false,
+            };
             let avx2 = std::arch::is_x86_feature_detected!("avx2")
                 && std::arch::is_x86_feature_detected!("fma");
             if std::arch::is_x86_feature_detected!("avx512f") && !force_avx2 {
