@@ -9,8 +9,18 @@
 //! - input grad   `dX[n] += col2im(Wᵀ · dY[n])`
 //!
 //! A 1×1 stride-1 unpadded convolution reads the image directly as its column
-//! matrix (no copy). The batch is cut into at most [`MAX_CHUNKS`] chunks whose
-//! boundaries depend only on the batch size; rayon runs the chunks, each with
+//! matrix (no copy).
+//!
+//! Small outputs (FiLM's and the third encoder conv's 7×7) make these GEMMs
+//! thin: 49 columns per image, and a weight gradient whose inner dimension is
+//! 49. So images are taken [`Conv2dGeom::group`] at a time: their column
+//! matrices sit side by side in one `[C·kh·kw, G·Ho·Wo]` matrix, and each
+//! GEMM covers the whole group (the output or `dY` goes through a
+//! `[O, G·Ho·Wo]` staging matrix, copied to or from NCHW). The group size
+//! depends only on the geometry, so the sums stay in a fixed order.
+//!
+//! The batch is cut into at most [`MAX_CHUNKS`] chunks whose boundaries
+//! depend only on the batch size; rayon runs the chunks, each with
 //! its own scratch slice (the caller passes one buffer of
 //! [`Conv2dGeom::scratch_len`] elements, e.g. from a pool), and every GEMM
 //! inside a chunk is sequential (no nested parallelism). The weight gradient
@@ -28,6 +38,25 @@ use wide::f32x8;
 /// The batch is split into at most this many chunks (fixed by the batch size
 /// alone, so the weight-gradient sum order never depends on the thread count).
 pub const MAX_CHUNKS: usize = 8;
+
+/// Columns one GEMM should get at least: images are grouped until their
+/// outputs reach this many pixels (see [`Conv2dGeom::group`]). Chosen by
+/// measurement (`film/fwd_bwd/1280`, DEVELOPERS.md); the environment variable
+/// `ETHER_CONV_COLS` overrides it for such measurements (`1` = one image per
+/// GEMM, the kernels before grouping).
+pub const GROUP_COLS: usize = 256;
+
+fn group_cols() -> usize {
+    use std::sync::OnceLock;
+    static COLS: OnceLock<usize> = OnceLock::new();
+    *COLS.get_or_init(|| match std::env::var("ETHER_CONV_COLS") {
+        Err(_) => GROUP_COLS,
+        Ok(v) => v.parse().ok().filter(|&c| c >= 1).unwrap_or_else(|| {
+            eprintln!("ETHER_CONV_COLS={v:?} is not a whole number >= 1; using {GROUP_COLS}");
+            GROUP_COLS
+        }),
+    })
+}
 
 /// Sizes of one convolution: input `[n, c, h, w]`, weight `[o, c, kh, kw]`,
 /// output `[n, o, ho, wo]` with `ho = (h + 2·pad − kh) / stride + 1`.
@@ -114,12 +143,36 @@ impl Conv2dGeom {
         self.n.div_ceil(self.chunk_len())
     }
 
-    /// Elements of the column scratch one chunk uses (at least 1).
-    fn col_len(&self) -> usize {
-        if self.pointwise() {
+    /// Images per GEMM: enough that the group's output pixels reach
+    /// [`GROUP_COLS`], at most a chunk; 1 when one image already has that many.
+    pub fn group(&self) -> usize {
+        self.group_for(group_cols())
+    }
+
+    fn group_for(&self, cols: usize) -> usize {
+        let hw = self.hw_out().max(1);
+        if hw >= cols {
             1
         } else {
-            self.ck() * self.hw_out() + self.phase_len()
+            cols.div_ceil(hw).min(self.chunk_len())
+        }
+    }
+
+    /// Elements of the column scratch one chunk uses (at least 1): the
+    /// group's column matrix (none for a single pointwise image, which is its
+    /// own), the phase planes of one image, and for a group the `[O, G·hw]`
+    /// staging matrix of its outputs or output gradients.
+    fn col_len(&self) -> usize {
+        let gr = self.group();
+        let cols = gr * self.hw_out();
+        if gr == 1 {
+            if self.pointwise() {
+                1
+            } else {
+                self.ck() * self.hw_out() + self.phase_len()
+            }
+        } else {
+            self.ck() * cols + self.phase_len() + self.o * cols
         }
     }
 
@@ -516,6 +569,50 @@ pub fn im2col(col: &mut [f32], x: &[f32], phases: &mut [f32], g: &Conv2dGeom) {
     im2col_planes(col, g.hw_out(), planes, g);
 }
 
+/// [`im2col`] into a matrix of row stride `ld` (several images side by side:
+/// `col` starts at this image's first column).
+fn im2col_into(col: &mut [f32], ld: usize, x: &[f32], phases: &mut [f32], g: &Conv2dGeom) {
+    if g.is_k3s2p1_even() {
+        im2col_k3s2p1(col, ld, x, g);
+        return;
+    }
+    let planes = to_phases(phases, x, g);
+    im2col_planes(col, ld, planes, g);
+}
+
+/// Column matrix `[rows, G·hw]` of a group: image `j`'s `[rows, hw]` block
+/// (`x[j]`, or its im2col) at columns `j·hw..`.
+fn group_columns(col: &mut [f32], xs: &[f32], phases: &mut [f32], g: &Conv2dGeom) {
+    let (in_img, hw) = (g.c * g.h * g.w, g.hw_out());
+    let cols = xs.len() / in_img * hw;
+    for (j, xi) in xs.chunks_exact(in_img).enumerate() {
+        if g.pointwise() {
+            scatter_columns(&mut col[..g.c * cols], cols, j * hw, xi, hw);
+        } else {
+            im2col_into(&mut col[j * hw..], cols, xi, phases, g);
+        }
+    }
+}
+
+/// `m[r, at..at + hw] = img[r, ..]` for every row r: an image's `[rows, hw]`
+/// block into a matrix of row stride `ld`.
+fn scatter_columns(m: &mut [f32], ld: usize, at: usize, img: &[f32], hw: usize) {
+    for (dst, src) in m.chunks_exact_mut(ld).zip(img.chunks_exact(hw)) {
+        dst[at..at + hw].copy_from_slice(src);
+    }
+}
+
+/// The adjoint of [`scatter_columns`]: `img[r, ..] (+)= m[r, at..at + hw]`.
+fn gather_columns(img: &mut [f32], acc: Acc, m: &[f32], ld: usize, at: usize, hw: usize) {
+    for (dst, src) in img.chunks_exact_mut(hw).zip(m.chunks_exact(ld)) {
+        let src = &src[at..at + hw];
+        match acc {
+            Acc::Replace => dst.copy_from_slice(src),
+            Acc::Add => add_run(dst, src),
+        }
+    }
+}
+
 /// Adjoint of [`im2col`]: `dx[c, iy, ix] += col[...]` for every column entry
 /// that reads that pixel (`phases` as in [`im2col`]). `col` is scratch: its
 /// entries that read padding are zeroed.
@@ -607,6 +704,10 @@ pub fn conv2d_forward(
         .zip(x.par_chunks(cl * in_img))
         .zip(scratch.par_chunks_mut(g.col_len()))
         .for_each(|((out, x), col)| {
+            if g.group() > 1 {
+                forward_groups(out, x, w, bias, g, col);
+                return;
+            }
             for (y, xi) in out.chunks_exact_mut(out_img).zip(x.chunks_exact(in_img)) {
                 let cols: &[f32] = if g.pointwise() {
                     xi
@@ -628,6 +729,47 @@ pub fn conv2d_forward(
                 gemm(y, acc, w, false, cols, false, m, k, n, 1.0, faer::Par::Seq);
             }
         });
+}
+
+/// The forward of one chunk, [`Conv2dGeom::group`] images per GEMM.
+fn forward_groups(
+    out: &mut [f32],
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    g: &Conv2dGeom,
+    scratch: &mut [f32],
+) {
+    let (in_img, out_img, hw, ck) = (g.c * g.h * g.w, g.o * g.hw_out(), g.hw_out(), g.ck());
+    let gr = g.group();
+    let (col, rest) = scratch.split_at_mut(ck * gr * hw);
+    let (ph, stage) = rest.split_at_mut(g.phase_len());
+    for (ys, xs) in out.chunks_mut(gr * out_img).zip(x.chunks(gr * in_img)) {
+        let cols = xs.len() / in_img * hw;
+        let (col, stage) = (&mut col[..ck * cols], &mut stage[..g.o * cols]);
+        group_columns(col, xs, ph, g);
+        gemm(
+            stage,
+            Acc::Replace,
+            w,
+            false,
+            col,
+            false,
+            g.o,
+            ck,
+            cols,
+            1.0,
+            faer::Par::Seq,
+        );
+        for (j, y) in ys.chunks_exact_mut(out_img).enumerate() {
+            gather_columns(y, Acc::Replace, stage, cols, j * hw, hw);
+            if let Some(b) = bias {
+                for (row, &bv) in y.chunks_exact_mut(hw).zip(b) {
+                    row.iter_mut().for_each(|v| *v += bv);
+                }
+            }
+        }
+    }
 }
 
 /// Gradients of a convolution: `dx (+)= ∂L/∂x` (written or added as its
@@ -715,6 +857,10 @@ fn backward_chunk(
     if let Some(p) = part.as_deref_mut() {
         p.fill(0.0);
     }
+    if g.group() > 1 {
+        backward_groups(dy, x, w, col, dx, part, g);
+        return;
+    }
     for (i, dyi) in dy.chunks_exact(out_img).enumerate() {
         let xi = &x[i * in_img..(i + 1) * in_img];
         if let Some(p) = part.as_deref_mut() {
@@ -737,6 +883,65 @@ fn backward_chunk(
                 let (c, ph) = col.split_at_mut(ck * hw);
                 gemm(c, Acc::Replace, w, true, dyi, false, ck, o, hw, 1.0, seq);
                 col2im_into(dxi, c, hw, ph, g, *acc == Acc::Replace);
+            }
+        }
+    }
+}
+
+/// [`backward_chunk`], [`Conv2dGeom::group`] images per GEMM (`part`
+/// already zeroed): `dW += dY_G · col_Gᵀ` and `dcol_G = Wᵀ · dY_G` with
+/// `dY_G` the group's `[O, G·hw]` staging copy of `dy`.
+fn backward_groups(
+    dy: &[f32],
+    x: &[f32],
+    w: &[f32],
+    scratch: &mut [f32],
+    mut dx: Option<(&mut [f32], Acc)>,
+    mut part: Option<&mut [f32]>,
+    g: &Conv2dGeom,
+) {
+    let (in_img, out_img) = (g.c * g.h * g.w, g.o * g.hw_out());
+    let (o, ck, hw, gr) = (g.o, g.ck(), g.hw_out(), g.group());
+    let seq = faer::Par::Seq;
+    let (col, rest) = scratch.split_at_mut(ck * gr * hw);
+    let (ph, stage) = rest.split_at_mut(g.phase_len());
+    for (gi, (dys, xs)) in dy
+        .chunks(gr * out_img)
+        .zip(x.chunks(gr * in_img))
+        .enumerate()
+    {
+        let cols = xs.len() / in_img * hw;
+        let (col, dy_g) = (&mut col[..ck * cols], &mut stage[..o * cols]);
+        for (j, dyi) in dys.chunks_exact(out_img).enumerate() {
+            scatter_columns(dy_g, cols, j * hw, dyi, hw);
+        }
+        if let Some(p) = part.as_deref_mut() {
+            group_columns(col, xs, ph, g);
+            // dW [o, ck] += dY_G [o, G·hw] · col_Gᵀ [G·hw, ck]
+            gemm(p, Acc::Add, dy_g, false, col, true, o, cols, ck, 1.0, seq);
+        }
+        if let Some((dx, acc)) = dx.as_mut() {
+            let dxs = &mut dx[gi * gr * in_img..][..xs.len()];
+            // dcol_G [ck, G·hw] = Wᵀ [ck, o] · dY_G [o, G·hw]
+            gemm(
+                col,
+                Acc::Replace,
+                w,
+                true,
+                dy_g,
+                false,
+                ck,
+                o,
+                cols,
+                1.0,
+                seq,
+            );
+            for (j, dxi) in dxs.chunks_exact_mut(in_img).enumerate() {
+                if g.pointwise() {
+                    gather_columns(dxi, *acc, col, cols, j * hw, hw);
+                } else {
+                    col2im_into(dxi, &mut col[j * hw..], cols, ph, g, *acc == Acc::Replace);
+                }
             }
         }
     }
@@ -809,7 +1014,10 @@ mod tests {
     }
 
     /// (input shape, weight shape, stride, pad) covering every kernel the agents use.
-    const CASES: [([usize; 4], [usize; 4], usize, usize); 9] = [
+    /// The last four run several images per GEMM (see
+    /// `group_sizes_of_the_test_cases`), the first of them with a short last
+    /// group inside a chunk.
+    const CASES: [([usize; 4], [usize; 4], usize, usize); 13] = [
         ([2, 3, 9, 8], [4, 3, 3, 3], 2, 1),
         ([2, 2, 8, 10], [3, 2, 3, 3], 2, 1),
         ([2, 2, 7, 9], [3, 2, 3, 3], 2, 1),
@@ -819,7 +1027,27 @@ mod tests {
         ([2, 3, 10, 9], [2, 3, 4, 4], 2, 1),
         ([1, 2, 6, 6], [2, 2, 2, 3], 3, 2),
         ([9, 2, 5, 5], [3, 2, 3, 3], 2, 0),
+        ([80, 2, 10, 10], [3, 2, 3, 3], 1, 1),
+        ([40, 3, 4, 4], [2, 3, 1, 1], 1, 0),
+        ([24, 2, 8, 8], [3, 2, 3, 3], 2, 1),
+        ([50, 2, 7, 7], [2, 2, 4, 4], 2, 1),
     ];
+
+    #[test]
+    fn group_sizes_of_the_test_cases() {
+        let groups: Vec<(usize, usize)> = CASES[9..]
+            .iter()
+            .map(|(xs, ws, s, p)| {
+                let g = Conv2dGeom::new(xs, ws, *s, *p);
+                (g.group_for(GROUP_COLS), g.chunk_len())
+            })
+            .collect();
+        // [80, ..] has chunks of 10 images: groups of 3, 3, 3 and 1.
+        assert_eq!(groups, vec![(3, 10), (5, 5), (3, 3), (7, 7)]);
+        // An output of GROUP_COLS pixels or more is one image per GEMM.
+        let big = Conv2dGeom::new(&[64, 12, 56, 56], &[32, 12, 3, 3], 2, 1);
+        assert_eq!(big.group_for(GROUP_COLS), 1);
+    }
 
     fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, g: &Conv2dGeom) -> Vec<f32> {
         let mut out = vec![f32::NAN; g.n * g.o * g.hw_out()];
