@@ -57,7 +57,7 @@ unsafe fn chains512() -> f32 {
     acc.iter().map(|a| _mm512_reduce_add_ps(*a) / 16.0).sum()
 }
 
-/// Runs `f` on `t` threads at once; prints and returns the GFLOP/s.
+/// Runs `f` on `t` threads at once and prints the GFLOP/s.
 #[cfg(target_arch = "x86_64")]
 fn measure(t: usize, lanes: usize, f: fn() -> f32) {
     let flop_per_thread = STEPS as f64 * 12.0 * lanes as f64 * 2.0;

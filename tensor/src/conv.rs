@@ -561,12 +561,7 @@ pub fn im2col(col: &mut [f32], x: &[f32], phases: &mut [f32], g: &Conv2dGeom) {
         phases.len() >= g.phase_len(),
         "im2col: phase scratch length"
     );
-    if g.is_k3s2p1_even() {
-        im2col_k3s2p1(col, g.hw_out(), x, g);
-        return;
-    }
-    let planes = to_phases(phases, x, g);
-    im2col_planes(col, g.hw_out(), planes, g);
+    im2col_into(col, g.hw_out(), x, phases, g);
 }
 
 /// [`im2col`] into a matrix of row stride `ld` (several images side by side:
@@ -851,9 +846,6 @@ fn backward_chunk(
     mut part: Option<&mut [f32]>,
     g: &Conv2dGeom,
 ) {
-    let (in_img, out_img) = (g.c * g.h * g.w, g.o * g.hw_out());
-    let (o, ck, hw) = (g.o, g.ck(), g.hw_out());
-    let seq = faer::Par::Seq;
     if let Some(p) = part.as_deref_mut() {
         p.fill(0.0);
     }
@@ -861,6 +853,9 @@ fn backward_chunk(
         backward_groups(dy, x, w, col, dx, part, g);
         return;
     }
+    let (in_img, out_img) = (g.c * g.h * g.w, g.o * g.hw_out());
+    let (o, ck, hw) = (g.o, g.ck(), g.hw_out());
+    let seq = faer::Par::Seq;
     for (i, dyi) in dy.chunks_exact(out_img).enumerate() {
         let xi = &x[i * in_img..(i + 1) * in_img];
         if let Some(p) = part.as_deref_mut() {
