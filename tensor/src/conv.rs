@@ -163,6 +163,9 @@ impl Conv2dGeom {
     /// own), the phase planes of one image, and for a group the `[O, G·hw]`
     /// staging matrix of its outputs or output gradients.
     fn col_len(&self) -> usize {
+        if self.winograd() {
+            return self.wino_scratch();
+        }
         let gr = self.group();
         let cols = gr * self.hw_out();
         if gr == 1 {
@@ -183,7 +186,17 @@ impl Conv2dGeom {
 
     /// Elements of the per-chunk weight-gradient partials of [`conv2d_backward`].
     pub fn partials_len(&self) -> usize {
-        self.chunks() * self.o * self.ck()
+        self.chunks() * self.partial_len()
+    }
+
+    /// Elements of one chunk's weight-gradient partial (the Winograd path
+    /// keeps it in transformed form).
+    fn partial_len(&self) -> usize {
+        if self.winograd() {
+            self.wino_partial()
+        } else {
+            self.o * self.ck()
+        }
     }
 }
 
@@ -699,6 +712,10 @@ pub fn conv2d_forward(
         .zip(x.par_chunks(cl * in_img))
         .zip(scratch.par_chunks_mut(g.col_len()))
         .for_each(|((out, x), col)| {
+            if g.winograd() {
+                crate::winograd::forward_chunk(out, x, w, bias, g, col);
+                return;
+            }
             if g.group() > 1 {
                 forward_groups(out, x, w, bias, g, col);
                 return;
@@ -810,7 +827,8 @@ pub fn conv2d_backward(
     // One job per chunk; built sequentially (at most MAX_CHUNKS entries).
     let dx_acc = dx.as_ref().map_or(Acc::Add, |d| d.1);
     let mut dx_chunks = dx.map(|d| d.0.chunks_mut(cl * in_img));
-    let mut part_chunks = partials[..if want_dw { g.partials_len() } else { 0 }].chunks_mut(wlen);
+    let plen = g.partial_len();
+    let mut part_chunks = partials[..if want_dw { g.partials_len() } else { 0 }].chunks_mut(plen);
     let jobs: Vec<_> = dy
         .chunks(cl * out_img)
         .zip(x.chunks(cl * in_img))
@@ -827,6 +845,10 @@ pub fn conv2d_backward(
         backward_chunk(dy, x, w, col, dxc.map(|d| (d, dx_acc)), part, g)
     });
     if let Some(dw) = dw {
+        if g.winograd() {
+            crate::winograd::finish_weight_grad(dw, &partials[..g.partials_len()], g);
+            return;
+        }
         for p in partials[..g.partials_len()].chunks_exact(wlen) {
             for (a, b) in dw.iter_mut().zip(p) {
                 *a += b;
@@ -846,6 +868,10 @@ fn backward_chunk(
     mut part: Option<&mut [f32]>,
     g: &Conv2dGeom,
 ) {
+    if g.winograd() {
+        crate::winograd::backward_chunk(dy, x, w, col, dx, part, g);
+        return;
+    }
     if let Some(p) = part.as_deref_mut() {
         p.fill(0.0);
     }
@@ -1011,8 +1037,11 @@ mod tests {
     /// (input shape, weight shape, stride, pad) covering every kernel the agents use.
     /// The last four run several images per GEMM (see
     /// `group_sizes_of_the_test_cases`), the first of them with a short last
-    /// group inside a chunk.
-    const CASES: [([usize; 4], [usize; 4], usize, usize); 13] = [
+    /// group inside a chunk. The two after them run as Winograd F(2×2, 3×3)
+    /// (`crate::winograd`): FiLM's 7×7 with one full 8-image group per chunk,
+    /// and an odd 5×6 map (a tile past the edge on each axis) with 10-image
+    /// chunks (a group of 8 and one of 2) and 17 output channels.
+    const CASES: [([usize; 4], [usize; 4], usize, usize); 15] = [
         ([2, 3, 9, 8], [4, 3, 3, 3], 2, 1),
         ([2, 2, 8, 10], [3, 2, 3, 3], 2, 1),
         ([2, 2, 7, 9], [3, 2, 3, 3], 2, 1),
@@ -1026,11 +1055,30 @@ mod tests {
         ([40, 3, 4, 4], [2, 3, 1, 1], 1, 0),
         ([24, 2, 8, 8], [3, 2, 3, 3], 2, 1),
         ([50, 2, 7, 7], [2, 2, 4, 4], 2, 1),
+        ([64, 16, 7, 7], [16, 16, 3, 3], 1, 1),
+        ([80, 16, 5, 6], [17, 16, 3, 3], 1, 1),
     ];
 
     #[test]
+    fn winograd_runs_exactly_the_cases_meant_for_it() {
+        if std::env::var("ETHER_CONV_WINOGRAD").as_deref() == Ok("0") {
+            return; // switched off for an A/B run
+        }
+        let wino: Vec<bool> = CASES
+            .iter()
+            .map(|(xs, ws, s, p)| Conv2dGeom::new(xs, ws, *s, *p).winograd())
+            .collect();
+        let mut want = vec![false; 13];
+        want.extend([true, true]);
+        assert_eq!(wino, want);
+        // Chunks of fewer than 8 images (a batch of 56 or less) stay on im2col.
+        let small = Conv2dGeom::new(&[56, 64, 7, 7], &[64, 64, 3, 3], 1, 1);
+        assert!(!small.winograd());
+    }
+
+    #[test]
     fn group_sizes_of_the_test_cases() {
-        let groups: Vec<(usize, usize)> = CASES[9..]
+        let groups: Vec<(usize, usize)> = CASES[9..13]
             .iter()
             .map(|(xs, ws, s, p)| {
                 let g = Conv2dGeom::new(xs, ws, *s, *p);
@@ -1144,26 +1192,30 @@ mod tests {
 
     #[test]
     fn results_are_bit_identical_across_thread_counts() {
-        let xs = [11, 3, 9, 9];
-        let ws = [4, 3, 3, 3];
-        let g = Conv2dGeom::new(&xs, &ws, 2, 1);
-        let x = rnd(xs.iter().product(), 1);
-        let w = rnd(ws.iter().product(), 2);
-        let dy = rnd(g.n * g.o * g.hw_out(), 3);
-        let run = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .expect("a local thread pool");
-            pool.install(|| (forward(&x, &w, None, &g), backward(&dy, &x, &w, &g)))
-        };
-        let one = run(1);
-        let two = run(2);
-        let three = run(3);
-        assert!(
-            one == two && two == three,
-            "conv results depend on the thread count"
-        );
+        // im2col (3×3/2) and Winograd (3×3/1, two groups per chunk).
+        for (xs, ws, s) in [
+            ([11, 3, 9, 9], [4, 3, 3, 3], 2),
+            ([80, 16, 5, 6], [17, 16, 3, 3], 1),
+        ] {
+            let g = Conv2dGeom::new(&xs, &ws, s, 1);
+            let x = rnd(xs.iter().product(), 1);
+            let w = rnd(ws.iter().product(), 2);
+            let dy = rnd(g.n * g.o * g.hw_out(), 3);
+            let run = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .expect("a local thread pool");
+                pool.install(|| (forward(&x, &w, None, &g), backward(&dy, &x, &w, &g)))
+            };
+            let one = run(1);
+            let two = run(2);
+            let three = run(3);
+            assert!(
+                one == two && two == three,
+                "conv results for {g:?} depend on the thread count"
+            );
+        }
     }
 
     #[test]

@@ -34,6 +34,7 @@ pub mod rnn;
 pub mod sgemm;
 #[allow(clippy::module_inception)]
 pub mod tensor;
+pub mod winograd;
 
 pub use pool::Pool;
 pub use tensor::Tensor;

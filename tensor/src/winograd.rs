@@ -1,0 +1,482 @@
+//! Winograd F(2×2, 3×3) for 3×3, stride-1, pad-1 convolutions (FiLM's
+//! 64 → 64 conv at 7×7, spec §4.2): forward, input gradient and weight
+//! gradient. [`crate::conv`] dispatches here when
+//! [`Conv2dGeom::winograd`] says so.
+//!
+//! Every 2×2 block of outputs (a *tile*) reads a 4×4 window of the padded
+//! input `d`. With the transforms of Lavin & Gray (2015)
+//!
+//! ```text
+//! Bᵀ = [1  0 -1  0]    G = [ 1    0    0 ]    Aᵀ = [1  1  1  0]
+//!      [0  1  1  0]        [1/2  1/2  1/2]         [0  1 -1 -1]
+//!      [0 -1  1  0]        [1/2 -1/2  1/2]
+//!      [0  1  0 -1]        [ 0    0    1 ]
+//! ```
+//!
+//! a tile of output channel `o` is `Aᵀ [Σ_c (G w[o,c] Gᵀ) ⊙ (Bᵀ d[c] B)] A`.
+//! For each of the 16 positions ξ of the 4×4 transformed tiles the channel
+//! sum is one GEMM, `M_ξ [O, T] = U_ξ [O, C] · V_ξ [C, T]`, over the T tiles
+//! of a group of [`LANES`] images: 16·O·C multiply-adds per tile against
+//! 36·O·C for the direct convolution's four outputs (2.25× fewer; at 7×7 the
+//! tiles cover 8×8, so 1.72× fewer per output pixel).
+//!
+//! The backward passes are the adjoints of the same linear maps:
+//! `dM = A dY Aᵀ` per tile, `dV_ξ = U_ξᵀ · dM_ξ`, `dX += B dV Bᵀ` added over
+//! the overlapping windows, and `dU_ξ += dM_ξ · V_ξᵀ`, whose sum over the
+//! batch is taken back to the 3×3 weights by `dw = Gᵀ dU G`.
+//!
+//! The transforms run on `f32x8` vectors whose lanes are the 8 images of a
+//! group, so they need no shuffles; columns of `V` and `M` are ordered
+//! (tile, image). Group and chunk boundaries depend only on the geometry,
+//! and every sum runs in a fixed order, so results are bit-identical across
+//! thread counts.
+
+use crate::conv::Conv2dGeom;
+use crate::matmul::{gemm, Acc};
+use wide::f32x8;
+
+/// Images per group: the lanes of the transforms' vectors.
+pub const LANES: usize = 8;
+/// Positions of a 4×4 transformed tile.
+const XI: usize = 16;
+/// Input and output channels a convolution needs for the Winograd path: with
+/// fewer, its GEMMs are too thin to pay for the transforms. Measured only on
+/// FiLM's 64 → 64 (DEVELOPERS.md).
+pub const MIN_CHANNELS: usize = 16;
+
+/// Whether `ETHER_CONV_WINOGRAD` allows the Winograd path (`0` turns it off,
+/// for A/B measurements against im2col).
+fn enabled() -> bool {
+    use std::sync::OnceLock;
+    static ON: OnceLock<bool> = OnceLock::new();
+    *ON.get_or_init(|| match std::env::var("ETHER_CONV_WINOGRAD") {
+        Err(_) => true,
+        Ok(v) if v == "0" => false,
+        Ok(v) if v == "1" => true,
+        Ok(v) => {
+            eprintln!("ETHER_CONV_WINOGRAD={v:?} is neither 0 nor 1; using 1 (on)");
+            true
+        }
+    })
+}
+
+impl Conv2dGeom {
+    /// Whether this convolution runs as Winograd F(2×2, 3×3): a 3×3 kernel,
+    /// stride 1, pad 1, at least [`MIN_CHANNELS`] input and output channels,
+    /// and batch chunks of at least [`LANES`] images (smaller chunks would
+    /// leave lanes empty), unless `ETHER_CONV_WINOGRAD=0`.
+    pub fn winograd(&self) -> bool {
+        self.kh == 3
+            && self.kw == 3
+            && self.stride == 1
+            && self.pad == 1
+            && self.c >= MIN_CHANNELS
+            && self.o >= MIN_CHANNELS
+            && self.chunk_len() >= LANES
+            && enabled()
+    }
+
+    /// Tiles per image: `ceil(ho / 2) × ceil(wo / 2)`.
+    fn tiles(&self) -> (usize, usize) {
+        (self.ho.div_ceil(2), self.wo.div_ceil(2))
+    }
+
+    /// Columns of a group's transformed matrices: tiles × [`LANES`].
+    fn wino_cols(&self) -> usize {
+        let (th, tw) = self.tiles();
+        th * tw * LANES
+    }
+
+    /// Scratch of one chunk: `U [16, O, C]`, `V [16, C, T]`, `M [16, O, T]`.
+    pub(crate) fn wino_scratch(&self) -> usize {
+        let t = self.wino_cols();
+        XI * (self.o * self.c + self.c * t + self.o * t)
+    }
+
+    /// Weight-gradient partial of one chunk, in transformed form `[16, O, C]`.
+    pub(crate) fn wino_partial(&self) -> usize {
+        XI * self.o * self.c
+    }
+}
+
+/// `G a` for one kernel row or column.
+fn kernel_1d(a: [f32; 3]) -> [f32; 4] {
+    [
+        a[0],
+        0.5 * (a[0] + a[1] + a[2]),
+        0.5 * (a[0] - a[1] + a[2]),
+        a[2],
+    ]
+}
+
+/// `Gᵀ d`, the adjoint of [`kernel_1d`].
+fn kernel_adj_1d(d: [f32; 4]) -> [f32; 3] {
+    [
+        d[0] + 0.5 * (d[1] + d[2]),
+        0.5 * (d[1] - d[2]),
+        0.5 * (d[1] + d[2]) + d[3],
+    ]
+}
+
+/// `Bᵀ d` for one row or column of a tile.
+#[inline(always)]
+fn input_1d(d: [f32x8; 4]) -> [f32x8; 4] {
+    [d[0] - d[2], d[1] + d[2], d[2] - d[1], d[1] - d[3]]
+}
+
+/// `B v`, the adjoint of [`input_1d`].
+#[inline(always)]
+fn input_adj_1d(v: [f32x8; 4]) -> [f32x8; 4] {
+    [
+        v[0],
+        v[1] - v[2] + v[3],
+        v[1] + v[2] - v[0],
+        f32x8::ZERO - v[3],
+    ]
+}
+
+/// `Aᵀ m`.
+#[inline(always)]
+fn output_1d(m: [f32x8; 4]) -> [f32x8; 2] {
+    [m[0] + m[1] + m[2], m[1] - m[2] - m[3]]
+}
+
+/// `A y`, the adjoint of [`output_1d`].
+#[inline(always)]
+fn output_adj_1d(y: [f32x8; 2]) -> [f32x8; 4] {
+    [y[0], y[0] + y[1], y[0] - y[1], f32x8::ZERO - y[1]]
+}
+
+/// A separable 2-d transform of a row-major `R × R` block `d` into `S × S`
+/// (the first `S·S` entries of the result): `f` along the columns, then
+/// along the rows. Fixed-size arrays, so the whole transform stays in
+/// registers.
+#[inline(always)]
+fn sep_2d<T: Copy + Default, const R: usize, const S: usize>(
+    d: &[T],
+    f: impl Fn([T; R]) -> [T; S],
+) -> [T; 16] {
+    // Columns: t[r', s] = f(d[·, s])[r'].
+    let mut t = [T::default(); 16];
+    for s in 0..R {
+        let col = f(std::array::from_fn(|r| d[r * R + s]));
+        for (r, v) in col.into_iter().enumerate() {
+            t[r * R + s] = v;
+        }
+    }
+    let mut out = [T::default(); 16];
+    for r in 0..S {
+        let row = f(std::array::from_fn(|s| t[r * R + s]));
+        out[r * S..(r + 1) * S].copy_from_slice(&row);
+    }
+    out
+}
+
+/// `U[ξ, o, c] = (G w[o, c] Gᵀ)[ξ]` for the whole weight `[O, C, 3, 3]`.
+fn transform_kernel(u: &mut [f32], w: &[f32], g: &Conv2dGeom) {
+    let (o_n, c_n) = (g.o, g.c);
+    for (oc, k) in w.chunks_exact(9).enumerate() {
+        let t = sep_2d::<f32, 3, 4>(k, kernel_1d);
+        for (xi, &v) in t.iter().enumerate() {
+            u[xi * o_n * c_n + oc] = v;
+        }
+    }
+}
+
+/// `dw[o, c] += Gᵀ dU[·, o, c] G` for every (o, c).
+fn kernel_adjoint_add(dw: &mut [f32], du: &[f32], g: &Conv2dGeom) {
+    let oc_n = g.o * g.c;
+    for (oc, k) in dw.chunks_exact_mut(9).enumerate() {
+        let d: [f32; XI] = std::array::from_fn(|xi| du[xi * oc_n + oc]);
+        let t = sep_2d::<f32, 4, 3>(&d, kernel_adj_1d);
+        for (a, b) in k.iter_mut().zip(&t[..9]) {
+            *a += b;
+        }
+    }
+}
+
+#[inline(always)]
+fn load(s: &[f32]) -> f32x8 {
+    f32x8::from(<[f32; 8]>::try_from(&s[..LANES]).expect("8 lanes"))
+}
+
+/// Zero-padded planes of one channel of a group, one vector per pixel, with
+/// a border of one (top, left) and enough (bottom, right) for whole tiles.
+struct Plane {
+    v: Vec<f32x8>,
+    pw: usize,
+}
+
+impl Plane {
+    fn new(g: &Conv2dGeom) -> Self {
+        let (th, tw) = g.tiles();
+        let (ph, pw) = (2 * th + 2, 2 * tw + 2);
+        Self {
+            v: vec![f32x8::ZERO; ph * pw],
+            pw,
+        }
+    }
+}
+
+/// `V[ξ, c, (t, j)] = (Bᵀ d_t B)[ξ]` for tile t of channel c of image j of
+/// the group `xs` (`n` images, the remaining lanes zero).
+fn transform_input(v: &mut [f32], xs: &[f32], n: usize, p: &mut Plane, g: &Conv2dGeom) {
+    let (th, tw) = g.tiles();
+    let (hw, in_img, t_n, pw) = (g.h * g.w, g.c * g.h * g.w, g.wino_cols(), p.pw);
+    // The border must read zero ([`input_adjoint`] leaves sums in it); the
+    // interior is rewritten for every channel.
+    p.v.fill(f32x8::ZERO);
+    for c in 0..g.c {
+        for y in 0..g.h {
+            for x in 0..g.w {
+                let at = c * hw + y * g.w + x;
+                let mut lanes = [0f32; LANES];
+                for (j, l) in lanes[..n].iter_mut().enumerate() {
+                    *l = xs[j * in_img + at];
+                }
+                p.v[(y + 1) * pw + x + 1] = f32x8::from(lanes);
+            }
+        }
+        for ti in 0..th {
+            for tj in 0..tw {
+                let d: [f32x8; 16] =
+                    std::array::from_fn(|k| p.v[(2 * ti + k / 4) * pw + 2 * tj + k % 4]);
+                let tr = sep_2d::<f32x8, 4, 4>(&d, input_1d);
+                let col = (ti * tw + tj) * LANES;
+                for (xi, tv) in tr.iter().enumerate() {
+                    v[(xi * g.c + c) * t_n + col..][..LANES].copy_from_slice(&tv.to_array());
+                }
+            }
+        }
+    }
+}
+
+/// `dx[j, c] (+)= Σ_t B dV_t Bᵀ` over the windows of the group's tiles (the
+/// padding's share dropped), for the `n` images of the group.
+fn input_adjoint(dxs: &mut [f32], acc: Acc, dv: &[f32], n: usize, p: &mut Plane, g: &Conv2dGeom) {
+    let (th, tw) = g.tiles();
+    let (hw, in_img, t_n, pw) = (g.h * g.w, g.c * g.h * g.w, g.wino_cols(), p.pw);
+    for c in 0..g.c {
+        p.v.fill(f32x8::ZERO);
+        for ti in 0..th {
+            for tj in 0..tw {
+                let col = (ti * tw + tj) * LANES;
+                let d: [f32x8; 16] =
+                    std::array::from_fn(|xi| load(&dv[(xi * g.c + c) * t_n + col..]));
+                let tr = sep_2d::<f32x8, 4, 4>(&d, input_adj_1d);
+                for (k, tv) in tr.into_iter().enumerate() {
+                    let at = (2 * ti + k / 4) * pw + 2 * tj + k % 4;
+                    p.v[at] = p.v[at] + tv;
+                }
+            }
+        }
+        for y in 0..g.h {
+            for x in 0..g.w {
+                let lanes = p.v[(y + 1) * pw + x + 1].to_array();
+                let at = c * hw + y * g.w + x;
+                for (j, &l) in lanes[..n].iter().enumerate() {
+                    let d = &mut dxs[j * in_img + at];
+                    *d = match acc {
+                        Acc::Replace => l,
+                        Acc::Add => *d + l,
+                    };
+                }
+            }
+        }
+    }
+}
+
+/// `ys[j, o] = Aᵀ M[·, o, (t, j)] A` (+ bias) for the `n` images of the group,
+/// cropped to the output size.
+fn transform_output(ys: &mut [f32], m: &[f32], n: usize, bias: Option<&[f32]>, g: &Conv2dGeom) {
+    let (th, tw) = g.tiles();
+    let (hw, out_img, t_n) = (g.hw_out(), g.o * g.hw_out(), g.wino_cols());
+    for o in 0..g.o {
+        for ti in 0..th {
+            for tj in 0..tw {
+                let col = (ti * tw + tj) * LANES;
+                let mm: [f32x8; 16] =
+                    std::array::from_fn(|xi| load(&m[(xi * g.o + o) * t_n + col..]));
+                let y = sep_2d::<f32x8, 4, 2>(&mm, output_1d);
+                for (k, yv) in y.into_iter().take(4).enumerate() {
+                    let (oy, ox) = (2 * ti + k / 2, 2 * tj + k % 2);
+                    if oy >= g.ho || ox >= g.wo {
+                        continue;
+                    }
+                    let lanes = yv.to_array();
+                    let at = o * hw + oy * g.wo + ox;
+                    for (j, &l) in lanes[..n].iter().enumerate() {
+                        ys[j * out_img + at] = match bias {
+                            Some(b) => l + b[o],
+                            None => l,
+                        };
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `dM[ξ, o, (t, j)] = (A dY_t Aᵀ)[ξ]` for the `n` images of the group (the
+/// tile parts past the output edge read zero).
+fn output_adjoint(dm: &mut [f32], dys: &[f32], n: usize, g: &Conv2dGeom) {
+    let (th, tw) = g.tiles();
+    let (hw, out_img, t_n) = (g.hw_out(), g.o * g.hw_out(), g.wino_cols());
+    for o in 0..g.o {
+        for ti in 0..th {
+            for tj in 0..tw {
+                let d: [f32x8; 4] = std::array::from_fn(|k| {
+                    let (oy, ox) = (2 * ti + k / 2, 2 * tj + k % 2);
+                    let mut lanes = [0f32; LANES];
+                    if oy < g.ho && ox < g.wo {
+                        let at = o * hw + oy * g.wo + ox;
+                        for (j, l) in lanes[..n].iter_mut().enumerate() {
+                            *l = dys[j * out_img + at];
+                        }
+                    }
+                    f32x8::from(lanes)
+                });
+                let tr = sep_2d::<f32x8, 2, 4>(&d, output_adj_1d);
+                let col = (ti * tw + tj) * LANES;
+                for (xi, tv) in tr.iter().enumerate() {
+                    dm[(xi * g.o + o) * t_n + col..][..LANES].copy_from_slice(&tv.to_array());
+                }
+            }
+        }
+    }
+}
+
+/// The three scratch matrices of a chunk.
+fn split<'a>(
+    scratch: &'a mut [f32],
+    g: &Conv2dGeom,
+) -> (&'a mut [f32], &'a mut [f32], &'a mut [f32]) {
+    let t = g.wino_cols();
+    let (u, rest) = scratch.split_at_mut(XI * g.o * g.c);
+    let (v, rest) = rest.split_at_mut(XI * g.c * t);
+    (u, v, &mut rest[..XI * g.o * t])
+}
+
+/// The forward of one batch chunk (`out`, `x` its images).
+pub(crate) fn forward_chunk(
+    out: &mut [f32],
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    g: &Conv2dGeom,
+    scratch: &mut [f32],
+) {
+    let (in_img, out_img, t) = (g.c * g.h * g.w, g.o * g.hw_out(), g.wino_cols());
+    let (u, v, m) = split(scratch, g);
+    transform_kernel(u, w, g);
+    let mut plane = Plane::new(g);
+    for (ys, xs) in out
+        .chunks_mut(LANES * out_img)
+        .zip(x.chunks(LANES * in_img))
+    {
+        let n = xs.len() / in_img;
+        transform_input(v, xs, n, &mut plane, g);
+        for xi in 0..XI {
+            gemm(
+                &mut m[xi * g.o * t..][..g.o * t],
+                Acc::Replace,
+                &u[xi * g.o * g.c..][..g.o * g.c],
+                false,
+                &v[xi * g.c * t..][..g.c * t],
+                false,
+                g.o,
+                g.c,
+                t,
+                1.0,
+                faer::Par::Seq,
+            );
+        }
+        transform_output(ys, m, n, bias, g);
+    }
+}
+
+/// The backward of one batch chunk: `dx` written or added, `part` (the
+/// chunk's `[16, O, C]` weight-gradient partial) overwritten.
+pub(crate) fn backward_chunk(
+    dy: &[f32],
+    x: &[f32],
+    w: &[f32],
+    scratch: &mut [f32],
+    mut dx: Option<(&mut [f32], Acc)>,
+    mut part: Option<&mut [f32]>,
+    g: &Conv2dGeom,
+) {
+    let (in_img, out_img, t) = (g.c * g.h * g.w, g.o * g.hw_out(), g.wino_cols());
+    let (oc, ct, ot) = (g.o * g.c, g.c * t, g.o * t);
+    let (u, v, m) = split(scratch, g);
+    if dx.is_some() {
+        transform_kernel(u, w, g);
+    }
+    if let Some(p) = part.as_deref_mut() {
+        p.fill(0.0);
+    }
+    let mut plane = Plane::new(g);
+    let seq = faer::Par::Seq;
+    for (gi, (dys, xs)) in dy
+        .chunks(LANES * out_img)
+        .zip(x.chunks(LANES * in_img))
+        .enumerate()
+    {
+        let n = xs.len() / in_img;
+        output_adjoint(m, dys, n, g);
+        if let Some(p) = part.as_deref_mut() {
+            transform_input(v, xs, n, &mut plane, g);
+            for xi in 0..XI {
+                // dU_ξ [O, C] += dM_ξ [O, T] · V_ξᵀ [T, C]
+                let (mx, vx) = (&m[xi * ot..][..ot], &v[xi * ct..][..ct]);
+                gemm(
+                    &mut p[xi * oc..][..oc],
+                    Acc::Add,
+                    mx,
+                    false,
+                    vx,
+                    true,
+                    g.o,
+                    t,
+                    g.c,
+                    1.0,
+                    seq,
+                );
+            }
+        }
+        if let Some((dx, acc)) = dx.as_mut() {
+            for xi in 0..XI {
+                // dV_ξ [C, T] = U_ξᵀ [C, O] · dM_ξ [O, T]
+                let (ux, mx) = (&u[xi * oc..][..oc], &m[xi * ot..][..ot]);
+                gemm(
+                    &mut v[xi * ct..][..ct],
+                    Acc::Replace,
+                    ux,
+                    true,
+                    mx,
+                    false,
+                    g.c,
+                    g.o,
+                    t,
+                    1.0,
+                    seq,
+                );
+            }
+            let dxs = &mut dx[gi * LANES * in_img..][..xs.len()];
+            input_adjoint(dxs, *acc, v, n, &mut plane, g);
+        }
+    }
+}
+
+/// `dw += Gᵀ (Σ_chunks partial) G`, the chunk partials summed in index order.
+pub(crate) fn finish_weight_grad(dw: &mut [f32], partials: &[f32], g: &Conv2dGeom) {
+    let len = g.wino_partial();
+    let mut chunks = partials.chunks_exact(len);
+    let mut sum = chunks.next().expect("at least one chunk").to_vec();
+    for p in chunks {
+        for (a, b) in sum.iter_mut().zip(p) {
+            *a += b;
+        }
+    }
+    kernel_adjoint_add(dw, &sum, g);
+}
