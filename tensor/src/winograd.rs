@@ -200,10 +200,13 @@ fn load(s: &[f32]) -> f32x8 {
     f32x8::from(<[f32; 8]>::try_from(&s[..LANES]).expect("8 lanes"))
 }
 
-/// Zero-padded planes of one channel of a group, one vector per pixel, with
-/// a border of one (top, left) and enough (bottom, right) for whole tiles.
+/// A zero-padded plane of one channel of a group, [`LANES`] floats (one per
+/// image) per pixel, with a border of one (top, left) and enough (bottom,
+/// right) for whole tiles. Images are written into it with scalar stores and
+/// read back as vectors: building each vector from 8 scalars on the stack
+/// instead stalls on store forwarding.
 struct Plane {
-    v: Vec<f32x8>,
+    v: Vec<f32>,
     pw: usize,
 }
 
@@ -212,8 +215,78 @@ impl Plane {
         let (th, tw) = g.tiles();
         let (ph, pw) = (2 * th + 2, 2 * tw + 2);
         Self {
-            v: vec![f32x8::ZERO; ph * pw],
+            v: vec![0.0; ph * pw * LANES],
             pw,
+        }
+    }
+
+    /// Index of padded pixel (y, x).
+    #[inline(always)]
+    fn at(&self, y: usize, x: usize) -> usize {
+        (y * self.pw + x) * LANES
+    }
+
+    #[inline(always)]
+    fn get(&self, y: usize, x: usize) -> f32x8 {
+        load(&self.v[self.at(y, x)..])
+    }
+
+    #[inline(always)]
+    fn set(&mut self, y: usize, x: usize, v: f32x8) {
+        let at = self.at(y, x);
+        self.v[at..at + LANES].copy_from_slice(&v.to_array());
+    }
+
+    /// Interior pixel `i` of an `h × w` map, `(y + 1, x + 1)` padded.
+    #[inline(always)]
+    fn interior(&self, i: usize, w: usize) -> usize {
+        self.at(i / w + 1, i % w + 1)
+    }
+
+    /// The interior from `n` images' `[h, w]` maps at `src[j·stride..]` (lanes
+    /// past `n` zero), 8 pixels at a time through an 8 × 8 transpose.
+    fn gather(&mut self, src: &[f32], stride: usize, n: usize, h: usize, w: usize) {
+        let hw = h * w;
+        for p0 in (0..hw).step_by(LANES) {
+            let cnt = LANES.min(hw - p0);
+            let mut rows = [f32x8::ZERO; LANES];
+            for (j, r) in rows[..n].iter_mut().enumerate() {
+                let s = &src[j * stride + p0..][..cnt];
+                *r = if cnt == LANES {
+                    load(s)
+                } else {
+                    let mut a = [0f32; LANES];
+                    a[..cnt].copy_from_slice(s);
+                    f32x8::from(a)
+                };
+            }
+            let cols = f32x8::transpose(rows);
+            for (k, &c) in cols[..cnt].iter().enumerate() {
+                let at = self.interior(p0 + k, w);
+                self.v[at..at + LANES].copy_from_slice(&c.to_array());
+            }
+        }
+    }
+
+    /// The adjoint of [`Plane::gather`]: the interior's lanes written to (or,
+    /// with `Acc::Add`, added to) the `n` images' maps at `dst[j·stride..]`.
+    fn scatter(&self, dst: &mut [f32], stride: usize, n: usize, h: usize, w: usize, acc: Acc) {
+        let hw = h * w;
+        for p0 in (0..hw).step_by(LANES) {
+            let cnt = LANES.min(hw - p0);
+            let mut rows = [f32x8::ZERO; LANES];
+            for (k, r) in rows[..cnt].iter_mut().enumerate() {
+                *r = load(&self.v[self.interior(p0 + k, w)..]);
+            }
+            let imgs = f32x8::transpose(rows);
+            for (j, v) in imgs[..n].iter().enumerate() {
+                let d = &mut dst[j * stride + p0..][..cnt];
+                let a = v.to_array();
+                match acc {
+                    Acc::Replace => d.copy_from_slice(&a[..cnt]),
+                    Acc::Add => d.iter_mut().zip(&a).for_each(|(d, a)| *d += a),
+                }
+            }
         }
     }
 }
@@ -222,25 +295,18 @@ impl Plane {
 /// the group `xs` (`n` images, the remaining lanes zero).
 fn transform_input(v: &mut [f32], xs: &[f32], n: usize, p: &mut Plane, g: &Conv2dGeom) {
     let (th, tw) = g.tiles();
-    let (hw, in_img, t_n, pw) = (g.h * g.w, g.c * g.h * g.w, g.wino_cols(), p.pw);
-    // The border must read zero ([`input_adjoint`] leaves sums in it); the
-    // interior is rewritten for every channel.
-    p.v.fill(f32x8::ZERO);
+    let (hw, in_img, t_n) = (g.h * g.w, g.c * g.h * g.w, g.wino_cols());
+    // The border and the lanes past `n` must read zero ([`input_adjoint`]
+    // leaves sums there); the rest is rewritten for every channel.
+    p.v.fill(0.0);
     for c in 0..g.c {
-        for y in 0..g.h {
-            for x in 0..g.w {
-                let at = c * hw + y * g.w + x;
-                let mut lanes = [0f32; LANES];
-                for (j, l) in lanes[..n].iter_mut().enumerate() {
-                    *l = xs[j * in_img + at];
-                }
-                p.v[(y + 1) * pw + x + 1] = f32x8::from(lanes);
-            }
-        }
+        p.gather(&xs[c * hw..], in_img, n, g.h, g.w);
         for ti in 0..th {
             for tj in 0..tw {
-                let d: [f32x8; 16] =
-                    std::array::from_fn(|k| p.v[(2 * ti + k / 4) * pw + 2 * tj + k % 4]);
+                let mut d = [f32x8::ZERO; 16];
+                for (k, dv) in d.iter_mut().enumerate() {
+                    *dv = p.get(2 * ti + k / 4, 2 * tj + k % 4);
+                }
                 let tr = sep_2d::<f32x8, 4, 4>(&d, input_1d);
                 let col = (ti * tw + tj) * LANES;
                 for (xi, tv) in tr.iter().enumerate() {
@@ -253,89 +319,84 @@ fn transform_input(v: &mut [f32], xs: &[f32], n: usize, p: &mut Plane, g: &Conv2
 
 /// `dx[j, c] (+)= Σ_t B dV_t Bᵀ` over the windows of the group's tiles (the
 /// padding's share dropped), for the `n` images of the group.
-fn input_adjoint(dxs: &mut [f32], acc: Acc, dv: &[f32], n: usize, p: &mut Plane, g: &Conv2dGeom) {
+fn input_adjoint(
+    dxs: &mut [f32],
+    acc: Acc,
+    dv_all: &[f32],
+    n: usize,
+    p: &mut Plane,
+    g: &Conv2dGeom,
+) {
     let (th, tw) = g.tiles();
-    let (hw, in_img, t_n, pw) = (g.h * g.w, g.c * g.h * g.w, g.wino_cols(), p.pw);
+    let (hw, in_img, t_n) = (g.h * g.w, g.c * g.h * g.w, g.wino_cols());
     for c in 0..g.c {
-        p.v.fill(f32x8::ZERO);
+        p.v.fill(0.0);
         for ti in 0..th {
             for tj in 0..tw {
                 let col = (ti * tw + tj) * LANES;
-                let d: [f32x8; 16] =
-                    std::array::from_fn(|xi| load(&dv[(xi * g.c + c) * t_n + col..]));
+                let mut d = [f32x8::ZERO; 16];
+                for (xi, dv) in d.iter_mut().enumerate() {
+                    *dv = load(&dv_all[(xi * g.c + c) * t_n + col..]);
+                }
                 let tr = sep_2d::<f32x8, 4, 4>(&d, input_adj_1d);
                 for (k, tv) in tr.into_iter().enumerate() {
-                    let at = (2 * ti + k / 4) * pw + 2 * tj + k % 4;
-                    p.v[at] = p.v[at] + tv;
+                    let (y, x) = (2 * ti + k / 4, 2 * tj + k % 4);
+                    p.set(y, x, p.get(y, x) + tv);
                 }
             }
         }
-        for y in 0..g.h {
-            for x in 0..g.w {
-                let lanes = p.v[(y + 1) * pw + x + 1].to_array();
-                let at = c * hw + y * g.w + x;
-                for (j, &l) in lanes[..n].iter().enumerate() {
-                    let d = &mut dxs[j * in_img + at];
-                    *d = match acc {
-                        Acc::Replace => l,
-                        Acc::Add => *d + l,
-                    };
-                }
-            }
-        }
+        p.scatter(&mut dxs[c * hw..], in_img, n, g.h, g.w, acc);
     }
 }
 
 /// `ys[j, o] = Aᵀ M[·, o, (t, j)] A` (+ bias) for the `n` images of the group,
 /// cropped to the output size.
-fn transform_output(ys: &mut [f32], m: &[f32], n: usize, bias: Option<&[f32]>, g: &Conv2dGeom) {
+fn transform_output(
+    ys: &mut [f32],
+    m: &[f32],
+    n: usize,
+    bias: Option<&[f32]>,
+    p: &mut Plane,
+    g: &Conv2dGeom,
+) {
     let (th, tw) = g.tiles();
     let (hw, out_img, t_n) = (g.hw_out(), g.o * g.hw_out(), g.wino_cols());
     for o in 0..g.o {
+        let b = f32x8::splat(bias.map_or(0.0, |b| b[o]));
         for ti in 0..th {
             for tj in 0..tw {
                 let col = (ti * tw + tj) * LANES;
-                let mm: [f32x8; 16] =
-                    std::array::from_fn(|xi| load(&m[(xi * g.o + o) * t_n + col..]));
+                let mut mm = [f32x8::ZERO; 16];
+                for (xi, mv) in mm.iter_mut().enumerate() {
+                    *mv = load(&m[(xi * g.o + o) * t_n + col..]);
+                }
                 let y = sep_2d::<f32x8, 4, 2>(&mm, output_1d);
-                for (k, yv) in y.into_iter().take(4).enumerate() {
-                    let (oy, ox) = (2 * ti + k / 2, 2 * tj + k % 2);
-                    if oy >= g.ho || ox >= g.wo {
-                        continue;
-                    }
-                    let lanes = yv.to_array();
-                    let at = o * hw + oy * g.wo + ox;
-                    for (j, &l) in lanes[..n].iter().enumerate() {
-                        ys[j * out_img + at] = match bias {
-                            Some(b) => l + b[o],
-                            None => l,
-                        };
-                    }
+                for (k, &yv) in y[..4].iter().enumerate() {
+                    // Tile parts past the edge land in the plane's border.
+                    let yv = if bias.is_some() { yv + b } else { yv };
+                    p.set(2 * ti + k / 2 + 1, 2 * tj + k % 2 + 1, yv);
                 }
             }
         }
+        p.scatter(&mut ys[o * hw..], out_img, n, g.ho, g.wo, Acc::Replace);
     }
 }
 
 /// `dM[ξ, o, (t, j)] = (A dY_t Aᵀ)[ξ]` for the `n` images of the group (the
 /// tile parts past the output edge read zero).
-fn output_adjoint(dm: &mut [f32], dys: &[f32], n: usize, g: &Conv2dGeom) {
+fn output_adjoint(dm: &mut [f32], dys: &[f32], n: usize, p: &mut Plane, g: &Conv2dGeom) {
     let (th, tw) = g.tiles();
     let (hw, out_img, t_n) = (g.hw_out(), g.o * g.hw_out(), g.wino_cols());
+    // dY of one output channel in the plane's interior (the border stays zero).
+    p.v.fill(0.0);
     for o in 0..g.o {
+        p.gather(&dys[o * hw..], out_img, n, g.ho, g.wo);
         for ti in 0..th {
             for tj in 0..tw {
-                let d: [f32x8; 4] = std::array::from_fn(|k| {
-                    let (oy, ox) = (2 * ti + k / 2, 2 * tj + k % 2);
-                    let mut lanes = [0f32; LANES];
-                    if oy < g.ho && ox < g.wo {
-                        let at = o * hw + oy * g.wo + ox;
-                        for (j, l) in lanes[..n].iter_mut().enumerate() {
-                            *l = dys[j * out_img + at];
-                        }
-                    }
-                    f32x8::from(lanes)
-                });
+                let mut d = [f32x8::ZERO; 4];
+                for (k, dv) in d.iter_mut().enumerate() {
+                    *dv = p.get(2 * ti + k / 2 + 1, 2 * tj + k % 2 + 1);
+                }
                 let tr = sep_2d::<f32x8, 2, 4>(&d, output_adj_1d);
                 let col = (ti * tw + tj) * LANES;
                 for (xi, tv) in tr.iter().enumerate() {
@@ -391,7 +452,7 @@ pub(crate) fn forward_chunk(
                 faer::Par::Seq,
             );
         }
-        transform_output(ys, m, n, bias, g);
+        transform_output(ys, m, n, bias, &mut plane, g);
     }
 }
 
@@ -423,7 +484,7 @@ pub(crate) fn backward_chunk(
         .enumerate()
     {
         let n = xs.len() / in_img;
-        output_adjoint(m, dys, n, g);
+        output_adjoint(m, dys, n, &mut plane, g);
         if let Some(p) = part.as_deref_mut() {
             transform_input(v, xs, n, &mut plane, g);
             for xi in 0..XI {
