@@ -237,10 +237,20 @@ impl Plane {
         self.v[at..at + LANES].copy_from_slice(&v.to_array());
     }
 
-    /// Interior pixel `i` of an `h × w` map, `(y + 1, x + 1)` padded.
+    /// The plane indices of the interior pixels `[p0, p0 + cnt)` of a map
+    /// `w` wide, `(y + 1, x + 1)` padded (no division per pixel).
     #[inline(always)]
-    fn interior(&self, i: usize, w: usize) -> usize {
-        self.at(i / w + 1, i % w + 1)
+    fn interior(&self, p0: usize, cnt: usize, w: usize) -> [usize; LANES] {
+        let (mut y, mut x) = (p0 / w, p0 % w);
+        let mut at = [0; LANES];
+        for a in &mut at[..cnt] {
+            *a = self.at(y + 1, x + 1);
+            x += 1;
+            if x == w {
+                (y, x) = (y + 1, 0);
+            }
+        }
+        at
     }
 
     /// The interior from `n` images' `[h, w]` maps at `src[j·stride..]` (lanes
@@ -261,9 +271,9 @@ impl Plane {
                 };
             }
             let cols = f32x8::transpose(rows);
-            for (k, &c) in cols[..cnt].iter().enumerate() {
-                let at = self.interior(p0 + k, w);
-                self.v[at..at + LANES].copy_from_slice(&c.to_array());
+            let at = self.interior(p0, cnt, w);
+            for (&c, &a) in cols[..cnt].iter().zip(&at) {
+                self.v[a..a + LANES].copy_from_slice(&c.to_array());
             }
         }
     }
@@ -275,8 +285,9 @@ impl Plane {
         for p0 in (0..hw).step_by(LANES) {
             let cnt = LANES.min(hw - p0);
             let mut rows = [f32x8::ZERO; LANES];
-            for (k, r) in rows[..cnt].iter_mut().enumerate() {
-                *r = load(&self.v[self.interior(p0 + k, w)..]);
+            let at = self.interior(p0, cnt, w);
+            for (r, &a) in rows[..cnt].iter_mut().zip(&at) {
+                *r = load(&self.v[a..]);
             }
             let imgs = f32x8::transpose(rows);
             for (j, v) in imgs[..n].iter().enumerate() {
@@ -293,6 +304,7 @@ impl Plane {
 
 /// `V[ξ, c, (t, j)] = (Bᵀ d_t B)[ξ]` for tile t of channel c of image j of
 /// the group `xs` (`n` images, the remaining lanes zero).
+#[inline(never)]
 fn transform_input(v: &mut [f32], xs: &[f32], n: usize, p: &mut Plane, g: &Conv2dGeom) {
     let (th, tw) = g.tiles();
     let (hw, in_img, t_n) = (g.h * g.w, g.c * g.h * g.w, g.wino_cols());
@@ -319,6 +331,7 @@ fn transform_input(v: &mut [f32], xs: &[f32], n: usize, p: &mut Plane, g: &Conv2
 
 /// `dx[j, c] (+)= Σ_t B dV_t Bᵀ` over the windows of the group's tiles (the
 /// padding's share dropped), for the `n` images of the group.
+#[inline(never)]
 fn input_adjoint(
     dxs: &mut [f32],
     acc: Acc,
@@ -351,6 +364,7 @@ fn input_adjoint(
 
 /// `ys[j, o] = Aᵀ M[·, o, (t, j)] A` (+ bias) for the `n` images of the group,
 /// cropped to the output size.
+#[inline(never)]
 fn transform_output(
     ys: &mut [f32],
     m: &[f32],
@@ -384,6 +398,7 @@ fn transform_output(
 
 /// `dM[ξ, o, (t, j)] = (A dY_t Aᵀ)[ξ]` for the `n` images of the group (the
 /// tile parts past the output edge read zero).
+#[inline(never)]
 fn output_adjoint(dm: &mut [f32], dys: &[f32], n: usize, p: &mut Plane, g: &Conv2dGeom) {
     let (th, tw) = g.tiles();
     let (hw, out_img, t_n) = (g.hw_out(), g.o * g.hw_out(), g.wino_cols());
