@@ -27,6 +27,10 @@
 //! is summed per chunk and the chunk partials are added in index order, so
 //! every result is bit-identical whatever the thread count.
 //!
+//! 3×3 stride-1 pad-1 convolutions with enough channels and images (FiLM's
+//! 64 → 64 at 7×7) run as Winograd F(2×2, 3×3) instead, in
+//! [`crate::winograd`], with the same chunks and the same fixed sum order.
+//!
 //! To add a variant (e.g. a direct SIMD kernel for a hot shape): keep the
 //! signatures (destination first, scratch passed in), dispatch on
 //! [`Conv2dGeom`], and test it against [`conv2d_naive`] below.

@@ -40,8 +40,8 @@ pub const LANES: usize = 8;
 /// Positions of a 4×4 transformed tile.
 const XI: usize = 16;
 /// Input and output channels a convolution needs for the Winograd path: with
-/// fewer, its GEMMs are too thin to pay for the transforms. Measured only on
-/// FiLM's 64 → 64 (DEVELOPERS.md).
+/// fewer, its GEMMs are too thin to pay for the transforms. The bound itself
+/// is a guess; only FiLM's 64 → 64 was measured (DEVELOPERS.md).
 pub const MIN_CHANNELS: usize = 16;
 
 /// Whether `ETHER_CONV_WINOGRAD` allows the Winograd path (`0` turns it off,
