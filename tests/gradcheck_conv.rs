@@ -13,6 +13,18 @@ fn rnd(shape: &[usize], seed: u64) -> Tensor {
 
 /// Check conv2d over the input (as a checked input) and weight / bias (as parameters).
 fn check_conv(name: &str, x: [usize; 4], w: [usize; 4], stride: usize, pad: usize, bias: bool) {
+    check_conv_with(name, x, w, stride, pad, bias, &CheckOptions::default());
+}
+
+fn check_conv_with(
+    name: &str,
+    x: [usize; 4],
+    w: [usize; 4],
+    stride: usize,
+    pad: usize,
+    bias: bool,
+    opts: &CheckOptions,
+) {
     let mut p = Params::new();
     let wid = p.add("conv.w", rnd(&w, 1));
     let bid = bias.then(|| p.add("conv.b", rnd(&[w[0]], 2)));
@@ -21,7 +33,7 @@ fn check_conv(name: &str, x: [usize; 4], w: [usize; 4], stride: usize, pad: usiz
         let bv = bid.map(|b| t.param(p, b));
         t.conv2d(v[0], wv, bv, stride, pad)
     };
-    let rep = check(&p, &[rnd(&x, 3)], f, &CheckOptions::default());
+    let rep = check(&p, &[rnd(&x, 3)], f, opts);
     assert_eq!(
         rep.per_tensor.len(),
         2 + bias as usize,
@@ -46,6 +58,29 @@ fn conv2d_3x3_stride1_pad1() {
         1,
         true,
     );
+}
+
+/// 64 images (chunks of 8) with 16 input and output channels: the Winograd
+/// F(2×2, 3×3) path of `tensor::winograd`, with and without bias.
+#[test]
+fn conv2d_3x3_stride1_pad1_winograd() {
+    let (x, w) = ([64, 16, 5, 5], [16, 16, 3, 3]);
+    if std::env::var("ETHER_CONV_WINOGRAD").as_deref() != Ok("0") {
+        let g = tensor::conv::Conv2dGeom::new(&x, &w, 1, 1);
+        assert!(g.winograd(), "{g:?} should take the Winograd path");
+    }
+    // The convolution is linear in each argument, so a central difference
+    // has no truncation error and a wide step only shrinks the rounding
+    // noise. At the default 1e-3 that noise reached 1.1e-2 here (the
+    // projected loss sums 25 600 outputs, and the Winograd forward rounds
+    // differently from one perturbation to the next). The element-by-element
+    // comparison with f64 gradients is in tensor's conv tests.
+    let opts = CheckOptions {
+        eps: 0.05,
+        ..CheckOptions::default()
+    };
+    check_conv_with("conv2d 3x3/1 pad1 winograd", x, w, 1, 1, false, &opts);
+    check_conv_with("conv2d 3x3/1 pad1 winograd bias", x, w, 1, 1, true, &opts);
 }
 
 #[test]

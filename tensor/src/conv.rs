@@ -1167,6 +1167,66 @@ mod tests {
         }
     }
 
+    /// Both gradients, element by element, against the same loops as
+    /// [`conv2d_naive`] run backwards in f64 (the adjoint test above checks
+    /// one random direction; this pins every entry).
+    #[test]
+    fn backward_matches_direct_gradients() {
+        for (k, (xs, ws, s, p)) in CASES.into_iter().enumerate() {
+            let g = Conv2dGeom::new(&xs, &ws, s, p);
+            let x = rnd(xs.iter().product(), 120 + k as u64);
+            let w = rnd(ws.iter().product(), 130 + k as u64);
+            let dy = rnd(g.n * g.o * g.hw_out(), 140 + k as u64);
+            let (dx, dw) = backward(&dy, &x, &w, &g);
+            let (mut ex, mut ew) = (vec![0f64; x.len()], vec![0f64; w.len()]);
+            // Σ |terms| of every entry: the scale its rounding error follows.
+            let (mut sx, mut sw) = (vec![0f64; x.len()], vec![0f64; w.len()]);
+            for n in 0..g.n {
+                for o in 0..g.o {
+                    for oy in 0..g.ho {
+                        for ox in 0..g.wo {
+                            let d = dy[((n * g.o + o) * g.ho + oy) * g.wo + ox] as f64;
+                            for c in 0..g.c {
+                                for i in 0..g.kh {
+                                    for j in 0..g.kw {
+                                        let iy = (oy * g.stride + i) as isize - g.pad as isize;
+                                        let ix = (ox * g.stride + j) as isize - g.pad as isize;
+                                        if iy < 0
+                                            || ix < 0
+                                            || iy >= g.h as isize
+                                            || ix >= g.w as isize
+                                        {
+                                            continue;
+                                        }
+                                        let xi =
+                                            ((n * g.c + c) * g.h + iy as usize) * g.w + ix as usize;
+                                        let wi = ((o * g.c + c) * g.kh + i) * g.kw + j;
+                                        ex[xi] += d * w[wi] as f64;
+                                        ew[wi] += d * x[xi] as f64;
+                                        sx[xi] += (d * w[wi] as f64).abs();
+                                        sw[wi] += (d * x[xi] as f64).abs();
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            // Every path (im2col, grouped, Winograd) was within 1.4e-7 of
+            // Σ|terms| when this was written: about one rounding of the scale.
+            for (name, got, want, scale) in [("dx", &dx, &ex, &sx), ("dw", &dw, &ew, &sw)] {
+                for (i, ((&a, &e), &sc)) in
+                    got.iter().zip(want.iter()).zip(scale.iter()).enumerate()
+                {
+                    assert!(
+                        (a as f64 - e).abs() < 1e-6 * (sc + 1e-3),
+                        "case {k} {name}[{i}]: {a} vs {e} (Σ|terms| {sc})"
+                    );
+                }
+            }
+        }
+    }
+
     /// `Acc::Replace` writes every input-gradient element (the slot may hold
     /// garbage) and equals accumulating into zeros.
     #[test]
