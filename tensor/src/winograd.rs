@@ -200,6 +200,25 @@ fn load(s: &[f32]) -> f32x8 {
     f32x8::from(<[f32; 8]>::try_from(&s[..LANES]).expect("8 lanes"))
 }
 
+/// The 16 vectors of one tile from a `[16, rows, T]` matrix: row `r`,
+/// columns `col..col + 8` of every position ξ (row stride `t_n`).
+#[inline(always)]
+fn load_tile(src: &[f32], rows: usize, r: usize, t_n: usize, col: usize) -> [f32x8; XI] {
+    let mut d = [f32x8::ZERO; XI];
+    for (xi, dv) in d.iter_mut().enumerate() {
+        *dv = load(&src[(xi * rows + r) * t_n + col..]);
+    }
+    d
+}
+
+/// The inverse of [`load_tile`]: one tile's 16 vectors into the matrix.
+#[inline(always)]
+fn store_tile(dst: &mut [f32], rows: usize, r: usize, t_n: usize, col: usize, tile: &[f32x8; XI]) {
+    for (xi, tv) in tile.iter().enumerate() {
+        dst[(xi * rows + r) * t_n + col..][..LANES].copy_from_slice(&tv.to_array());
+    }
+}
+
 /// A zero-padded plane of one channel of a group, [`LANES`] floats (one per
 /// image) per pixel, with a border of one (top, left) and enough (bottom,
 /// right) for whole tiles. Images are written into it with scalar stores and
@@ -320,10 +339,7 @@ fn transform_input(v: &mut [f32], xs: &[f32], n: usize, p: &mut Plane, g: &Conv2
                     *dv = p.get(2 * ti + k / 4, 2 * tj + k % 4);
                 }
                 let tr = sep_2d::<f32x8, 4, 4>(&d, input_1d);
-                let col = (ti * tw + tj) * LANES;
-                for (xi, tv) in tr.iter().enumerate() {
-                    v[(xi * g.c + c) * t_n + col..][..LANES].copy_from_slice(&tv.to_array());
-                }
+                store_tile(v, g.c, c, t_n, (ti * tw + tj) * LANES, &tr);
             }
         }
     }
@@ -346,11 +362,7 @@ fn input_adjoint(
         p.v.fill(0.0);
         for ti in 0..th {
             for tj in 0..tw {
-                let col = (ti * tw + tj) * LANES;
-                let mut d = [f32x8::ZERO; 16];
-                for (xi, dv) in d.iter_mut().enumerate() {
-                    *dv = load(&dv_all[(xi * g.c + c) * t_n + col..]);
-                }
+                let d = load_tile(dv_all, g.c, c, t_n, (ti * tw + tj) * LANES);
                 let tr = sep_2d::<f32x8, 4, 4>(&d, input_adj_1d);
                 for (k, tv) in tr.into_iter().enumerate() {
                     let (y, x) = (2 * ti + k / 4, 2 * tj + k % 4);
@@ -379,11 +391,7 @@ fn transform_output(
         let b = f32x8::splat(bias.map_or(0.0, |b| b[o]));
         for ti in 0..th {
             for tj in 0..tw {
-                let col = (ti * tw + tj) * LANES;
-                let mut mm = [f32x8::ZERO; 16];
-                for (xi, mv) in mm.iter_mut().enumerate() {
-                    *mv = load(&m[(xi * g.o + o) * t_n + col..]);
-                }
+                let mm = load_tile(m, g.o, o, t_n, (ti * tw + tj) * LANES);
                 let y = sep_2d::<f32x8, 4, 2>(&mm, output_1d);
                 for (k, &yv) in y[..4].iter().enumerate() {
                     // Tile parts past the edge land in the plane's border.
@@ -413,10 +421,7 @@ fn output_adjoint(dm: &mut [f32], dys: &[f32], n: usize, p: &mut Plane, g: &Conv
                     *dv = p.get(2 * ti + k / 2 + 1, 2 * tj + k % 2 + 1);
                 }
                 let tr = sep_2d::<f32x8, 2, 4>(&d, output_adj_1d);
-                let col = (ti * tw + tj) * LANES;
-                for (xi, tv) in tr.iter().enumerate() {
-                    dm[(xi * g.o + o) * t_n + col..][..LANES].copy_from_slice(&tv.to_array());
-                }
+                store_tile(dm, g.o, o, t_n, (ti * tw + tj) * LANES, &tr);
             }
         }
     }
