@@ -31,6 +31,8 @@ use autodiff::tape::BnUpdate;
 use autodiff::{Params, Tape, Tensor, Var};
 use nn::{Adam, AdamConfig, Buffers, Mode};
 use rand::Rng;
+use rayon::prelude::*;
+use std::sync::Arc;
 use std::time::Instant;
 
 /// Diagnostics of one update.
@@ -187,21 +189,34 @@ impl Batch {
     }
 }
 
-/// Observations of steps `t0..t1` as a `[(t1−t0)·B, C, S, S]` f32 input in [0, 1].
-fn obs_input(tape: &mut Tape, net: &AgentNet, seqs: &[&Sequence], t0: usize, t1: usize) -> Var {
+/// Observations of steps `t0..t1` as a `[(t1−t0)·B, C, S, S]` f32 tensor in
+/// [0, 1], in a buffer from `tape`'s pool. The online and target nets read
+/// the same frames, so [`Learner::forward`] converts each segment once and
+/// hands the tensor to both tapes; it is taken from the target tape, which is
+/// cleared last and so gets the buffer back for the next update.
+fn obs_tensor(
+    tape: &mut Tape,
+    net: &AgentNet,
+    seqs: &[&Sequence],
+    t0: usize,
+    t1: usize,
+) -> Arc<Tensor> {
     let ol = net.obs_len();
     let s = net.obs_size;
-    let mut o = tape.alloc(&[(t1 - t0) * seqs.len(), net.in_channels, s, s]);
-    let mut chunks = o.data_mut().chunks_exact_mut(ol);
-    for t in t0..t1 {
-        for seq in seqs {
-            let dst = chunks.next().expect("sized for every row");
-            for (d, &v) in dst.iter_mut().zip(&seq.steps[t].obs) {
+    let b = seqs.len();
+    let mut o = tape.alloc(&[(t1 - t0) * b, net.in_channels, s, s]);
+    // One frame per row, rows split over the threads: each element is the
+    // same division whatever the split.
+    o.data_mut()
+        .par_chunks_exact_mut(ol)
+        .enumerate()
+        .for_each(|(row, dst)| {
+            let src = &seqs[row % b].steps[t0 + row / b].obs;
+            for (d, &v) in dst.iter_mut().zip(src) {
                 *d = v as f32 / 255.0;
             }
-        }
-    }
-    tape.input(o)
+        });
+    Arc::new(o)
 }
 
 /// Run `net` with `params` over steps `t0..t1` of the batch from (h, c).
@@ -210,15 +225,15 @@ fn run_segment(
     tape: &mut Tape,
     net: &AgentNet,
     params: &Params,
-    seqs: &[&Sequence],
     batch: &Batch,
+    obs: &Arc<Tensor>,
     goal_enc: Var,
     t0: usize,
     t1: usize,
     h: Var,
     c: Var,
 ) -> Unrolled {
-    let obs = obs_input(tape, net, seqs, t0, t1);
+    let obs = tape.input(Arc::clone(obs));
     let e = tape.index_select(goal_enc, 0, &batch.goal_idx[t0 * batch.b..t1 * batch.b]);
     let inp = batch.segment(t0, t1);
     net.unroll(tape, params, &inp, obs, e, h, c, Mode::Train)
@@ -305,14 +320,19 @@ impl Learner {
         let e_tg = net.encode_goals(&mut self.target_tape, &self.target, &batch.goal_list);
         self.phases.goal_enc = lap(&mut clock);
 
+        // The frames of both segments, converted once and shared by the
+        // online and target tapes (the conversion counts under burn_in).
+        let obs_burn = (burn > 0).then(|| obs_tensor(&mut self.target_tape, net, &seqs, 0, burn));
+        let obs_win = obs_tensor(&mut self.target_tape, net, &seqs, burn, len);
+
         // Online burn-in without gradient from the stored state.
         let (mut h_on, mut c_on) = (batch.h0.clone(), batch.c0.clone());
-        if burn > 0 {
+        if let Some(obs) = &obs_burn {
             let bt_ = &mut self.burn_tape;
             let e = bt_.input(self.train_tape.value(e_on).clone());
             let h = bt_.input(batch.h0.clone());
             let c = bt_.input(batch.c0.clone());
-            let u = run_segment(bt_, net, &self.online, &seqs, &batch, e, 0, burn, h, c);
+            let u = run_segment(bt_, net, &self.online, &batch, obs, e, 0, burn, h, c);
             h_on = bt_.value(u.h).clone();
             c_on = bt_.value(u.c).clone();
         }
@@ -322,7 +342,7 @@ impl Learner {
         let tt = &mut self.train_tape;
         let h = tt.input(h_on);
         let c = tt.input(c_on);
-        let on = run_segment(tt, net, &self.online, &seqs, &batch, e_on, burn, len, h, c);
+        let on = run_segment(tt, net, &self.online, &batch, &obs_win, e_on, burn, len, h, c);
         self.phases.online_fwd = lap(&mut clock);
 
         // Target without gradient: burn-in from the stored state, then the
@@ -330,13 +350,13 @@ impl Learner {
         // changes nothing).
         let mut h_tg = self.target_tape.input(batch.h0.clone());
         let mut c_tg = self.target_tape.input(batch.c0.clone());
-        if burn > 0 {
+        if let Some(obs) = &obs_burn {
             let u = run_segment(
                 &mut self.target_tape,
                 net,
                 &self.target,
-                &seqs,
                 &batch,
+                obs,
                 e_tg,
                 0,
                 burn,
@@ -350,8 +370,8 @@ impl Learner {
             &mut self.target_tape,
             net,
             &self.target,
-            &seqs,
             &batch,
+            &obs_win,
             e_tg,
             burn,
             len,

@@ -523,28 +523,64 @@ const PACK_MIN_STEPS: usize = 3;
 
 /// The recurrent weight of a sequence, packed once for our GEMM kernel when
 /// it is used (see [`crate::sgemm`]): every step multiplies by the same W_hh.
+/// The packing runs on the sequence's threads into a buffer kept per thread
+/// ([`PACKED`]), so a 4096 × 1024 W_hh costs no allocation or zero-fill per
+/// call.
 struct Recurrent<'a> {
     w_hh: &'a [f32],
     packed: Option<crate::sgemm::PackedA>,
+}
+
+thread_local! {
+    /// The packing buffer a [`Recurrent`] takes and gives back on drop (a
+    /// second one alive on the same thread finds it empty and allocates).
+    static PACKED: std::cell::Cell<crate::sgemm::PackedA> =
+        std::cell::Cell::new(crate::sgemm::PackedA::new());
 }
 
 impl<'a> Recurrent<'a> {
     /// `w_hh` `[G, H]` for steps of batch `b`; packed when the step product
     /// is large enough for our kernel and `allow_packed`.
     fn new(w_hh: &'a [f32], g: usize, h: usize, b: usize, allow_packed: bool) -> Self {
-        let packed =
-            (allow_packed && crate::sgemm::available() && g * h * b >= crate::matmul::SGEMM_MIN)
-                .then(|| crate::sgemm::PackedA::from_row_major(w_hh, g, h));
-        Self { w_hh, packed }
+        Self::packed_as(w_hh, g, h, b, allow_packed, true)
     }
 
     /// `w_hh` `[G, H]` for the state-gradient products of a backward pass
     /// with batch `b`: packed as `W_hhᵀ` `[H, G]` when large enough.
     fn new_transposed(w_hh: &'a [f32], g: usize, h: usize, b: usize, allow_packed: bool) -> Self {
-        let packed =
-            (allow_packed && crate::sgemm::available() && g * h * b >= crate::matmul::SGEMM_MIN)
-                .then(|| crate::sgemm::PackedA::from_col_major(w_hh, h, g));
+        Self::packed_as(w_hh, h, g, b, allow_packed, false)
+    }
+
+    /// Packs `w_hh` as `[m, k]`: row-major (W_hh itself) or column-major
+    /// (W_hhᵀ).
+    fn packed_as(
+        w_hh: &'a [f32],
+        m: usize,
+        k: usize,
+        b: usize,
+        allow_packed: bool,
+        row_major: bool,
+    ) -> Self {
+        let use_ours =
+            allow_packed && crate::sgemm::available() && m * k * b >= crate::matmul::SGEMM_MIN;
+        let packed = use_ours.then(|| {
+            let threads = match crate::par::faer_par(m * k * b) {
+                faer::Par::Seq => 1,
+                faer::Par::Rayon(t) => t.get(),
+            };
+            let mut pa = PACKED.with(|c| c.take());
+            pa.repack(w_hh, m, k, row_major, threads);
+            pa
+        });
         Self { w_hh, packed }
+    }
+}
+
+impl Drop for Recurrent<'_> {
+    fn drop(&mut self) {
+        if let Some(pa) = self.packed.take() {
+            PACKED.with(|c| c.set(pa));
+        }
     }
 }
 
@@ -803,13 +839,17 @@ pub fn lstm_seq_fwd(
     if rows == 0 || h == 0 {
         return;
     }
-    act.copy_from_slice(gi);
-    if let Some(bias) = b_hh {
-        for row in act.chunks_exact_mut(g) {
-            for (a, &v) in row.iter_mut().zip(bias) {
-                *a += v;
-            }
-        }
+    // act = gi + b_hh in one pass, rows over the threads.
+    match b_hh {
+        Some(bias) => act
+            .par_chunks_exact_mut(g)
+            .zip(gi.par_chunks_exact(g))
+            .for_each(|(row, src)| {
+                for ((a, &x), &v) in row.iter_mut().zip(src).zip(bias) {
+                    *a = x + v;
+                }
+            }),
+        None => act.copy_from_slice(gi),
     }
     let par = crate::par::faer_par(b * h * g);
     let rec = Recurrent::new(w_hh, g, h, b, t_len >= PACK_MIN_STEPS);

@@ -245,6 +245,38 @@ impl PackedA {
         pa
     }
 
+    /// Packs a row-major (`row_major`) or column-major `a` `[m, k]` into
+    /// this buffer on up to `threads` threads, reusing its memory: a weight
+    /// repacked on every call (an LSTM's W_hh per sequence) costs no
+    /// allocation and no zero-fill once the buffer is large enough.
+    ///
+    /// # Panics
+    /// If `a` does not hold `m · k` elements.
+    #[track_caller]
+    pub fn repack(&mut self, a: &[f32], m: usize, k: usize, row_major: bool, threads: usize) {
+        assert_eq!(
+            a.len(),
+            m * k,
+            "PackedA::repack: {} elements for [{m}, {k}]",
+            a.len()
+        );
+        let (rs, cs) = if row_major { (k, 1) } else { (1, m) };
+        // SAFETY: `a` holds exactly the `m · k` elements of `[m, k]` in the
+        // layout `(rs, cs)` describes (checked above).
+        unsafe {
+            self.pack_par(
+                Strided {
+                    ptr: a.as_ptr(),
+                    rs,
+                    cs,
+                },
+                m,
+                k,
+                threads.max(1),
+            )
+        };
+    }
+
     /// Rows and inner dimension of the packed matrix.
     pub fn shape(&self) -> (usize, usize) {
         (self.m, self.k)
@@ -764,6 +796,36 @@ unsafe fn kernel_avx2<const R: usize>(
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn repack_matches_fresh_packing_on_any_thread_count() {
+        if !available() {
+            eprintln!("no AVX2 + FMA (or ETHER_GEMM_FAER set): packing not tested here");
+            return;
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        // One buffer reused across shapes, larger then smaller, so stale
+        // contents from an earlier packing would show.
+        let mut pa = PackedA::new();
+        for &(m, k) in &[(300, 700), (37, 1030), (12, 5), (1, 1)] {
+            let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+            for row_major in [true, false] {
+                let fresh = if row_major {
+                    PackedA::from_row_major(&a, m, k)
+                } else {
+                    PackedA::from_col_major(&a, m, k)
+                };
+                for threads in [1, 2, 3] {
+                    pa.repack(&a, m, k, row_major, threads);
+                    assert_eq!(pa.shape(), (m, k));
+                    assert!(
+                        pa.data[..m * k] == fresh.data[..m * k],
+                        "[{m}, {k}] row_major={row_major} threads={threads}: packing differs"
+                    );
+                }
+            }
+        }
+    }
 
     #[test]
     fn matches_naive_over_tails_strides_and_threads() {
