@@ -500,15 +500,90 @@ fn im2col_k3s2p1(col: &mut [f32], ld: usize, x: &[f32], g: &Conv2dGeom) {
                     d2.fill(0.0);
                     continue;
                 }
-                let row = &img[y * g.w..(y + 1) * g.w];
-                for ((e, o), p) in d1.iter_mut().zip(d2.iter_mut()).zip(row.chunks_exact(2)) {
-                    (*e, *o) = (p[0], p[1]);
-                }
-                d0[0] = 0.0;
-                for (d, p) in d0[1..].iter_mut().zip(row[1..].chunks_exact(2)) {
-                    *d = p[0];
-                }
+                split_taps(d0, d1, d2, &img[y * g.w..(y + 1) * g.w]);
             }
+        }
+    }
+}
+
+/// One input row of a 3×3/2 pad-1 conv into its three taps:
+/// `d1[ox] = row[2·ox]`, `d2[ox] = row[2·ox + 1]`, `d0[ox] = row[2·ox − 1]`
+/// (0 for `ox = 0`). `row.len() = 2·wo` for `wo = d0.len()`. Eight outputs
+/// at a time on x86-64 with AVX2 (two loads deinterleaved by shuffles; tap 0
+/// is tap 2 moved one lane up, with the last odd value of the previous eight
+/// carried in), masked at the row's end; elsewhere element by element. Both
+/// move the same values.
+fn split_taps(d0: &mut [f32], d1: &mut [f32], d2: &mut [f32], row: &[f32]) {
+    let wo = d0.len();
+    assert!(
+        d1.len() == wo && d2.len() == wo && row.len() == 2 * wo,
+        "split_taps: taps of {wo}, {} and {} for a row of {}",
+        d1.len(),
+        d2.len(),
+        row.len()
+    );
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+    // SAFETY: AVX2 is enabled at compile time; every load reads inside `row`
+    // and every store writes inside `d0`, `d1`, `d2` (lengths checked above;
+    // the masks cover only the `n ≤ 8` outputs left and their `2·n` inputs).
+    unsafe {
+        use std::arch::x86_64::*;
+        // Lane k of the mask is on when k < n.
+        let mask = |n: usize| {
+            let idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), idx)
+        };
+        let up = _mm256_setr_epi32(7, 0, 1, 2, 3, 4, 5, 6);
+        let mut carry = _mm256_setzero_ps();
+        let mut ox = 0;
+        while ox < wo {
+            let n = (wo - ox).min(8);
+            let src = row.as_ptr().add(2 * ox);
+            let (a, b) = if n == 8 {
+                (_mm256_loadu_ps(src), _mm256_loadu_ps(src.add(8)))
+            } else {
+                (
+                    _mm256_maskload_ps(src, mask((2 * n).min(8))),
+                    _mm256_maskload_ps(src.add(8), mask((2 * n).saturating_sub(8))),
+                )
+            };
+            // [a0 a2 b0 b2 | a4 a6 b4 b6] → [a0 a2 a4 a6 b0 b2 b4 b6].
+            let even = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(
+                _mm256_castps_pd(_mm256_shuffle_ps::<0b10_00_10_00>(a, b)),
+            ));
+            let odd = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(
+                _mm256_castps_pd(_mm256_shuffle_ps::<0b11_01_11_01>(a, b)),
+            ));
+            // Tap 0: the odd values one lane up, lane 0 the carried one.
+            let shifted = _mm256_permutevar8x32_ps(odd, up);
+            let tap0 = _mm256_blend_ps::<1>(shifted, carry);
+            carry = _mm256_permutevar8x32_ps(odd, _mm256_set1_epi32(7));
+            let (p0, p1, p2) = (
+                d0.as_mut_ptr().add(ox),
+                d1.as_mut_ptr().add(ox),
+                d2.as_mut_ptr().add(ox),
+            );
+            if n == 8 {
+                _mm256_storeu_ps(p0, tap0);
+                _mm256_storeu_ps(p1, even);
+                _mm256_storeu_ps(p2, odd);
+            } else {
+                let m = mask(n);
+                _mm256_maskstore_ps(p0, m, tap0);
+                _mm256_maskstore_ps(p1, m, even);
+                _mm256_maskstore_ps(p2, m, odd);
+            }
+            ox += 8;
+        }
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
+    {
+        for ((e, o), p) in d1.iter_mut().zip(d2.iter_mut()).zip(row.chunks_exact(2)) {
+            (*e, *o) = (p[0], p[1]);
+        }
+        d0[0] = 0.0;
+        for (d, p) in d0[1..].iter_mut().zip(row[1..].chunks_exact(2)) {
+            *d = p[0];
         }
     }
 }
@@ -1045,7 +1120,7 @@ mod tests {
     /// (`crate::winograd`): FiLM's 7×7 with one full 8-image group per chunk,
     /// and an odd 5×6 map (a tile past the edge on each axis) with 10-image
     /// chunks (a group of 8 and one of 2) and 17 output channels.
-    const CASES: [([usize; 4], [usize; 4], usize, usize); 15] = [
+    const CASES: [([usize; 4], [usize; 4], usize, usize); 17] = [
         ([2, 3, 9, 8], [4, 3, 3, 3], 2, 1),
         ([2, 2, 8, 10], [3, 2, 3, 3], 2, 1),
         ([2, 2, 7, 9], [3, 2, 3, 3], 2, 1),
@@ -1061,7 +1136,27 @@ mod tests {
         ([50, 2, 7, 7], [2, 2, 4, 4], 2, 1),
         ([64, 16, 7, 7], [16, 16, 3, 3], 1, 1),
         ([80, 16, 5, 6], [17, 16, 3, 3], 1, 1),
+        // 3×3/2 rows of 19 and 8 outputs: whole and masked SIMD blocks.
+        ([2, 3, 9, 38], [4, 3, 3, 3], 2, 1),
+        ([3, 2, 6, 16], [3, 2, 3, 3], 2, 1),
     ];
+
+    #[test]
+    fn split_taps_matches_the_index_formula() {
+        for wo in 1..=27 {
+            let row: Vec<f32> = (0..2 * wo).map(|i| i as f32 + 0.5).collect();
+            let (mut d0, mut d1, mut d2) = (vec![-1.0; wo], vec![-1.0; wo], vec![-1.0; wo]);
+            split_taps(&mut d0, &mut d1, &mut d2, &row);
+            for ox in 0..wo {
+                let t0 = if ox == 0 { 0.0 } else { row[2 * ox - 1] };
+                assert_eq!(
+                    (d0[ox], d1[ox], d2[ox]),
+                    (t0, row[2 * ox], row[2 * ox + 1]),
+                    "wo {wo}, ox {ox}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn winograd_runs_exactly_the_cases_meant_for_it() {
@@ -1073,7 +1168,7 @@ mod tests {
             .map(|(xs, ws, s, p)| Conv2dGeom::new(xs, ws, *s, *p).winograd())
             .collect();
         let mut want = vec![false; 13];
-        want.extend([true, true]);
+        want.extend([true, true, false, false]);
         assert_eq!(wino, want);
         // Chunks of fewer than 8 images (a batch of 56 or less) stay on im2col.
         let small = Conv2dGeom::new(&[56, 64, 7, 7], &[64, 64, 3, 3], 1, 1);
