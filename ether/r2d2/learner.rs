@@ -342,7 +342,18 @@ impl Learner {
         let tt = &mut self.train_tape;
         let h = tt.input(h_on);
         let c = tt.input(c_on);
-        let on = run_segment(tt, net, &self.online, &batch, &obs_win, e_on, burn, len, h, c);
+        let on = run_segment(
+            tt,
+            net,
+            &self.online,
+            &batch,
+            &obs_win,
+            e_on,
+            burn,
+            len,
+            h,
+            c,
+        );
         self.phases.online_fwd = lap(&mut clock);
 
         // Target without gradient: burn-in from the stored state, then the

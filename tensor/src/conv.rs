@@ -548,12 +548,12 @@ fn split_taps(d0: &mut [f32], d1: &mut [f32], d2: &mut [f32], row: &[f32]) {
                 )
             };
             // [a0 a2 b0 b2 | a4 a6 b4 b6] → [a0 a2 a4 a6 b0 b2 b4 b6].
-            let even = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(
-                _mm256_castps_pd(_mm256_shuffle_ps::<0b10_00_10_00>(a, b)),
-            ));
-            let odd = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(
-                _mm256_castps_pd(_mm256_shuffle_ps::<0b11_01_11_01>(a, b)),
-            ));
+            let even = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(
+                _mm256_shuffle_ps::<0b10_00_10_00>(a, b),
+            )));
+            let odd = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(
+                _mm256_shuffle_ps::<0b11_01_11_01>(a, b),
+            )));
             // Tap 0: the odd values one lane up, lane 0 the carried one.
             let shifted = _mm256_permutevar8x32_ps(odd, up);
             let tap0 = _mm256_blend_ps::<1>(shifted, carry);

@@ -221,27 +221,8 @@ impl PackedA {
 
     #[track_caller]
     fn from_slice(op: &str, a: &[f32], m: usize, k: usize, row_major: bool) -> Self {
-        assert_eq!(
-            a.len(),
-            m * k,
-            "PackedA::{op}: {} elements for [{m}, {k}]",
-            a.len()
-        );
-        let (rs, cs) = if row_major { (k, 1) } else { (1, m) };
         let mut pa = Self::new();
-        // SAFETY: `a` holds exactly the `m · k` elements of `[m, k]` in the
-        // layout `(rs, cs)` describes (checked above).
-        unsafe {
-            pa.pack(
-                Strided {
-                    ptr: a.as_ptr(),
-                    rs,
-                    cs,
-                },
-                m,
-                k,
-            )
-        };
+        pa.pack_slice(op, a, m, k, row_major, 1);
         pa
     }
 
@@ -254,10 +235,24 @@ impl PackedA {
     /// If `a` does not hold `m · k` elements.
     #[track_caller]
     pub fn repack(&mut self, a: &[f32], m: usize, k: usize, row_major: bool, threads: usize) {
+        self.pack_slice("repack", a, m, k, row_major, threads);
+    }
+
+    /// [`PackedA::repack`], naming `op` in the length check's message.
+    #[track_caller]
+    fn pack_slice(
+        &mut self,
+        op: &str,
+        a: &[f32],
+        m: usize,
+        k: usize,
+        row_major: bool,
+        threads: usize,
+    ) {
         assert_eq!(
             a.len(),
             m * k,
-            "PackedA::repack: {} elements for [{m}, {k}]",
+            "PackedA::{op}: {} elements for [{m}, {k}]",
             a.len()
         );
         let (rs, cs) = if row_major { (k, 1) } else { (1, m) };
