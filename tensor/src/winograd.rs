@@ -325,21 +325,46 @@ impl Plane {
 /// the group `xs` (`n` images, the remaining lanes zero).
 #[inline(never)]
 fn transform_input(v: &mut [f32], xs: &[f32], n: usize, p: &mut Plane, g: &Conv2dGeom) {
-    let (th, tw) = g.tiles();
-    let (hw, in_img, t_n) = (g.h * g.w, g.c * g.h * g.w, g.wino_cols());
     // The border and the lanes past `n` must read zero ([`input_adjoint`]
     // leaves sums there); the rest is rewritten for every channel.
+    let img = g.c * g.h * g.w;
+    gather_transform_store::<4>(v, xs, g.c, img, n, (g.h, g.w), 0, input_1d, p, g);
+}
+
+/// The loop [`transform_input`] and [`output_adjoint`] share. The plane is
+/// zeroed once. Then, for each of the `nch` channels of the group: the
+/// channel's `[rows, cols]` map (channel stride `rows·cols`, image stride
+/// `img` in `src`) is gathered into the plane's interior; every tile's
+/// `R × R` window, tile `(ti, tj)` at plane position `(2·ti + off,
+/// 2·tj + off)`, is transformed to `4 × 4` with `f` along both axes and
+/// stored as the channel's entries of `dst` `[ξ, nch, T]`.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn gather_transform_store<const R: usize>(
+    dst: &mut [f32],
+    src: &[f32],
+    nch: usize,
+    img: usize,
+    n: usize,
+    (rows, cols): (usize, usize),
+    off: usize,
+    f: impl Fn([f32x8; R]) -> [f32x8; 4] + Copy,
+    p: &mut Plane,
+    g: &Conv2dGeom,
+) {
+    let (th, tw) = g.tiles();
+    let (hw, t_n) = (rows * cols, g.wino_cols());
     p.v.fill(0.0);
-    for c in 0..g.c {
-        p.gather(&xs[c * hw..], in_img, n, g.h, g.w);
+    for ch in 0..nch {
+        p.gather(&src[ch * hw..], img, n, rows, cols);
         for ti in 0..th {
             for tj in 0..tw {
                 let mut d = [f32x8::ZERO; 16];
-                for (k, dv) in d.iter_mut().enumerate() {
-                    *dv = p.get(2 * ti + k / 4, 2 * tj + k % 4);
+                for (k, dv) in d[..R * R].iter_mut().enumerate() {
+                    *dv = p.get(2 * ti + k / R + off, 2 * tj + k % R + off);
                 }
-                let tr = sep_2d::<f32x8, 4, 4>(&d, input_1d);
-                store_tile(v, g.c, c, t_n, (ti * tw + tj) * LANES, &tr);
+                let tr = sep_2d::<f32x8, R, 4>(&d, f);
+                store_tile(dst, nch, ch, t_n, (ti * tw + tj) * LANES, &tr);
             }
         }
     }
@@ -408,23 +433,10 @@ fn transform_output(
 /// tile parts past the output edge read zero).
 #[inline(never)]
 fn output_adjoint(dm: &mut [f32], dys: &[f32], n: usize, p: &mut Plane, g: &Conv2dGeom) {
-    let (th, tw) = g.tiles();
-    let (hw, out_img, t_n) = (g.hw_out(), g.o * g.hw_out(), g.wino_cols());
-    // dY of one output channel in the plane's interior (the border stays zero).
-    p.v.fill(0.0);
-    for o in 0..g.o {
-        p.gather(&dys[o * hw..], out_img, n, g.ho, g.wo);
-        for ti in 0..th {
-            for tj in 0..tw {
-                let mut d = [f32x8::ZERO; 4];
-                for (k, dv) in d.iter_mut().enumerate() {
-                    *dv = p.get(2 * ti + k / 2 + 1, 2 * tj + k % 2 + 1);
-                }
-                let tr = sep_2d::<f32x8, 2, 4>(&d, output_adj_1d);
-                store_tile(dm, g.o, o, t_n, (ti * tw + tj) * LANES, &tr);
-            }
-        }
-    }
+    // dY of one output channel in the plane's interior (the border stays
+    // zero); tile (ti, tj) covers outputs from (2·ti, 2·tj), plane (+1, +1).
+    let img = g.o * g.hw_out();
+    gather_transform_store::<2>(dm, dys, g.o, img, n, (g.ho, g.wo), 1, output_adj_1d, p, g);
 }
 
 /// The three scratch matrices of a chunk.
