@@ -98,10 +98,7 @@ pub fn gemm(
         return;
     }
     if uses_sgemm(m, k, n, ta) {
-        let threads = match par {
-            faer::Par::Seq => 1,
-            faer::Par::Rayon(t) => t.get(),
-        };
+        let threads = crate::par::par_threads(par);
         let (ars, acs) = if ta { (1, m) } else { (k, 1) };
         let (brs, bcs) = if tb { (1, k) } else { (n, 1) };
         // SAFETY: the asserts above bound every element of both operands and

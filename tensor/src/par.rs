@@ -17,6 +17,15 @@ pub fn threads() -> usize {
     rayon::current_num_threads()
 }
 
+/// Threads a faer parallelism stands for (1 for `Par::Seq`), for kernels
+/// of ours that take a thread count instead.
+pub fn par_threads(par: faer::Par) -> usize {
+    match par {
+        faer::Par::Seq => 1,
+        faer::Par::Rayon(t) => t.get(),
+    }
+}
+
 /// faer parallelism matching rayon's pool, or sequential for small work.
 /// Call sites already inside a rayon parallel loop must pass `Par::Seq`.
 pub fn faer_par(flops: usize) -> faer::Par {

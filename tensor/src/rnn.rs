@@ -564,10 +564,7 @@ impl<'a> Recurrent<'a> {
         let use_ours =
             allow_packed && crate::sgemm::available() && m * k * b >= crate::matmul::SGEMM_MIN;
         let packed = use_ours.then(|| {
-            let threads = match crate::par::faer_par(m * k * b) {
-                faer::Par::Seq => 1,
-                faer::Par::Rayon(t) => t.get(),
-            };
+            let threads = crate::par::par_threads(crate::par::faer_par(m * k * b));
             let mut pa = PACKED.with(|c| c.take());
             pa.repack(w_hh, m, k, row_major, threads);
             pa
