@@ -86,6 +86,11 @@ impl Geom {
 #[cfg(target_arch = "x86_64")]
 const PF: usize = 16;
 
+/// How many k-steps ahead a tile that reads its A panel for the first time
+/// (the first column tile of a block) prefetches A.
+#[cfg(target_arch = "x86_64")]
+const PF_A: usize = 48;
+
 /// The kernel this CPU runs (checked once), `None` where faer does every
 /// product: no AVX2 + FMA, or `ETHER_GEMM_FAER` set.
 pub fn isa() -> Option<Isa> {
@@ -613,6 +618,7 @@ unsafe fn block(
             tile(
                 g.isa,
                 h,
+                jp == 0,
                 kc,
                 apanel,
                 bpanel,
@@ -634,6 +640,7 @@ unsafe fn block(
 unsafe fn tile(
     isa: Isa,
     h: usize,
+    first: bool,
     kc: usize,
     ap: *const f32,
     bp: *const f32,
@@ -647,8 +654,9 @@ unsafe fn tile(
     {
         macro_rules! go {
             ($kernel:ident: $($r:literal)*) => {
-                match h {
-                    $($r => $kernel::<$r>(kc, ap, bp, c, ldc, alpha, add, w),)*
+                match (h, first) {
+                    $(($r, true) => $kernel::<$r, true>(kc, ap, bp, c, ldc, alpha, add, w),)*
+                    $(($r, false) => $kernel::<$r, false>(kc, ap, bp, c, ldc, alpha, add, w),)*
                     _ => unreachable!("sgemm tile of {h} rows ({isa:?})"),
                 }
             };
@@ -660,7 +668,7 @@ unsafe fn tile(
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (isa, h, kc, ap, bp, c, ldc, alpha, add, w);
+        let _ = (isa, h, first, kc, ap, bp, c, ldc, alpha, add, w);
         unreachable!("sgemm::tile without x86-64: sgemm::available() is false here");
     }
 }
@@ -669,7 +677,7 @@ unsafe fn tile(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn kernel<const R: usize>(
+unsafe fn kernel<const R: usize, const PFA: bool>(
     kc: usize,
     ap: *const f32,
     bp: *const f32,
@@ -688,6 +696,9 @@ unsafe fn kernel<const R: usize>(
         let b1 = _mm512_loadu_ps(b.add(16));
         _mm_prefetch::<_MM_HINT_T0>(b.add(PF * 32) as *const i8);
         _mm_prefetch::<_MM_HINT_T0>(b.add(PF * 32 + 16) as *const i8);
+        if PFA {
+            _mm_prefetch::<_MM_HINT_T0>(a.add(PF_A * R) as *const i8);
+        }
         for r in 0..R {
             let x = _mm512_set1_ps(*a.add(r));
             lo[r] = _mm512_fmadd_ps(x, b0, lo[r]);
@@ -729,7 +740,7 @@ unsafe fn kernel<const R: usize>(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn kernel_avx2<const R: usize>(
+unsafe fn kernel_avx2<const R: usize, const PFA: bool>(
     kc: usize,
     ap: *const f32,
     bp: *const f32,
@@ -747,6 +758,9 @@ unsafe fn kernel_avx2<const R: usize>(
         let b0 = _mm256_loadu_ps(b);
         let b1 = _mm256_loadu_ps(b.add(8));
         _mm_prefetch::<_MM_HINT_T0>(b.add(PF * 16) as *const i8);
+        if PFA {
+            _mm_prefetch::<_MM_HINT_T0>(a.add(PF_A * R) as *const i8);
+        }
         for r in 0..R {
             let x = _mm256_broadcast_ss(&*a.add(r));
             lo[r] = _mm256_fmadd_ps(x, b0, lo[r]);
