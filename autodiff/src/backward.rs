@@ -215,7 +215,7 @@ impl Tape {
                 Op::Shape(o) => ops::shape::backward(&mut ctx, out, o, &g),
                 Op::Loss(o) => ops::loss::backward(&mut ctx, out, o, &g),
                 Op::Conv(o) => ops::conv::backward(&mut ctx, out, o, &g),
-                Op::Norm(o) => ops::norm::backward(&mut ctx, out, o, &g),
+                Op::Norm(o) => ops::norm::backward(&mut ctx, o, &g),
                 Op::Rnn(o) => ops::rnn::backward(&mut ctx, out, o, &g),
                 Op::Random(o) => ops::random::backward(&mut ctx, out, o, &g),
                 Op::Testing(o) => ops::testing::backward(&mut ctx, out, o, &g),

@@ -9,8 +9,10 @@
 //! backward = [`bn_grad_sums`] (read dy and x) + [`bn_input_grad`] (read,
 //! write dx). The affine form `y = x·scale + shift` and
 //! `dx = A·dy + B·(x − μ) + D` fold every per-channel constant out of the
-//! element loop. Optional ReLU fusion: `relu(y)` forward, and in backward the
-//! output is the mask (`y > 0`).
+//! element loop. Optional ReLU fusion: `relu(y)` forward; in backward the mask
+//! `y > 0` is recomputed from x and the forward's own `scale`, `shift` (a
+//! [`ReluMask`]: the same `mul_add`, so the same bits) instead of reading the
+//! output, one stream fewer in each backward pass.
 //!
 //! Accuracy: per-channel sums are accumulated in f64 over short f32x8 runs of
 //! at most [`RUN`] elements, and the variance is taken around a shift (the
@@ -27,6 +29,34 @@ use crate::matmul::Acc;
 use crate::par::ELEMENTWISE_MIN;
 use rayon::prelude::*;
 use wide::{f32x8, CmpGt};
+
+/// The fused ReLU of a [`bn_apply`] with `relu`, for the backward: the
+/// output was positive where `x·scale[c] + shift[c] > 0`, computed with the
+/// same `mul_add` as the forward (so exactly the same mask). Pass the
+/// forward's `scale` and `shift`.
+#[derive(Clone, Copy, Debug)]
+pub struct ReluMask<'a> {
+    pub scale: &'a [f32],
+    pub shift: &'a [f32],
+}
+
+impl ReluMask<'_> {
+    fn check(&self, op: &str, c: usize) {
+        check_len(&format!("{op}: mask scale"), self.scale.len(), c);
+        check_len(&format!("{op}: mask shift"), self.shift.len(), c);
+    }
+
+    /// Channel `ch`'s `(scale, shift)`.
+    fn at(&self, ch: usize) -> (f32, f32) {
+        (self.scale[ch], self.shift[ch])
+    }
+}
+
+/// Whether the fused ReLU passed value `x` of a channel with `mask`
+/// `(scale, shift)` (always, without a mask).
+fn passes(x: f32, mask: Option<(f32, f32)>) -> bool {
+    mask.is_none_or(|(a, b)| x.mul_add(a, b) > 0.0)
+}
 
 /// Longest run summed in f32 before it is folded into an f64 accumulator.
 const RUN: usize = 512;
@@ -103,27 +133,25 @@ impl PairSums {
         }
     }
 
-    /// Add Σ dy' and Σ dy'·(x − m) of a run, dy' = dy masked by `y > 0`
-    /// when `mask` is given.
-    fn grad(&mut self, dy: &[f32], x: &[f32], mask: Option<&[f32]>, m: f32) {
+    /// Add Σ dy' and Σ dy'·(x − m) of a run, dy' = dy masked by the fused
+    /// ReLU (`x·a + b > 0`) when `mask` = `(a, b)` is given.
+    fn grad(&mut self, dy: &[f32], x: &[f32], mask: Option<(f32, f32)>, m: f32) {
         let mv = f32x8::splat(m);
         let lanes = |s: &[f32]| f32x8::from(<[f32; 8]>::try_from(s).expect("8 lanes"));
-        for (r, (dyr, xr)) in dy.chunks(RUN).zip(x.chunks(RUN)).enumerate() {
-            let yr = mask.map(|y| &y[r * RUN..r * RUN + dyr.len()]);
+        let ab = mask.map(|(a, b)| (f32x8::splat(a), f32x8::splat(b)));
+        for (dyr, xr) in dy.chunks(RUN).zip(x.chunks(RUN)) {
             let body = dyr.len() / 8 * 8;
             for i in (0..body).step_by(8) {
                 let mut g = lanes(&dyr[i..i + 8]);
-                if let Some(y) = yr {
-                    g = lanes(&y[i..i + 8]).cmp_gt(f32x8::ZERO) & g;
+                let xv = lanes(&xr[i..i + 8]);
+                if let Some((a, b)) = ab {
+                    g = xv.mul_add(a, b).cmp_gt(f32x8::ZERO) & g;
                 }
                 self.l1 += g;
-                self.l2 = g.mul_add(lanes(&xr[i..i + 8]) - mv, self.l2);
+                self.l2 = g.mul_add(xv - mv, self.l2);
             }
             for i in body..dyr.len() {
-                let g = match yr {
-                    Some(y) if y[i] <= 0.0 => 0.0,
-                    _ => dyr[i],
-                };
+                let g = if passes(xr[i], mask) { dyr[i] } else { 0.0 };
                 self.t1 += g;
                 self.t2 += g * (xr[i] - m);
             }
@@ -275,7 +303,7 @@ fn affine_run(o: &mut [f32], x: &[f32], a: f32, b: f32, relu: bool) {
 }
 
 /// Per-channel `Σ dy'` and `Σ dy'·(x − center[c])` over `[n, c, s]`, where
-/// `dy' = dy · [y > 0]` when the ReLU output `y` is given as `mask`.
+/// `dy' = dy · [y > 0]` for the fused ReLU's output `y` when `mask` is given.
 ///
 /// # Panics
 /// If the lengths disagree.
@@ -286,7 +314,7 @@ pub fn bn_grad_sums(
     sum_dy_xc: &mut [f32],
     dy: &[f32],
     x: &[f32],
-    mask: Option<&[f32]>,
+    mask: Option<ReluMask<'_>>,
     center: &[f32],
     n: usize,
     c: usize,
@@ -296,16 +324,16 @@ pub fn bn_grad_sums(
     check_len("bn_grad_sums: dy", dy.len(), len);
     check_len("bn_grad_sums: x", x.len(), len);
     if let Some(m) = mask {
-        check_len("bn_grad_sums: mask", m.len(), len);
+        m.check("bn_grad_sums", c);
     }
     check_len("bn_grad_sums: sum_dy", sum_dy.len(), c);
     check_len("bn_grad_sums: sum_dy_xc", sum_dy_xc.len(), c);
     check_len("bn_grad_sums: center", center.len(), c);
     if s == 1 {
         let mut acc = vec![(0f64, 0f64); c];
-        for (r, (g, xr)) in dy.chunks_exact(c).zip(x.chunks_exact(c)).enumerate() {
+        for (g, xr) in dy.chunks_exact(c).zip(x.chunks_exact(c)) {
             for (ch, (a1, a2)) in acc.iter_mut().enumerate() {
-                if mask.is_some_and(|m| m[r * c + ch] <= 0.0) {
+                if !passes(xr[ch], mask.map(|m| m.at(ch))) {
                     continue;
                 }
                 *a1 += g[ch] as f64;
@@ -319,8 +347,7 @@ pub fn bn_grad_sums(
     }
     let sums = channel_sums(n, c, len >= ELEMENTWISE_MIN, |acc, i, ch| {
         let r = (i * c + ch) * s..(i * c + ch + 1) * s;
-        let m = mask.map(|m| &m[r.clone()]);
-        acc.grad(&dy[r.clone()], &x[r], m, center[ch]);
+        acc.grad(&dy[r.clone()], &x[r], mask.map(|m| m.at(ch)), center[ch]);
     });
     for (ch, &(s1, s2)) in sums.iter().enumerate() {
         (sum_dy[ch], sum_dy_xc[ch]) = (s1 as f32, s2 as f32);
@@ -337,7 +364,7 @@ pub struct BnGradCoef<'a> {
 }
 
 /// `dx (+)= a[c]·dy' + b[c]·(x − center[c]) + d[c]` over `[n, c, s]`, with
-/// `dy'` masked by the ReLU output `mask > 0` when given; `acc` says whether
+/// `dy'` masked by the fused ReLU when `mask` is given; `acc` says whether
 /// `dx` is overwritten (its old contents unread) or added to.
 ///
 /// # Panics
@@ -348,7 +375,7 @@ pub fn bn_input_grad(
     dx: &mut [f32],
     dy: &[f32],
     x: &[f32],
-    mask: Option<&[f32]>,
+    mask: Option<ReluMask<'_>>,
     k: BnGradCoef<'_>,
     acc: Acc,
     n: usize,
@@ -361,7 +388,7 @@ pub fn bn_input_grad(
     check_len("bn_input_grad: dy", dy.len(), len);
     check_len("bn_input_grad: x", x.len(), len);
     if let Some(m) = mask {
-        check_len("bn_input_grad: mask", m.len(), len);
+        m.check("bn_input_grad", c);
     }
     for v in [k.a, k.b, k.d, k.center] {
         check_len("bn_input_grad: coefficients", v.len(), c);
@@ -369,14 +396,13 @@ pub fn bn_input_grad(
     let img = c * s;
     let image = |(i, dxi): (usize, &mut [f32])| {
         let r = i * img..(i + 1) * img;
-        let (dyi, xi) = (&dy[r.clone()], &x[r.clone()]);
-        let mi = mask.map(|m| &m[r]);
+        let (dyi, xi) = (&dy[r.clone()], &x[r]);
         if s == 1 {
             for ch in 0..c {
-                let g = if mi.is_some_and(|m| m[ch] <= 0.0) {
-                    0.0
-                } else {
+                let g = if passes(xi[ch], mask.map(|m| m.at(ch))) {
                     dyi[ch]
+                } else {
+                    0.0
                 };
                 let v = k.a[ch] * g + k.b[ch] * (xi[ch] - k.center[ch]) + k.d[ch];
                 dxi[ch] = if add { dxi[ch] + v } else { v };
@@ -385,7 +411,7 @@ pub fn bn_input_grad(
         }
         for ch in 0..c {
             let r = ch * s..(ch + 1) * s;
-            let m = mi.map(|m| &m[r.clone()]);
+            let m = mask.map(|m| m.at(ch));
             let coef = [k.a[ch], k.b[ch], k.d[ch], k.center[ch]];
             input_grad_run(&mut dxi[r.clone()], &dyi[r.clone()], &xi[r], m, coef, add);
         }
@@ -401,11 +427,12 @@ fn input_grad_run(
     dx: &mut [f32],
     dy: &[f32],
     x: &[f32],
-    mask: Option<&[f32]>,
+    mask: Option<(f32, f32)>,
     k: [f32; 4],
     add: bool,
 ) {
     let [a, b, d, m] = k;
+    let relu = mask.map(|(p, q)| (f32x8::splat(p), f32x8::splat(q)));
     let (av, bv, dv, mv) = (
         f32x8::splat(a),
         f32x8::splat(b),
@@ -416,20 +443,18 @@ fn input_grad_run(
     let body = dx.len() / 8 * 8;
     for i in (0..body).step_by(8) {
         let mut g = lanes(&dy[i..i + 8]);
-        if let Some(y) = mask {
-            g = lanes(&y[i..i + 8]).cmp_gt(f32x8::ZERO) & g;
+        let xv = lanes(&x[i..i + 8]);
+        if let Some((p, q)) = relu {
+            g = xv.mul_add(p, q).cmp_gt(f32x8::ZERO) & g;
         }
-        let mut v = g.mul_add(av, bv.mul_add(lanes(&x[i..i + 8]) - mv, dv));
+        let mut v = g.mul_add(av, bv.mul_add(xv - mv, dv));
         if add {
             v += lanes(&dx[i..i + 8]);
         }
         dx[i..i + 8].copy_from_slice(&v.to_array());
     }
     for i in body..dx.len() {
-        let g = match mask {
-            Some(y) if y[i] <= 0.0 => 0.0,
-            _ => dy[i],
-        };
+        let g = if passes(x[i], mask) { dy[i] } else { 0.0 };
         let v = g.mul_add(a, b.mul_add(x[i] - m, d));
         dx[i] = if add { dx[i] + v } else { v };
     }
@@ -621,7 +646,10 @@ mod tests {
                     d: &d,
                     center: &m,
                 };
-                let mask = relu.then_some(&y[..]);
+                let mask = relu.then_some(ReluMask {
+                    scale: &a,
+                    shift: &b,
+                });
                 bn_input_grad(&mut dx, &dy, &x, mask, k, Acc::Add, n, c, s);
                 // Replace ignores the old contents and drops the 0.5.
                 let mut fresh = vec![f32::NAN; len];
@@ -648,6 +676,61 @@ mod tests {
                     assert!((s2[ch] as f64 - w2[ch]).abs() < 1e-5);
                 }
             }
+        }
+    }
+
+    #[test]
+    fn recomputed_relu_mask_is_exactly_the_outputs_sign() {
+        // Values at x·scale ≈ −shift, where a fused and an unfused product
+        // round apart: the mask must still agree with the output bit for bit.
+        for (n, c, s) in [(3, 2, 1), (2, 3, 19), (2, 2, 600)] {
+            let len = n * c * s;
+            let scale = rnd(c, 20, 0.3, 3.0);
+            let t = rnd(c, 21, -2.0, 2.0);
+            let shift: Vec<f32> = (0..c).map(|ch| -(t[ch] * scale[ch])).collect();
+            let x: Vec<f32> = (0..len)
+                .map(|i| {
+                    let ch = i / s % c;
+                    t[ch] * (1.0 + ((i % 5) as f32 - 2.0) * f32::EPSILON)
+                })
+                .collect();
+            let mut y = vec![0.0; len];
+            bn_apply(&mut y, &x, &scale, &shift, n, c, s, true);
+            let mask = Some(ReluMask {
+                scale: &scale,
+                shift: &shift,
+            });
+            let (one, zero) = (vec![1.0; c], vec![0.0; c]);
+            let k = BnGradCoef {
+                a: &one,
+                b: &zero,
+                d: &zero,
+                center: &zero,
+            };
+            let dy = rnd(len, 22, 0.5, 1.0);
+            let mut dx = vec![f32::NAN; len];
+            bn_input_grad(&mut dx, &dy, &x, mask, k, Acc::Replace, n, c, s);
+            let ones = vec![1.0; len];
+            let (mut cnt, mut unused) = (vec![0.0; c], vec![0.0; c]);
+            bn_grad_sums(&mut cnt, &mut unused, &ones, &x, mask, &zero, n, c, s);
+            let mut want_cnt = vec![0.0f32; c];
+            let mut both = [0usize; 2];
+            for i in 0..len {
+                let on = y[i] > 0.0;
+                both[on as usize] += 1;
+                want_cnt[i / s % c] += on as u8 as f32;
+                let want = if on { dy[i] } else { 0.0 };
+                assert_eq!(
+                    dx[i].to_bits(),
+                    want.to_bits(),
+                    "element {i} of {n}x{c}x{s}"
+                );
+            }
+            assert_eq!(cnt, want_cnt, "{n}x{c}x{s}");
+            assert!(
+                both[0] > 0 && both[1] > 0,
+                "{n}x{c}x{s}: one-sided {both:?}"
+            );
         }
     }
 

@@ -24,6 +24,7 @@ use crate::params::ParamId;
 use crate::tape::{BnUpdate, Op, Tape, Var};
 use tensor::norm::{
     bn_apply, bn_grad_sums, bn_input_grad, bn_stats, film_backward, film_forward, BnGradCoef,
+    ReluMask,
 };
 use tensor::Tensor;
 
@@ -237,7 +238,7 @@ impl Tape {
     }
 }
 
-pub(crate) fn backward(ctx: &mut BackwardCtx, out: Var, op: &NormOp, g: &Tensor) {
+pub(crate) fn backward(ctx: &mut BackwardCtx, op: &NormOp, g: &Tensor) {
     match op {
         NormOp::BatchNorm {
             x,
@@ -245,14 +246,13 @@ pub(crate) fn backward(ctx: &mut BackwardCtx, out: Var, op: &NormOp, g: &Tensor)
             beta,
             saved,
             relu,
-        } => backward_batch_norm(ctx, out, g, [*x, *gamma, *beta], saved, *relu),
+        } => backward_batch_norm(ctx, g, [*x, *gamma, *beta], saved, *relu),
         NormOp::Film { x, gamma, beta } => backward_film(ctx, g, *x, *gamma, *beta),
     }
 }
 
 fn backward_batch_norm(
     ctx: &mut BackwardCtx,
-    out: Var,
     dy: &Tensor,
     [x, gamma, beta]: [Var; 3],
     saved: &BnSaved,
@@ -272,7 +272,15 @@ fn backward_batch_norm(
                 .collect(),
         ),
     };
-    let mask = relu.then(|| ctx.value(out).data());
+    // The forward's scale and shift (the same expressions, so the same bits):
+    // the fused ReLU's mask is recomputed from x instead of read from `out`.
+    let k: Vec<f32> = gv.iter().zip(&rstd).map(|(g, r)| g * r).collect();
+    let bv = ctx.value(beta).data();
+    let shift: Vec<f32> = (0..c).map(|i| bv[i] - mean[i] * k[i]).collect();
+    let mask = relu.then_some(ReluMask {
+        scale: &k,
+        shift: &shift,
+    });
     let (mut sum_dy, mut sum_dyxc) = (vec![0.0; c], vec![0.0; c]);
     bn_grad_sums(
         &mut sum_dy,
@@ -295,7 +303,6 @@ fn backward_batch_norm(
             *d += v * r;
         }
     }
-    let k: Vec<f32> = gv.iter().zip(&rstd).map(|(g, r)| g * r).collect();
     let (b, d) = match *saved {
         BnSaved::Train { .. } => {
             // dx = k·dy − k·m1 − k·r²·m2'·(x − μ), m1 = Σdy/M, m2' = Σdy(x−μ)/M.
