@@ -8,7 +8,9 @@
 //! `checkpoint.rs`, which reads and writes [`Adam`]'s state by name).
 
 use autodiff::{Gradients, ParamId, ParamKind, Params};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use tensor::par::{CHUNK, ELEMENTWISE_MIN};
 
 /// Hyperparameters of [`Adam`] (no weight decay).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -158,16 +160,24 @@ impl Adam {
             let inv_bc2_sqrt = (1.0 / bc2_sqrt) as f32;
             let (b1, b2, eps) = (c.beta1, c.beta2, c.eps);
             let theta = params.get_mut(id).data_mut();
-            for (((p, &gi), m), v) in theta
-                .iter_mut()
-                .zip(g.data())
-                .zip(st.m.iter_mut())
-                .zip(st.v.iter_mut())
-            {
-                *m = b1 * *m + (1.0 - b1) * gi;
-                *v = b2 * *v + (1.0 - b2) * gi * gi;
-                let denom = v.sqrt() * inv_bc2_sqrt + eps;
-                *p -= step_size * *m / denom;
+            // Each element on its own: any split gives the same bits.
+            let piece = |(((p, g), m), v): (((&mut [f32], &[f32]), &mut [f32]), &mut [f32])| {
+                for (((p, &gi), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+                    *m = b1 * *m + (1.0 - b1) * gi;
+                    *v = b2 * *v + (1.0 - b2) * gi * gi;
+                    let denom = v.sqrt() * inv_bc2_sqrt + eps;
+                    *p -= step_size * *m / denom;
+                }
+            };
+            if theta.len() >= ELEMENTWISE_MIN {
+                theta
+                    .par_chunks_mut(CHUNK)
+                    .zip(g.data().par_chunks(CHUNK))
+                    .zip(st.m.par_chunks_mut(CHUNK))
+                    .zip(st.v.par_chunks_mut(CHUNK))
+                    .for_each(piece);
+            } else {
+                piece((((theta, g.data()), &mut st.m[..]), &mut st.v[..]));
             }
         }
     }
@@ -187,8 +197,12 @@ pub fn clip_grad_norm(grads: &mut Gradients, max_norm: f32) -> f32 {
     if norm.is_finite() && coef < 1.0 {
         let coef = coef as f32;
         for g in grads.params.values_mut() {
-            for x in g.data_mut() {
-                *x *= coef;
+            let scale = |x: &mut [f32]| x.iter_mut().for_each(|x| *x *= coef);
+            let g = g.data_mut();
+            if g.len() >= ELEMENTWISE_MIN {
+                g.par_chunks_mut(CHUNK).for_each(scale);
+            } else {
+                scale(g);
             }
         }
     }
@@ -266,5 +280,60 @@ mod tests {
         assert!((d[1] - 2.1).abs() < 1e-6, "{d:?}");
         assert_eq!(d[2], 3.0, "zero gradient with zero moments must not move");
         assert_eq!(opt.state(w).unwrap().step, 1);
+    }
+
+    /// Adam and the clip on a parameter large enough to run in parallel
+    /// pieces: the same bits as the per-element formula, on 1 and 2 threads.
+    #[test]
+    fn parallel_step_and_clip_match_the_formula_bit_for_bit() {
+        let n = ELEMENTWISE_MIN + 4099;
+        let w0: Vec<f32> = (0..n)
+            .map(|i| ((i * 13 % 97) as f32 - 48.0) * 0.01)
+            .collect();
+        let g0: Vec<f32> = (0..n)
+            .map(|i| ((i * 29 % 89) as f32 - 44.0) * 0.3)
+            .collect();
+        let cfg = AdamConfig::new(0.01).with_eps(1e-8);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let mut p = Params::new();
+                let w = p.add("w", Tensor::from_vec(&[n], w0.clone()));
+                let mut opt = Adam::new(cfg);
+                for _ in 0..2 {
+                    let mut g = Gradients::default();
+                    g.params.insert(w, Tensor::from_vec(&[n], g0.clone()));
+                    clip_grad_norm(&mut g, 0.5);
+                    opt.step(&mut p, &g);
+                }
+                p.get(w).data().to_vec()
+            })
+        };
+        // The formula, element by element (two steps, clipped gradient).
+        let norm = sum_squares_f64(&g0).sqrt();
+        let coef = (0.5 / (norm + 1e-6)) as f32;
+        let (mut want, mut m, mut v) = (w0.clone(), vec![0f32; n], vec![0f32; n]);
+        for t in 1..=2 {
+            let bc1 = 1.0 - (cfg.beta1 as f64).powi(t);
+            let step_size = (cfg.lr as f64 / bc1) as f32;
+            let inv = (1.0 / (1.0 - (cfg.beta2 as f64).powi(t)).sqrt()) as f32;
+            for i in 0..n {
+                let gi = g0[i] * coef;
+                m[i] = cfg.beta1 * m[i] + (1.0 - cfg.beta1) * gi;
+                v[i] = cfg.beta2 * v[i] + (1.0 - cfg.beta2) * gi * gi;
+                want[i] -= step_size * m[i] / (v[i].sqrt() * inv + cfg.eps);
+            }
+        }
+        for threads in [1, 2] {
+            let got = run(threads);
+            let same = got
+                .iter()
+                .zip(&want)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same, "{threads} thread(s): differs from the formula");
+        }
     }
 }

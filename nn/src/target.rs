@@ -8,6 +8,8 @@
 //! statistics, i.e. [`Buffers::Keep`].
 
 use autodiff::{ParamId, ParamKind, Params};
+use rayon::prelude::*;
+use tensor::par::{CHUNK, ELEMENTWISE_MIN};
 
 /// What happens to the target's buffers (BN running mean / var).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -70,8 +72,18 @@ pub fn soft_update(target: &mut Params, source: &Params, tau: f32, buffers: Buff
         match target.kind(t) {
             ParamKind::Trainable => {
                 let src = source.get(s).data();
-                for (a, &b) in target.get_mut(t).data_mut().iter_mut().zip(src) {
-                    *a = (1.0 - tau) * *a + tau * b;
+                let dst = target.get_mut(t).data_mut();
+                let mix = |(d, s): (&mut [f32], &[f32])| {
+                    for (a, &b) in d.iter_mut().zip(s) {
+                        *a = (1.0 - tau) * *a + tau * b;
+                    }
+                };
+                if dst.len() >= ELEMENTWISE_MIN {
+                    dst.par_chunks_mut(CHUNK)
+                        .zip(src.par_chunks(CHUNK))
+                        .for_each(mix);
+                } else {
+                    mix((dst, src));
                 }
             }
             ParamKind::Buffer => {
@@ -156,5 +168,38 @@ mod tests {
         src.add("v", Tensor::zeros(&[2]));
         src.add_buffer("bn.running_mean", Tensor::zeros(&[2]));
         hard_update(&mut tgt, &src, Buffers::Keep);
+    }
+
+    /// A parameter large enough to be mixed in parallel pieces: the same bits
+    /// as the per-element formula, on 1 and 2 threads.
+    #[test]
+    fn parallel_soft_update_matches_the_formula_bit_for_bit() {
+        let n = ELEMENTWISE_MIN + 777;
+        let a: Vec<f32> = (0..n).map(|i| (i % 101) as f32 * 0.03).collect();
+        let b: Vec<f32> = (0..n).map(|i| (i % 89) as f32 * -0.07).collect();
+        let tau = 4e-4f32;
+        let want: Vec<f32> = a
+            .iter()
+            .zip(&b)
+            .map(|(&x, &y)| (1.0 - tau) * x + tau * y)
+            .collect();
+        for threads in [1, 2] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let got = pool.install(|| {
+                let (mut tgt, mut src) = (Params::new(), Params::new());
+                let t = tgt.add("w", Tensor::from_vec(&[n], a.clone()));
+                src.add("w", Tensor::from_vec(&[n], b.clone()));
+                soft_update(&mut tgt, &src, tau, Buffers::Keep);
+                tgt.get(t).data().to_vec()
+            });
+            let same = got
+                .iter()
+                .zip(&want)
+                .all(|(x, y)| x.to_bits() == y.to_bits());
+            assert!(same, "{threads} thread(s): differs from the formula");
+        }
     }
 }
