@@ -158,28 +158,31 @@ impl Adam {
             let bc2_sqrt = (1.0 - (c.beta2 as f64).powi(t)).sqrt();
             let step_size = (c.lr as f64 / bc1) as f32;
             let inv_bc2_sqrt = (1.0 / bc2_sqrt) as f32;
-            let (b1, b2, eps) = (c.beta1, c.beta2, c.eps);
             let theta = params.get_mut(id).data_mut();
             // Each element on its own: any split gives the same bits.
-            let piece = |(((p, g), m), v): (((&mut [f32], &[f32]), &mut [f32]), &mut [f32])| {
-                for (((p, &gi), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-                    *m = b1 * *m + (1.0 - b1) * gi;
-                    *v = b2 * *v + (1.0 - b2) * gi * gi;
-                    let denom = v.sqrt() * inv_bc2_sqrt + eps;
-                    *p -= step_size * *m / denom;
-                }
-            };
+            let k = [c.beta1, c.beta2, c.eps, step_size, inv_bc2_sqrt];
             if theta.len() >= ELEMENTWISE_MIN {
                 theta
                     .par_chunks_mut(CHUNK)
                     .zip(g.data().par_chunks(CHUNK))
                     .zip(st.m.par_chunks_mut(CHUNK))
                     .zip(st.v.par_chunks_mut(CHUNK))
-                    .for_each(piece);
+                    .for_each(|(((p, g), m), v)| adam_piece(p, g, m, v, k));
             } else {
-                piece((((theta, g.data()), &mut st.m[..]), &mut st.v[..]));
+                adam_piece(theta, g.data(), &mut st.m, &mut st.v, k);
             }
         }
+    }
+}
+
+/// One piece of an Adam step: `k` = (β₁, β₂, eps, step size, 1/√(1 − β₂ᵗ)).
+fn adam_piece(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: [f32; 5]) {
+    let [b1, b2, eps, step_size, inv_bc2_sqrt] = k;
+    for (((p, &gi), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+        *m = b1 * *m + (1.0 - b1) * gi;
+        *v = b2 * *v + (1.0 - b2) * gi * gi;
+        let denom = v.sqrt() * inv_bc2_sqrt + eps;
+        *p -= step_size * *m / denom;
     }
 }
 
