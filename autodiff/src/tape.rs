@@ -129,6 +129,15 @@ impl Tape {
         self.bn_updates.clear();
     }
 
+    /// Keep the buffers of a backward pass's gradients for reuse, once they
+    /// have been applied: the next backward takes them again instead of
+    /// allocating (and page-faulting) every parameter's gradient afresh.
+    pub fn recycle(&mut self, grads: crate::backward::Gradients) {
+        for t in grads.params.into_values().chain(grads.leaves.into_values()) {
+            self.pool.put(t.into_vec());
+        }
+    }
+
     /// Value of a node.
     #[track_caller]
     pub fn value(&self, v: Var) -> &Tensor {

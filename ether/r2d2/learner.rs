@@ -467,6 +467,7 @@ impl Learner {
             t.clear();
         }
         self.adam.step(&mut self.online, &grads);
+        self.train_tape.recycle(grads);
         nn::fold_bn_updates(&mut self.online, &online_bn, nn::BN_MOMENTUM);
         nn::fold_bn_updates(&mut self.target, &target_bn, nn::BN_MOMENTUM);
         self.phases.adam = lap(&mut clock);

@@ -212,15 +212,22 @@ pub fn clip_grad_norm(grads: &mut Gradients, max_norm: f32) -> f32 {
     norm as f32
 }
 
-/// Global L2 norm of the parameter gradients, accumulated in f64 in id order.
+/// Global L2 norm of the parameter gradients, accumulated in f64: each
+/// gradient in pieces of [`NORM_PIECE`] elements (on the threads), the
+/// pieces' sums added in id and piece order, so the result depends on the
+/// shapes only, never on the thread count.
 pub fn grad_norm(grads: &Gradients) -> f64 {
-    grads
+    let pieces: Vec<&[f32]> = grads
         .params
         .values()
-        .map(|g| sum_squares_f64(g.data()))
-        .sum::<f64>()
-        .sqrt()
+        .flat_map(|g| g.data().chunks(NORM_PIECE))
+        .collect();
+    let sums: Vec<f64> = pieces.par_iter().map(|p| sum_squares_f64(p)).collect();
+    sums.iter().sum::<f64>().sqrt()
 }
+
+/// Piece length of [`grad_norm`]'s fixed-order sum.
+const NORM_PIECE: usize = 4 * CHUNK;
 
 /// `Σ x²` in f64 over eight interleaved accumulators (lane `i` takes the
 /// elements `i mod 8`), combined in lane order: a fixed order, so the result
@@ -316,7 +323,11 @@ mod tests {
             })
         };
         // The formula, element by element (two steps, clipped gradient).
-        let norm = sum_squares_f64(&g0).sqrt();
+        let norm = g0
+            .chunks(NORM_PIECE)
+            .map(sum_squares_f64)
+            .sum::<f64>()
+            .sqrt();
         let coef = (0.5 / (norm + 1e-6)) as f32;
         let (mut want, mut m, mut v) = (w0.clone(), vec![0f32; n], vec![0f32; n]);
         for t in 1..=2 {
@@ -330,6 +341,8 @@ mod tests {
                 want[i] -= step_size * m[i] / (v[i].sqrt() * inv + cfg.eps);
             }
         }
+        let plain = g0.iter().map(|&v| v as f64 * v as f64).sum::<f64>().sqrt();
+        assert!((norm - plain).abs() <= 1e-12 * plain, "{norm} vs {plain}");
         for threads in [1, 2] {
             let got = run(threads);
             let same = got

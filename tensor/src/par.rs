@@ -17,6 +17,64 @@ pub fn threads() -> usize {
     rayon::current_num_threads()
 }
 
+/// `dst.copy_from_slice(src)`, in [`CHUNK`]-sized pieces on the threads
+/// when it is large (a copy: any cut gives the same bits).
+///
+/// # Panics
+/// If the lengths differ.
+#[track_caller]
+pub fn copy(dst: &mut [f32], src: &[f32]) {
+    assert_eq!(
+        dst.len(),
+        src.len(),
+        "par::copy: destination of {} and source of {} elements",
+        dst.len(),
+        src.len()
+    );
+    if dst.len() >= ELEMENTWISE_MIN && threads() > 1 {
+        use rayon::prelude::*;
+        dst.par_chunks_mut(CHUNK)
+            .zip(src.par_chunks(CHUNK))
+            .for_each(|(d, s)| d.copy_from_slice(s));
+    } else {
+        dst.copy_from_slice(src);
+    }
+}
+
+/// Every `row.len()`-long row of `dst` set to `row` (on the threads when
+/// `dst` is large).
+///
+/// # Panics
+/// If `dst` is not whole rows.
+#[track_caller]
+pub fn fill_rows(dst: &mut [f32], row: &[f32]) {
+    if row.is_empty() {
+        assert!(
+            dst.is_empty(),
+            "par::fill_rows: {} elements in rows of 0",
+            dst.len()
+        );
+        return;
+    }
+    assert!(
+        dst.len().is_multiple_of(row.len()),
+        "par::fill_rows: {} elements in rows of {}",
+        dst.len(),
+        row.len()
+    );
+    if dst.len() >= ELEMENTWISE_MIN && threads() > 1 {
+        use rayon::prelude::*;
+        let rows = CHUNK.div_ceil(row.len());
+        dst.par_chunks_mut(rows * row.len()).for_each(|d| {
+            d.chunks_exact_mut(row.len())
+                .for_each(|r| r.copy_from_slice(row))
+        });
+    } else {
+        dst.chunks_exact_mut(row.len())
+            .for_each(|r| r.copy_from_slice(row));
+    }
+}
+
 /// Threads a faer parallelism stands for (1 for `Par::Seq`), for kernels
 /// of ours that take a thread count instead.
 pub fn par_threads(par: faer::Par) -> usize {

@@ -30,11 +30,23 @@ impl Pool {
         }
     }
 
-    /// A buffer of `len` zeros.
+    /// A buffer of `len` zeros: a fresh allocation is zero already, a reused
+    /// one is zeroed (on the threads when it is large).
     pub fn take_zeroed(&mut self, len: usize) -> Vec<f32> {
-        let mut b = self.take_uninit(len);
-        b.fill(0.0);
-        b
+        match self.free.get_mut(&len).and_then(|v| v.pop()) {
+            Some(mut b) => {
+                self.held -= len;
+                if len >= crate::par::ELEMENTWISE_MIN {
+                    use rayon::prelude::*;
+                    b.par_chunks_mut(crate::par::CHUNK)
+                        .for_each(|c| c.fill(0.0));
+                } else {
+                    b.fill(0.0);
+                }
+                b
+            }
+            None => vec![0.0; len],
+        }
     }
 
     /// A tensor of `shape` with unspecified contents, backed by a pooled buffer.

@@ -412,7 +412,9 @@ fn check_seq(op: &str, d: SeqDims, bufs: &[(&str, usize, usize)]) {
 /// `dst[r, j] (+)= src[j, r]` for `dst` `[rows, cols]`, `src` `[cols, rows]`:
 /// 8×8 blocks through AVX2 registers where the build has AVX2 (the project's
 /// `x86-64-v3` target), the tails (and other targets) element by element,
-/// in column blocks so the strided reads of `src` stay in L1.
+/// in column blocks so the strided reads of `src` stay in L1. Large ones are
+/// cut into blocks of 8·k rows of `dst`, one per thread (every element is
+/// moved or added on its own, so any cut gives the same bits).
 fn transpose_into(dst: &mut [f32], add: bool, src: &[f32], rows: usize, cols: usize) {
     assert!(
         dst.len() == rows * cols && src.len() == rows * cols,
@@ -420,27 +422,57 @@ fn transpose_into(dst: &mut [f32], add: bool, src: &[f32], rows: usize, cols: us
         dst.len(),
         src.len()
     );
+    if rows * cols == 0 {
+        return;
+    }
+    let threads = crate::par::threads();
+    if rows * cols < crate::par::ELEMENTWISE_MIN || threads < 2 || rows < 16 {
+        transpose_rows(dst, add, src, rows, cols, 0);
+        return;
+    }
+    let per = rows.div_ceil(threads).div_ceil(8) * 8;
+    dst.par_chunks_mut(per * cols)
+        .enumerate()
+        .for_each(|(i, d)| transpose_rows(d, add, src, rows, cols, i * per));
+}
+
+/// Rows `r_lo..r_lo + dst.len() / cols` of [`transpose_into`] into `dst`
+/// (those rows only; `r_lo` a multiple of 8 or 0).
+fn transpose_rows(dst: &mut [f32], add: bool, src: &[f32], rows: usize, cols: usize, r_lo: usize) {
+    let r_hi = r_lo + dst.len() / cols;
     #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
-    let (r8, c8) = (rows / 8 * 8, cols / 8 * 8);
+    let (r8, c8) = (r_lo + (r_hi - r_lo) / 8 * 8, cols / 8 * 8);
     #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
-    let (r8, c8) = (0, 0);
+    let (r8, c8) = (r_lo, 0);
     #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
     {
         for j0 in (0..c8).step_by(8) {
-            for r0 in (0..r8).step_by(8) {
-                // SAFETY: rows r0..r0+8 of dst and src rows j0..j0+8 at
-                // columns r0..r0+8 are in bounds (r0 + 8 ≤ rows, j0 + 8 ≤ cols,
-                // lengths checked above); AVX2 is enabled at compile time.
-                unsafe { block8(dst.as_mut_ptr(), cols, src.as_ptr(), rows, r0, j0, add) };
+            for r0 in (r_lo..r8).step_by(8) {
+                // SAFETY: rows r0..r0+8 of dst (rows r0 − r_lo.. of this
+                // slice) and src rows j0..j0+8 at columns r0..r0+8 are in
+                // bounds (r0 + 8 ≤ r_hi ≤ rows, j0 + 8 ≤ cols, lengths
+                // checked by the caller); AVX2 is enabled at compile time.
+                unsafe {
+                    block8(
+                        dst.as_mut_ptr(),
+                        cols,
+                        src.as_ptr(),
+                        rows,
+                        r0,
+                        r0 - r_lo,
+                        j0,
+                        add,
+                    )
+                };
             }
         }
     }
-    let mut scalar = |r_lo: usize, r_hi: usize, j_lo: usize, j_hi: usize| {
+    let mut scalar = |lo: usize, hi: usize, j_lo: usize, j_hi: usize| {
         const BLOCK: usize = 64;
         for jb in (j_lo..j_hi).step_by(BLOCK) {
             let je = (jb + BLOCK).min(j_hi);
-            for r in r_lo..r_hi {
-                let row = &mut dst[r * cols..(r + 1) * cols];
+            for r in lo..hi {
+                let row = &mut dst[(r - r_lo) * cols..(r - r_lo + 1) * cols];
                 for (j, d) in (jb..je).zip(&mut row[jb..je]) {
                     let v = src[j * rows + r];
                     *d = if add { *d + v } else { v };
@@ -449,23 +481,26 @@ fn transpose_into(dst: &mut [f32], add: bool, src: &[f32], rows: usize, cols: us
         }
     };
     // Columns past the 8-blocks for every row, then rows past them.
-    scalar(0, rows, c8, cols);
-    scalar(r8, rows, 0, c8);
+    scalar(r_lo, r_hi, c8, cols);
+    scalar(r8, r_hi, 0, c8);
 }
 
-/// One 8×8 block of [`transpose_into`]: dst rows `r0..r0+8`, columns
-/// `j0..j0+8` from src rows `j0..j0+8`, columns `r0..r0+8`.
+/// One 8×8 block of [`transpose_into`]: dst rows `d0..d0+8` (row `r0` of
+/// the whole transpose is row `d0` of `dst`), columns `j0..j0+8` from src
+/// rows `j0..j0+8`, columns `r0..r0+8`.
 ///
 /// # Safety
 /// Both blocks must be in bounds (`ldd`, `lds` the row lengths).
 #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 unsafe fn block8(
     dst: *mut f32,
     ldd: usize,
     src: *const f32,
     lds: usize,
     r0: usize,
+    d0: usize,
     j0: usize,
     add: bool,
 ) {
@@ -496,7 +531,7 @@ unsafe fn block8(
         _mm256_permute2f128_ps::<0x31>(u3, u7),
     ];
     for (i, v) in out.into_iter().enumerate() {
-        let d = dst.add((r0 + i) * ldd + j0);
+        let d = dst.add((d0 + i) * ldd + j0);
         let v = if add {
             _mm256_add_ps(_mm256_loadu_ps(d), v)
         } else {
@@ -1331,7 +1366,7 @@ mod tests {
     /// the index swap, at shapes with and without tails.
     #[test]
     fn transpose_into_matches_index_swap() {
-        for (rows, cols) in [(8, 8), (64, 4096), (13, 21), (5, 3), (16, 9)] {
+        for (rows, cols) in [(8, 8), (64, 4096), (37, 2000), (13, 21), (5, 3), (16, 9)] {
             let src: Vec<f32> = (0..rows * cols).map(|k| (k as f32 * 0.37).sin()).collect();
             let base: Vec<f32> = (0..rows * cols).map(|k| (k as f32 * 0.11).cos()).collect();
             for add in [false, true] {

@@ -430,16 +430,24 @@ pub fn concat_into(dst: &mut [f32], parts: &[&Tensor], axis: usize) {
         numel(&shape),
         "concat: destination length for {shape:?}"
     );
-    let (outer, n, inner) = split_at_axis(&shape, axis);
-    let mut start = 0;
-    for p in parts {
-        let len = p.dim(axis);
-        // Each part is the narrow of the result at its offset.
-        for o in 0..outer {
-            let d = &mut dst[(o * n + start) * inner..(o * n + start + len) * inner];
-            d.copy_from_slice(&p.data()[o * len * inner..(o + 1) * len * inner]);
+    let (_, n, inner) = split_at_axis(&shape, axis);
+    if n * inner == 0 {
+        return;
+    }
+    // Row o of the result (`n·inner` values) is row o of every part in turn.
+    let row = |(o, d): (usize, &mut [f32])| {
+        let mut start = 0;
+        for p in parts {
+            let len = p.dim(axis) * inner;
+            d[start..start + len].copy_from_slice(&p.data()[o * len..(o + 1) * len]);
+            start += len;
         }
-        start += len;
+    };
+    if dst.len() >= crate::par::ELEMENTWISE_MIN {
+        use rayon::prelude::*;
+        dst.par_chunks_mut(n * inner).enumerate().for_each(row);
+    } else {
+        dst.chunks_mut(n * inner).enumerate().for_each(row);
     }
 }
 

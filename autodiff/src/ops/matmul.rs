@@ -125,10 +125,7 @@ impl Tape {
         }
         let mut out = self.alloc(&[nrow, fout]);
         if let Some(b) = bias {
-            let bv = self.value(b).data();
-            for row in out.data_mut().chunks_exact_mut(fout) {
-                row.copy_from_slice(bv);
-            }
+            tensor::par::fill_rows(out.data_mut(), self.value(b).data());
         }
         let acc = if bias.is_some() {
             Acc::Add

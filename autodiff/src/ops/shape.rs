@@ -75,7 +75,7 @@ impl Tape {
             xv.shape()
         );
         let mut out = self.alloc(shape);
-        out.data_mut().copy_from_slice(xv.data());
+        tensor::par::copy(out.data_mut(), xv.data());
         self.push(out, Op::Shape(ShapeOp::Reshape { x }), &[x])
     }
 
