@@ -615,23 +615,99 @@ fn col2im_k3s2p1(dx: &mut [f32], col: &[f32], ld: usize, g: &Conv2dGeom, overwri
                 let (d0, d1, d2) = (&t0[seg.clone()], &t1[seg.clone()], &t2[seg]);
                 let row = &mut img[y * g.w..(y + 1) * g.w];
                 let first = overwrite && (i != 2 || oy + 1 >= g.ho);
-                if first {
-                    for ((p, &e), &o) in row.chunks_exact_mut(2).zip(d1).zip(d2) {
-                        p[0] = e;
-                        p[1] = o;
-                    }
-                } else {
-                    for ((p, &e), &o) in row.chunks_exact_mut(2).zip(d1).zip(d2) {
-                        p[0] += e;
-                        p[1] += o;
-                    }
-                }
-                // Tap 0 of output column ox reads input column 2·ox − 1.
-                for (p, &v) in row[1..].chunks_exact_mut(2).zip(&d0[1..]) {
-                    p[0] += v;
-                }
+                merge_taps(row, d0, d1, d2, first);
             }
         }
+    }
+}
+
+/// The adjoint of [`split_taps`] on one input row: `row[2·ox] (+)= d1[ox]`,
+/// `row[2·ox + 1] (+)= d2[ox]`, then `row[2·ox − 1] += d0[ox]` for `ox ≥ 1`
+/// (tap 0 of output column ox reads input column 2·ox − 1); `first`
+/// writes instead of adding the first two. On x86-64 with AVX2, eight
+/// output columns at a time: the taps are interleaved into sixteen input
+/// columns and added in the same order as the scalar loop (`(row + d2) +
+/// d0`; the even lanes add −0.0, which changes no value, signed zeros
+/// included), so both give the same bits.
+fn merge_taps(row: &mut [f32], d0: &[f32], d1: &[f32], d2: &[f32], first: bool) {
+    let wo = d0.len();
+    assert!(
+        d1.len() == wo && d2.len() == wo && row.len() == 2 * wo,
+        "merge_taps: taps of {wo}, {} and {} for a row of {}",
+        d1.len(),
+        d2.len(),
+        row.len()
+    );
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+    // SAFETY: AVX2 is enabled at compile time; every load reads inside
+    // `d0`, `d1`, `d2` or `row` and every store writes inside `row` (lengths
+    // checked above; the masks cover only the `n ≤ 8` columns left, their
+    // `2·n` inputs, and the `n − 1` values of `d0` after column `ox`).
+    unsafe {
+        use std::arch::x86_64::*;
+        let mask = |n: usize| {
+            let idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), idx)
+        };
+        let neg0 = _mm256_set1_ps(-0.0);
+        let mut ox = 0;
+        while ox < wo {
+            let n = (wo - ox).min(8);
+            let m = mask(n);
+            let (e, o) = (
+                _mm256_maskload_ps(d1.as_ptr().add(ox), m),
+                _mm256_maskload_ps(d2.as_ptr().add(ox), m),
+            );
+            // d0[ox + 1 + k] where it exists, −0.0 (the identity) elsewhere.
+            let m0 = mask((wo - ox - 1).min(8));
+            let s = _mm256_blendv_ps(
+                neg0,
+                _mm256_maskload_ps(d0.as_ptr().add(ox + 1), m0),
+                _mm256_castsi256_ps(m0),
+            );
+            // [e0 o0 e1 o1 | e4 o4 e5 o5], [e2 o2 e3 o3 | e6 o6 e7 o7] → rows.
+            let (lo, hi) = (_mm256_unpacklo_ps(e, o), _mm256_unpackhi_ps(e, o));
+            let a0 = _mm256_permute2f128_ps::<0x20>(lo, hi);
+            let a1 = _mm256_permute2f128_ps::<0x31>(lo, hi);
+            let (zlo, zhi) = (_mm256_unpacklo_ps(neg0, s), _mm256_unpackhi_ps(neg0, s));
+            let b0 = _mm256_permute2f128_ps::<0x20>(zlo, zhi);
+            let b1 = _mm256_permute2f128_ps::<0x31>(zlo, zhi);
+            let p = row.as_mut_ptr().add(2 * ox);
+            let (r0, r1) = (mask((2 * n).min(8)), mask((2 * n).saturating_sub(8)));
+            let (v0, v1) = if first {
+                (_mm256_add_ps(a0, b0), _mm256_add_ps(a1, b1))
+            } else {
+                (
+                    _mm256_add_ps(_mm256_add_ps(_mm256_maskload_ps(p, r0), a0), b0),
+                    _mm256_add_ps(_mm256_add_ps(_mm256_maskload_ps(p.add(8), r1), a1), b1),
+                )
+            };
+            _mm256_maskstore_ps(p, r0, v0);
+            _mm256_maskstore_ps(p.add(8), r1, v1);
+            ox += 8;
+        }
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
+    merge_taps_scalar(row, d0, d1, d2, first);
+}
+
+/// [`merge_taps`] element by element (the reference its test compares with,
+/// and the path of builds without AVX2).
+#[cfg(any(test, not(all(target_arch = "x86_64", target_feature = "avx2"))))]
+fn merge_taps_scalar(row: &mut [f32], d0: &[f32], d1: &[f32], d2: &[f32], first: bool) {
+    if first {
+        for ((p, &e), &o) in row.chunks_exact_mut(2).zip(d1).zip(d2) {
+            p[0] = e;
+            p[1] = o;
+        }
+    } else {
+        for ((p, &e), &o) in row.chunks_exact_mut(2).zip(d1).zip(d2) {
+            p[0] += e;
+            p[1] += o;
+        }
+    }
+    for (p, &v) in row[1..].chunks_exact_mut(2).zip(&d0[1..]) {
+        p[0] += v;
     }
 }
 
@@ -1154,6 +1230,41 @@ mod tests {
                     (t0, row[2 * ox], row[2 * ox + 1]),
                     "wo {wo}, ox {ox}"
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn merge_taps_matches_the_scalar_loop_bit_for_bit() {
+        for wo in 1..=27 {
+            let v = |k: usize, seed: f32| -> Vec<f32> {
+                (0..k)
+                    .map(|i| {
+                        // Signed zeros among the values: adding them must
+                        // keep the scalar loop's signs.
+                        if i % 5 == 2 {
+                            -0.0
+                        } else if i % 7 == 3 {
+                            0.0
+                        } else {
+                            ((i as f32 + seed) * 0.37).sin()
+                        }
+                    })
+                    .collect()
+            };
+            let (d0, d1, d2) = (v(wo, 1.0), v(wo, 2.0), v(wo, 3.0));
+            for first in [false, true] {
+                let base = v(2 * wo, 4.0);
+                let (mut got, mut want) = (base.clone(), base);
+                merge_taps(&mut got, &d0, &d1, &d2, first);
+                merge_taps_scalar(&mut want, &d0, &d1, &d2, first);
+                for (k, (a, b)) in got.iter().zip(&want).enumerate() {
+                    assert_eq!(
+                        a.to_bits(),
+                        b.to_bits(),
+                        "wo {wo}, first {first}, column {k}"
+                    );
+                }
             }
         }
     }
