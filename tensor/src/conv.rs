@@ -506,6 +506,35 @@ fn im2col_k3s2p1(col: &mut [f32], ld: usize, x: &[f32], g: &Conv2dGeom) {
     }
 }
 
+/// The lengths [`split_taps`] and [`merge_taps`] work on: three taps of
+/// `wo` values and a row of `2·wo`; returns `wo`.
+#[track_caller]
+fn check_taps(op: &str, d0: &[f32], d1: &[f32], d2: &[f32], row: &[f32]) -> usize {
+    let wo = d0.len();
+    assert!(
+        d1.len() == wo && d2.len() == wo && row.len() == 2 * wo,
+        "{op}: taps of {wo}, {} and {} for a row of {}",
+        d1.len(),
+        d2.len(),
+        row.len()
+    );
+    wo
+}
+
+/// An AVX2 lane mask whose lane k is on when k < n.
+#[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+#[inline(always)]
+fn lane_mask(n: usize) -> std::arch::x86_64::__m256i {
+    use std::arch::x86_64::*;
+    // SAFETY: AVX2 is enabled at compile time.
+    unsafe {
+        _mm256_cmpgt_epi32(
+            _mm256_set1_epi32(n as i32),
+            _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+        )
+    }
+}
+
 /// One input row of a 3×3/2 pad-1 conv into its three taps:
 /// `d1[ox] = row[2·ox]`, `d2[ox] = row[2·ox + 1]`, `d0[ox] = row[2·ox − 1]`
 /// (0 for `ox = 0`). `row.len() = 2·wo` for `wo = d0.len()`. Eight outputs
@@ -514,25 +543,14 @@ fn im2col_k3s2p1(col: &mut [f32], ld: usize, x: &[f32], g: &Conv2dGeom) {
 /// carried in), masked at the row's end; elsewhere element by element. Both
 /// move the same values.
 fn split_taps(d0: &mut [f32], d1: &mut [f32], d2: &mut [f32], row: &[f32]) {
-    let wo = d0.len();
-    assert!(
-        d1.len() == wo && d2.len() == wo && row.len() == 2 * wo,
-        "split_taps: taps of {wo}, {} and {} for a row of {}",
-        d1.len(),
-        d2.len(),
-        row.len()
-    );
+    let wo = check_taps("split_taps", d0, d1, d2, row);
     #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
     // SAFETY: AVX2 is enabled at compile time; every load reads inside `row`
     // and every store writes inside `d0`, `d1`, `d2` (lengths checked above;
     // the masks cover only the `n ≤ 8` outputs left and their `2·n` inputs).
     unsafe {
         use std::arch::x86_64::*;
-        // Lane k of the mask is on when k < n.
-        let mask = |n: usize| {
-            let idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-            _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), idx)
-        };
+        let mask = lane_mask;
         let up = _mm256_setr_epi32(7, 0, 1, 2, 3, 4, 5, 6);
         let mut carry = _mm256_setzero_ps();
         let mut ox = 0;
@@ -630,14 +648,7 @@ fn col2im_k3s2p1(dx: &mut [f32], col: &[f32], ld: usize, g: &Conv2dGeom, overwri
 /// d0`; the even lanes add −0.0, which changes no value, signed zeros
 /// included), so both give the same bits.
 fn merge_taps(row: &mut [f32], d0: &[f32], d1: &[f32], d2: &[f32], first: bool) {
-    let wo = d0.len();
-    assert!(
-        d1.len() == wo && d2.len() == wo && row.len() == 2 * wo,
-        "merge_taps: taps of {wo}, {} and {} for a row of {}",
-        d1.len(),
-        d2.len(),
-        row.len()
-    );
+    let wo = check_taps("merge_taps", d0, d1, d2, row);
     #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
     // SAFETY: AVX2 is enabled at compile time; every load reads inside
     // `d0`, `d1`, `d2` or `row` and every store writes inside `row` (lengths
@@ -645,10 +656,7 @@ fn merge_taps(row: &mut [f32], d0: &[f32], d1: &[f32], d2: &[f32], first: bool) 
     // `2·n` inputs, and the `n − 1` values of `d0` after column `ox`).
     unsafe {
         use std::arch::x86_64::*;
-        let mask = |n: usize| {
-            let idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-            _mm256_cmpgt_epi32(_mm256_set1_epi32(n as i32), idx)
-        };
+        let mask = lane_mask;
         let neg0 = _mm256_set1_ps(-0.0);
         let mut ox = 0;
         while ox < wo {
