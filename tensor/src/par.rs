@@ -41,6 +41,16 @@ pub fn copy(dst: &mut [f32], src: &[f32]) {
     }
 }
 
+/// `dst.fill(v)`, in [`CHUNK`]-sized pieces on the threads when it is large.
+pub fn fill(dst: &mut [f32], v: f32) {
+    if dst.len() >= ELEMENTWISE_MIN && threads() > 1 {
+        use rayon::prelude::*;
+        dst.par_chunks_mut(CHUNK).for_each(|d| d.fill(v));
+    } else {
+        dst.fill(v);
+    }
+}
+
 /// Every `row.len()`-long row of `dst` set to `row` (on the threads when
 /// `dst` is large).
 ///

@@ -21,32 +21,24 @@ impl Pool {
     /// A buffer of `len` elements whose contents are unspecified (old data).
     /// Use only when the caller overwrites every element.
     pub fn take_uninit(&mut self, len: usize) -> Vec<f32> {
-        match self.free.get_mut(&len).and_then(|v| v.pop()) {
-            Some(b) => {
-                self.held -= len;
-                b
-            }
-            None => vec![0.0; len],
-        }
+        self.reuse(len).unwrap_or_else(|| vec![0.0; len])
+    }
+
+    /// A held buffer of `len` elements, if there is one.
+    fn reuse(&mut self, len: usize) -> Option<Vec<f32>> {
+        let b = self.free.get_mut(&len)?.pop()?;
+        self.held -= len;
+        Some(b)
     }
 
     /// A buffer of `len` zeros: a fresh allocation is zero already, a reused
     /// one is zeroed (on the threads when it is large).
     pub fn take_zeroed(&mut self, len: usize) -> Vec<f32> {
-        match self.free.get_mut(&len).and_then(|v| v.pop()) {
-            Some(mut b) => {
-                self.held -= len;
-                if len >= crate::par::ELEMENTWISE_MIN {
-                    use rayon::prelude::*;
-                    b.par_chunks_mut(crate::par::CHUNK)
-                        .for_each(|c| c.fill(0.0));
-                } else {
-                    b.fill(0.0);
-                }
-                b
-            }
-            None => vec![0.0; len],
-        }
+        let Some(mut b) = self.reuse(len) else {
+            return vec![0.0; len];
+        };
+        crate::par::fill(&mut b, 0.0);
+        b
     }
 
     /// A tensor of `shape` with unspecified contents, backed by a pooled buffer.

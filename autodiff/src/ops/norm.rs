@@ -171,10 +171,8 @@ impl Tape {
                 })
             }
         };
-        // y = x·scale + shift with scale = γr, shift = β − μ·γr.
         let (gv, bv) = (self.value(gamma).data(), self.value(beta).data());
-        let scale: Vec<f32> = gv.iter().zip(&rstd).map(|(g, r)| g * r).collect();
-        let shift: Vec<f32> = (0..c).map(|i| bv[i] - mean[i] * scale[i]).collect();
+        let (scale, shift) = bn_affine(gv, bv, &mean, &rstd);
         let mut out = self.alloc(&shape);
         bn_apply(
             out.data_mut(),
@@ -238,6 +236,17 @@ impl Tape {
     }
 }
 
+/// Batch norm as `y = x·scale + shift` per channel: `scale = γ·rstd`,
+/// `shift = β − μ·scale`. The forward and the backward (which recomputes the
+/// fused ReLU's mask from them) both call this, so both get the same bits.
+fn bn_affine(gamma: &[f32], beta: &[f32], mean: &[f32], rstd: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let scale: Vec<f32> = gamma.iter().zip(rstd).map(|(g, r)| g * r).collect();
+    let shift = (0..scale.len())
+        .map(|i| beta[i] - mean[i] * scale[i])
+        .collect();
+    (scale, shift)
+}
+
 pub(crate) fn backward(ctx: &mut BackwardCtx, op: &NormOp, g: &Tensor) {
     match op {
         NormOp::BatchNorm {
@@ -272,11 +281,9 @@ fn backward_batch_norm(
                 .collect(),
         ),
     };
-    // The forward's scale and shift (the same expressions, so the same bits):
+    // The forward's scale and shift (the same function, so the same bits):
     // the fused ReLU's mask is recomputed from x instead of read from `out`.
-    let k: Vec<f32> = gv.iter().zip(&rstd).map(|(g, r)| g * r).collect();
-    let bv = ctx.value(beta).data();
-    let shift: Vec<f32> = (0..c).map(|i| bv[i] - mean[i] * k[i]).collect();
+    let (k, shift) = bn_affine(gv, ctx.value(beta).data(), &mean, &rstd);
     let mask = relu.then_some(ReluMask {
         scale: &k,
         shift: &shift,
