@@ -200,13 +200,7 @@ pub fn clip_grad_norm(grads: &mut Gradients, max_norm: f32) -> f32 {
     if norm.is_finite() && coef < 1.0 {
         let coef = coef as f32;
         for g in grads.params.values_mut() {
-            let scale = |x: &mut [f32]| x.iter_mut().for_each(|x| *x *= coef);
-            let g = g.data_mut();
-            if g.len() >= ELEMENTWISE_MIN {
-                g.par_chunks_mut(CHUNK).for_each(scale);
-            } else {
-                scale(g);
-            }
+            tensor::par::pieces_mut(g.data_mut(), |x| x.iter_mut().for_each(|x| *x *= coef));
         }
     }
     norm as f32

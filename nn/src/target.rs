@@ -8,8 +8,6 @@
 //! statistics, i.e. [`Buffers::Keep`].
 
 use autodiff::{ParamId, ParamKind, Params};
-use rayon::prelude::*;
-use tensor::par::{CHUNK, ELEMENTWISE_MIN};
 
 /// What happens to the target's buffers (BN running mean / var).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -72,19 +70,11 @@ pub fn soft_update(target: &mut Params, source: &Params, tau: f32, buffers: Buff
         match target.kind(t) {
             ParamKind::Trainable => {
                 let src = source.get(s).data();
-                let dst = target.get_mut(t).data_mut();
-                let mix = |(d, s): (&mut [f32], &[f32])| {
+                tensor::par::pieces_zip(target.get_mut(t).data_mut(), src, |d, s| {
                     for (a, &b) in d.iter_mut().zip(s) {
                         *a = (1.0 - tau) * *a + tau * b;
                     }
-                };
-                if dst.len() >= ELEMENTWISE_MIN {
-                    dst.par_chunks_mut(CHUNK)
-                        .zip(src.par_chunks(CHUNK))
-                        .for_each(mix);
-                } else {
-                    mix((dst, src));
-                }
+                });
             }
             ParamKind::Buffer => {
                 if buffers == Buffers::Copy {
@@ -114,6 +104,7 @@ pub fn hard_update(target: &mut Params, source: &Params, buffers: Buffers) {
 mod tests {
     use super::*;
     use autodiff::Tensor;
+    use tensor::par::ELEMENTWISE_MIN;
 
     fn store(w: f32, rm: f32, reversed: bool) -> Params {
         let mut p = Params::new();

@@ -17,38 +17,53 @@ pub fn threads() -> usize {
     rayon::current_num_threads()
 }
 
-/// `dst.copy_from_slice(src)`, in [`CHUNK`]-sized pieces on the threads
-/// when it is large (a copy: any cut gives the same bits).
+/// `f` over `dst` in [`CHUNK`]-sized pieces, on the threads when `dst` has
+/// at least [`ELEMENTWISE_MIN`] elements. For elementwise work: any cut gives
+/// the same bits.
+pub fn pieces_mut(dst: &mut [f32], f: impl Fn(&mut [f32]) + Sync) {
+    if dst.len() >= ELEMENTWISE_MIN {
+        use rayon::prelude::*;
+        dst.par_chunks_mut(CHUNK).for_each(&f);
+    } else {
+        f(dst);
+    }
+}
+
+/// [`pieces_mut`] over `dst` and the matching pieces of `src`.
+///
+/// # Panics
+/// If the lengths differ.
+#[track_caller]
+pub fn pieces_zip(dst: &mut [f32], src: &[f32], f: impl Fn(&mut [f32], &[f32]) + Sync) {
+    assert_eq!(
+        dst.len(),
+        src.len(),
+        "par::pieces_zip: destination of {} and source of {} elements",
+        dst.len(),
+        src.len()
+    );
+    if dst.len() >= ELEMENTWISE_MIN {
+        use rayon::prelude::*;
+        dst.par_chunks_mut(CHUNK)
+            .zip(src.par_chunks(CHUNK))
+            .for_each(|(d, s)| f(d, s));
+    } else {
+        f(dst, src);
+    }
+}
+
+/// `dst.copy_from_slice(src)`, on the threads when it is large.
 ///
 /// # Panics
 /// If the lengths differ.
 #[track_caller]
 pub fn copy(dst: &mut [f32], src: &[f32]) {
-    assert_eq!(
-        dst.len(),
-        src.len(),
-        "par::copy: destination of {} and source of {} elements",
-        dst.len(),
-        src.len()
-    );
-    if dst.len() >= ELEMENTWISE_MIN && threads() > 1 {
-        use rayon::prelude::*;
-        dst.par_chunks_mut(CHUNK)
-            .zip(src.par_chunks(CHUNK))
-            .for_each(|(d, s)| d.copy_from_slice(s));
-    } else {
-        dst.copy_from_slice(src);
-    }
+    pieces_zip(dst, src, |d, s| d.copy_from_slice(s));
 }
 
-/// `dst.fill(v)`, in [`CHUNK`]-sized pieces on the threads when it is large.
+/// `dst.fill(v)`, on the threads when it is large.
 pub fn fill(dst: &mut [f32], v: f32) {
-    if dst.len() >= ELEMENTWISE_MIN && threads() > 1 {
-        use rayon::prelude::*;
-        dst.par_chunks_mut(CHUNK).for_each(|d| d.fill(v));
-    } else {
-        dst.fill(v);
-    }
+    pieces_mut(dst, |d| d.fill(v));
 }
 
 /// Every `row.len()`-long row of `dst` set to `row` (on the threads when
