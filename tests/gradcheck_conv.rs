@@ -151,3 +151,140 @@ fn conv2d_constant_input_gets_no_gradient() {
     assert!(!has_dx && has_dx_full);
     assert_eq!(dw_skip, dw_full, "skipping dx must not change dw");
 }
+
+/// γ, β, running buffers and a weight for `bn_relu_conv2d` over `c` input channels.
+fn bn_conv_params(c: usize, w: [usize; 4]) -> (Params, [autodiff::ParamId; 5]) {
+    let mut p = Params::new();
+    let g = p.add(
+        "bn.gamma",
+        Tensor::uniform(&[c], 0.5, 1.5, &mut ChaCha8Rng::seed_from_u64(7)),
+    );
+    let b = p.add(
+        "bn.beta",
+        Tensor::uniform(&[c], -0.5, 0.5, &mut ChaCha8Rng::seed_from_u64(8)),
+    );
+    let rm = p.add_buffer("bn.running_mean", Tensor::zeros(&[c]));
+    let rv = p.add_buffer("bn.running_var", Tensor::ones(&[c]));
+    let wid = p.add("conv.w", rnd(&w, 9));
+    (p, [g, b, rm, rv, wid])
+}
+
+/// The fused `bn_relu_conv2d` over x, γ, β and the weight; in eval mode
+/// also over the statistics.
+#[test]
+fn bn_relu_conv2d_gradcheck() {
+    let (xs, ws) = ([3, 2, 6, 6], [3, 2, 3, 3]);
+    let (p, [g, b, rm, rv, wid]) = bn_conv_params(2, ws);
+    for train in [true, false] {
+        let f = move |t: &mut Tape, p: &Params, v: &[Var]| {
+            let (gv, bv, wv) = (t.param(p, g), t.param(p, b), t.param(p, wid));
+            let mode = if train {
+                autodiff::BnMode::Train {
+                    running_mean: rm,
+                    running_var: rv,
+                }
+            } else {
+                autodiff::BnMode::Eval {
+                    mean: v[1],
+                    var: v[2],
+                }
+            };
+            t.bn_relu_conv2d(v[0], gv, bv, mode, 1e-5, wv, 2, 1)
+        };
+        let mut inputs = vec![rnd(&xs, 10)];
+        if !train {
+            inputs.push(Tensor::uniform(
+                &[2],
+                -0.3,
+                0.3,
+                &mut ChaCha8Rng::seed_from_u64(11),
+            ));
+            inputs.push(Tensor::uniform(
+                &[2],
+                0.5,
+                1.5,
+                &mut ChaCha8Rng::seed_from_u64(12),
+            ));
+        }
+        let rep = check(&p, &inputs, f, &CheckOptions::default());
+        assert_eq!(
+            rep.per_tensor.len(),
+            4 + 2 * !train as usize,
+            "every input checked"
+        );
+        rep.assert_ok(&format!("bn_relu_conv2d (train={train})"));
+    }
+}
+
+/// `bn_relu_conv2d` gives the same values as `batch_norm_relu` then
+/// `conv2d`, forward and every gradient, and records the same batch
+/// statistics: on the 3×3/2 path, a grouped one (7×7 outputs) and Winograd.
+#[test]
+fn bn_relu_conv2d_matches_batch_norm_relu_then_conv2d() {
+    let cases: [([usize; 4], [usize; 4], usize); 3] = [
+        ([3, 4, 10, 12], [5, 4, 3, 3], 2),
+        ([9, 3, 14, 14], [4, 3, 3, 3], 2),
+        ([64, 16, 5, 5], [16, 16, 3, 3], 1),
+    ];
+    for (xs, ws, stride) in cases {
+        let (p, [g, b, rm, rv, wid]) = bn_conv_params(xs[1], ws);
+        let x = rnd(&xs, 13);
+        let (mean, var) = (
+            Tensor::uniform(&[xs[1]], -0.3, 0.3, &mut ChaCha8Rng::seed_from_u64(14)),
+            Tensor::uniform(&[xs[1]], 0.5, 1.5, &mut ChaCha8Rng::seed_from_u64(15)),
+        );
+        for train in [true, false] {
+            let run = |fused: bool| {
+                let mut t = Tape::new();
+                let xv = t.input_with_grad(x.clone());
+                let (gv, bv, wv) = (t.param(&p, g), t.param(&p, b), t.param(&p, wid));
+                let (mv, vv) = (
+                    t.input_with_grad(mean.clone()),
+                    t.input_with_grad(var.clone()),
+                );
+                let mode = if train {
+                    autodiff::BnMode::Train {
+                        running_mean: rm,
+                        running_var: rv,
+                    }
+                } else {
+                    autodiff::BnMode::Eval { mean: mv, var: vv }
+                };
+                let y = if fused {
+                    t.bn_relu_conv2d(xv, gv, bv, mode, 1e-5, wv, stride, 1)
+                } else {
+                    let a = t.batch_norm_relu(xv, gv, bv, mode, 1e-5);
+                    t.conv2d(a, wv, None, stride, 1)
+                };
+                let seed = rnd(t.shape(y), 16);
+                let stats: Vec<_> = t
+                    .bn_updates
+                    .iter()
+                    .map(|u| (u.batch_mean.clone(), u.batch_var_unbiased.clone()))
+                    .collect();
+                let out = t.value(y).clone();
+                let grads = t.backward_with(y, seed);
+                let mut all = vec![out];
+                for v in [xv, mv, vv] {
+                    all.extend(grads.leaf(v).cloned());
+                }
+                for id in [g, b, wid] {
+                    all.push(grads.param(id).expect("parameter gradient").clone());
+                }
+                (all, stats)
+            };
+            let (fused, composed) = (run(true), run(false));
+            assert_eq!(
+                fused.1, composed.1,
+                "batch statistics, {xs:?} train={train}"
+            );
+            assert_eq!(fused.0.len(), composed.0.len(), "gradients present, {xs:?}");
+            for (k, (u, v)) in fused.0.iter().zip(&composed.0).enumerate() {
+                assert!(
+                    u.data() == v.data(),
+                    "bn_relu_conv2d tensor {k} (0 = output) differs from the composition, {xs:?} train={train}"
+                );
+            }
+        }
+    }
+}

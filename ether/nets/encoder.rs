@@ -55,7 +55,23 @@ impl Encoder {
 
     /// x `[B, C, H, W]` → `[B, 64, H/8, W/8]`. In train mode each BN records its
     /// batch statistics on the tape; fold them with [`Encoder::fold_bn`].
+    ///
+    /// Each BN + ReLU but the last runs inside the next convolution
+    /// (`BatchNorm::forward_relu_conv`), so those activations are never
+    /// stored; the values are those of the layer-by-layer
+    /// [`Encoder::forward_unfused`].
     pub fn forward(&self, tape: &mut Tape, params: &Params, x: Var, mode: Mode) -> Var {
+        let (last, rest) = self.bns.split_last().expect("an encoder has layers");
+        let mut h = self.convs[0].forward(tape, params, x);
+        for (bn, conv) in rest.iter().zip(&self.convs[1..]) {
+            h = bn.forward_relu_conv(tape, params, h, mode, conv);
+        }
+        last.forward_relu(tape, params, h, mode)
+    }
+
+    /// [`Encoder::forward`] one op per layer (conv, then BN + ReLU), for
+    /// comparison.
+    pub fn forward_unfused(&self, tape: &mut Tape, params: &Params, x: Var, mode: Mode) -> Var {
         let mut h = x;
         for (conv, bn) in self.convs.iter().zip(&self.bns) {
             let c = conv.forward(tape, params, h);
@@ -95,5 +111,33 @@ mod tests {
         let before = p.get(p.id("enc.bn0.running_mean").unwrap()).clone();
         e.fold_bn(&mut p, &t);
         assert_ne!(&before, p.get(p.id("enc.bn0.running_mean").unwrap()));
+    }
+
+    /// The fused forward gives the layer-by-layer values, gradients and batch
+    /// statistics, in train and eval mode.
+    #[test]
+    fn fused_forward_matches_the_unfused_one() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut p = Params::new();
+        let e = Encoder::new(6, [4, 5, 3], &mut p, "enc", &mut rng);
+        let x = Tensor::uniform(&[3, 6, 16, 16], 0.0, 1.0, &mut rng);
+        let seed = Tensor::uniform(&[3, 3, 2, 2], -1.0, 1.0, &mut rng);
+        for mode in [Mode::Train, Mode::Eval] {
+            let run = |fused: bool| {
+                let mut t = Tape::new();
+                let xv = t.input(x.clone());
+                let y = if fused {
+                    e.forward(&mut t, &p, xv, mode)
+                } else {
+                    e.forward_unfused(&mut t, &p, xv, mode)
+                };
+                let stats: Vec<_> = t.bn_updates.iter().map(|u| u.batch_mean.clone()).collect();
+                let out = t.value(y).clone();
+                let g = t.backward_with(y, seed.clone());
+                let grads: Vec<Tensor> = g.params.into_values().collect();
+                (out, grads, stats)
+            };
+            assert!(run(true) == run(false), "fused encoder differs ({mode:?})");
+        }
     }
 }

@@ -124,6 +124,37 @@ impl BatchNorm {
         tape.batch_norm_relu(x, g, b, m, self.cfg.eps)
     }
 
+    /// `conv.forward(forward_relu(x))` through one fused op
+    /// (`Tape::bn_relu_conv2d`): the activation is applied as the convolution
+    /// reads x and never stored. Same values and recorded statistics as the
+    /// two calls.
+    ///
+    /// # Panics
+    /// If `conv` has a bias (the fused op takes none), or as the two calls.
+    #[track_caller]
+    pub fn forward_relu_conv(
+        &self,
+        tape: &mut Tape,
+        params: &Params,
+        x: Var,
+        mode: Mode,
+        conv: &crate::Conv2d,
+    ) -> Var {
+        assert!(
+            conv.bias.is_none(),
+            "BatchNorm::forward_relu_conv: the convolution {:?} has a bias; the fused op takes none",
+            params.name(conv.weight)
+        );
+        let m = self.mode(tape, params, mode);
+        let (g, b) = (
+            tape.param(params, self.weight),
+            tape.param(params, self.bias),
+        );
+        let w = tape.param(params, conv.weight);
+        let (stride, pad) = (conv.cfg.stride, conv.cfg.padding);
+        tape.bn_relu_conv2d(x, g, b, m, self.cfg.eps, w, stride, pad)
+    }
+
     /// Fold the updates this layer recorded on `tape` into its running buffers
     /// (other layers' updates are left for their owners).
     pub fn fold(&self, params: &mut Params, tape: &Tape) {

@@ -188,6 +188,23 @@ impl Conv2dGeom {
         self.chunks() * self.col_len()
     }
 
+    /// Scratch elements of the `_pre` kernels ([`InputAffine`]): the above
+    /// plus, per chunk, room for the transformed images of one GEMM (the
+    /// whole chunk on the Winograd path).
+    pub fn scratch_len_pre(&self) -> usize {
+        self.chunks() * (self.col_len() + self.stage_len())
+    }
+
+    /// Elements of one chunk's staging buffer for an [`InputAffine`].
+    fn stage_len(&self) -> usize {
+        let img = self.c * self.h * self.w;
+        if self.winograd() {
+            self.chunk_len() * img
+        } else {
+            self.group() * img
+        }
+    }
+
     /// Elements of the per-chunk weight-gradient partials of [`conv2d_backward`].
     pub fn partials_len(&self) -> usize {
         self.chunks() * self.partial_len()
@@ -831,6 +848,56 @@ fn col2im_into(
     from_phases_add(dx, planes, g, overwrite);
 }
 
+/// A per-channel `relu(x·scale + shift)` applied to the input images as the
+/// kernels read them: a batch norm + ReLU folded into the convolution that
+/// follows it, so the activation is never written to memory. Padding stays
+/// zero (it pads the activation, not x). The transform is
+/// [`crate::norm::bn_apply`]'s, so the kernels see the same bits the unfused
+/// ops would write.
+#[derive(Clone, Copy, Debug)]
+pub struct InputAffine<'a> {
+    /// `[C]` per input channel.
+    pub scale: &'a [f32],
+    /// `[C]` per input channel.
+    pub shift: &'a [f32],
+}
+
+/// The images `xs` as the kernels should read them: `xs` itself, or its
+/// [`InputAffine`] transform written into `stage`.
+fn staged<'s>(
+    xs: &'s [f32],
+    stage: &'s mut [f32],
+    pre: Option<InputAffine<'_>>,
+    g: &Conv2dGeom,
+) -> &'s [f32] {
+    match pre {
+        None => xs,
+        Some(a) => {
+            let out = &mut stage[..xs.len()];
+            crate::norm::affine_relu_images(out, xs, a.scale, a.shift, g.c, g.h * g.w);
+            out
+        }
+    }
+}
+
+#[track_caller]
+fn check_pre(g: &Conv2dGeom, pre: Option<InputAffine<'_>>, scratch: usize) {
+    if let Some(a) = pre {
+        assert!(
+            a.scale.len() == g.c && a.shift.len() == g.c,
+            "conv2d: input affine scale {} / shift {} entries for {} input channels",
+            a.scale.len(),
+            a.shift.len(),
+            g.c
+        );
+        assert!(
+            scratch >= g.scratch_len_pre(),
+            "conv2d: scratch of {scratch} elements, {} needed with an input affine",
+            g.scratch_len_pre()
+        );
+    }
+}
+
 #[track_caller]
 fn check_lengths(g: &Conv2dGeom, x: usize, w: usize, y: usize, scratch: usize) {
     assert_eq!(x, g.n * g.c * g.h * g.w, "conv2d: input length for {g:?}");
@@ -858,7 +925,26 @@ pub fn conv2d_forward(
     g: &Conv2dGeom,
     scratch: &mut [f32],
 ) {
+    conv2d_forward_pre(out, x, None, w, bias, g, scratch);
+}
+
+/// [`conv2d_forward`] of `pre(x)` (see [`InputAffine`]); with `pre` the
+/// scratch needs [`Conv2dGeom::scratch_len_pre`] elements.
+///
+/// # Panics
+/// If a slice length does not match `g`.
+#[track_caller]
+pub fn conv2d_forward_pre(
+    out: &mut [f32],
+    x: &[f32],
+    pre: Option<InputAffine<'_>>,
+    w: &[f32],
+    bias: Option<&[f32]>,
+    g: &Conv2dGeom,
+    scratch: &mut [f32],
+) {
     check_lengths(g, x.len(), w.len(), out.len(), scratch.len());
+    check_pre(g, pre, scratch.len());
     if let Some(b) = bias {
         assert_eq!(
             b.len(),
@@ -871,19 +957,23 @@ pub fn conv2d_forward(
         return;
     }
     let (cl, in_img, out_img) = (g.chunk_len(), g.c * g.h * g.w, g.o * g.hw_out());
+    let piece = g.col_len() + if pre.is_some() { g.stage_len() } else { 0 };
     out.par_chunks_mut(cl * out_img)
         .zip(x.par_chunks(cl * in_img))
-        .zip(scratch.par_chunks_mut(g.col_len()))
+        .zip(scratch.par_chunks_mut(piece))
         .for_each(|((out, x), col)| {
+            let (col, stage) = col.split_at_mut(g.col_len());
             if g.winograd() {
+                let x = staged(x, stage, pre, g);
                 crate::winograd::forward_chunk(out, x, w, bias, g, col);
                 return;
             }
             if g.group() > 1 {
-                forward_groups(out, x, w, bias, g, col);
+                forward_groups(out, x, pre, w, bias, g, col, stage);
                 return;
             }
             for (y, xi) in out.chunks_exact_mut(out_img).zip(x.chunks_exact(in_img)) {
+                let xi = staged(xi, stage, pre, g);
                 let cols: &[f32] = if g.pointwise() {
                     xi
                 } else {
@@ -907,24 +997,28 @@ pub fn conv2d_forward(
 }
 
 /// The forward of one chunk, [`Conv2dGeom::group`] images per GEMM.
+#[allow(clippy::too_many_arguments)]
 fn forward_groups(
     out: &mut [f32],
     x: &[f32],
+    pre: Option<InputAffine<'_>>,
     w: &[f32],
     bias: Option<&[f32]>,
     g: &Conv2dGeom,
     scratch: &mut [f32],
+    stage: &mut [f32],
 ) {
     let (in_img, out_img, hw, ck) = (g.c * g.h * g.w, g.o * g.hw_out(), g.hw_out(), g.ck());
     let gr = g.group();
     let (col, rest) = scratch.split_at_mut(ck * gr * hw);
-    let (ph, stage) = rest.split_at_mut(g.phase_len());
+    let (ph, stage_o) = rest.split_at_mut(g.phase_len());
     for (ys, xs) in out.chunks_mut(gr * out_img).zip(x.chunks(gr * in_img)) {
         let cols = xs.len() / in_img * hw;
-        let (col, stage) = (&mut col[..ck * cols], &mut stage[..g.o * cols]);
+        let (col, stage_o) = (&mut col[..ck * cols], &mut stage_o[..g.o * cols]);
+        let xs = staged(xs, stage, pre, g);
         group_columns(col, xs, ph, g);
         gemm(
-            stage,
+            stage_o,
             Acc::Replace,
             w,
             false,
@@ -937,7 +1031,7 @@ fn forward_groups(
             faer::Par::Seq,
         );
         for (j, y) in ys.chunks_exact_mut(out_img).enumerate() {
-            gather_columns(y, Acc::Replace, stage, cols, j * hw, hw);
+            gather_columns(y, Acc::Replace, stage_o, cols, j * hw, hw);
             if let Some(b) = bias {
                 for (row, &bv) in y.chunks_exact_mut(hw).zip(b) {
                     row.iter_mut().for_each(|v| *v += bv);
@@ -969,7 +1063,32 @@ pub fn conv2d_backward(
     scratch: &mut [f32],
     partials: &mut [f32],
 ) {
+    conv2d_backward_pre(dx, dw, dy, x, None, w, g, scratch, partials);
+}
+
+/// [`conv2d_backward`] of the convolution of `pre(x)` (see [`InputAffine`]):
+/// `dw` from the transformed input (recomputed, the same bits as the
+/// forward's), and `dx` the gradient with respect to `pre(x)`, not x (the
+/// caller applies the batch norm's backward). With `pre` the scratch needs
+/// [`Conv2dGeom::scratch_len_pre`] elements.
+///
+/// # Panics
+/// If a slice length does not match `g`.
+#[allow(clippy::too_many_arguments)]
+#[track_caller]
+pub fn conv2d_backward_pre(
+    dx: Option<(&mut [f32], Acc)>,
+    dw: Option<&mut [f32]>,
+    dy: &[f32],
+    x: &[f32],
+    pre: Option<InputAffine<'_>>,
+    w: &[f32],
+    g: &Conv2dGeom,
+    scratch: &mut [f32],
+    partials: &mut [f32],
+) {
     check_lengths(g, x.len(), w.len(), dy.len(), scratch.len());
+    check_pre(g, pre, scratch.len());
     if let Some((d, _)) = &dx {
         assert_eq!(d.len(), x.len(), "conv2d backward: dx length for {g:?}");
     }
@@ -992,10 +1111,11 @@ pub fn conv2d_backward(
     let mut dx_chunks = dx.map(|d| d.0.chunks_mut(cl * in_img));
     let plen = g.partial_len();
     let mut part_chunks = partials[..if want_dw { g.partials_len() } else { 0 }].chunks_mut(plen);
+    let piece = g.col_len() + if pre.is_some() { g.stage_len() } else { 0 };
     let jobs: Vec<_> = dy
         .chunks(cl * out_img)
         .zip(x.chunks(cl * in_img))
-        .zip(scratch.chunks_mut(g.col_len()))
+        .zip(scratch.chunks_mut(piece))
         .map(|((dy, x), col)| {
             let dxc = dx_chunks
                 .as_mut()
@@ -1005,7 +1125,9 @@ pub fn conv2d_backward(
         })
         .collect();
     jobs.into_par_iter().for_each(|(dy, x, col, dxc, part)| {
-        backward_chunk(dy, x, w, col, dxc.map(|d| (d, dx_acc)), part, g)
+        let (col, stage) = col.split_at_mut(g.col_len());
+        let dxc = dxc.map(|d| (d, dx_acc));
+        backward_chunk(dy, x, pre, w, col, stage, dxc, part, g)
     });
     if let Some(dw) = dw {
         if g.winograd() {
@@ -1020,18 +1142,27 @@ pub fn conv2d_backward(
     }
 }
 
-/// One batch chunk of [`conv2d_backward`]: `part` is overwritten with this
-/// chunk's weight gradient, `dx` written or accumulated.
+/// One batch chunk of [`conv2d_backward_pre`]: `part` is overwritten with
+/// this chunk's weight gradient, `dx` written or accumulated.
+#[allow(clippy::too_many_arguments)]
 fn backward_chunk(
     dy: &[f32],
     x: &[f32],
+    pre: Option<InputAffine<'_>>,
     w: &[f32],
     col: &mut [f32],
+    stage: &mut [f32],
     mut dx: Option<(&mut [f32], Acc)>,
     mut part: Option<&mut [f32]>,
     g: &Conv2dGeom,
 ) {
     if g.winograd() {
+        // Only the weight gradient reads x.
+        let x = if part.is_some() {
+            staged(x, stage, pre, g)
+        } else {
+            x
+        };
         crate::winograd::backward_chunk(dy, x, w, col, dx, part, g);
         return;
     }
@@ -1039,7 +1170,7 @@ fn backward_chunk(
         p.fill(0.0);
     }
     if g.group() > 1 {
-        backward_groups(dy, x, w, col, dx, part, g);
+        backward_groups(dy, x, pre, w, col, stage, dx, part, g);
         return;
     }
     let (in_img, out_img) = (g.c * g.h * g.w, g.o * g.hw_out());
@@ -1048,6 +1179,7 @@ fn backward_chunk(
     for (i, dyi) in dy.chunks_exact(out_img).enumerate() {
         let xi = &x[i * in_img..(i + 1) * in_img];
         if let Some(p) = part.as_deref_mut() {
+            let xi = staged(xi, stage, pre, g);
             let cols: &[f32] = if g.pointwise() {
                 xi
             } else {
@@ -1075,11 +1207,14 @@ fn backward_chunk(
 /// [`backward_chunk`], [`Conv2dGeom::group`] images per GEMM (`part`
 /// already zeroed): `dW += dY_G · col_Gᵀ` and `dcol_G = Wᵀ · dY_G` with
 /// `dY_G` the group's `[O, G·hw]` staging copy of `dy`.
+#[allow(clippy::too_many_arguments)]
 fn backward_groups(
     dy: &[f32],
     x: &[f32],
+    pre: Option<InputAffine<'_>>,
     w: &[f32],
     scratch: &mut [f32],
+    x_stage: &mut [f32],
     mut dx: Option<(&mut [f32], Acc)>,
     mut part: Option<&mut [f32]>,
     g: &Conv2dGeom,
@@ -1100,7 +1235,7 @@ fn backward_groups(
             scatter_columns(dy_g, cols, j * hw, dyi, hw);
         }
         if let Some(p) = part.as_deref_mut() {
-            group_columns(col, xs, ph, g);
+            group_columns(col, staged(xs, x_stage, pre, g), ph, g);
             // dW [o, ck] += dY_G [o, G·hw] · col_Gᵀ [G·hw, ck]
             gemm(p, Acc::Add, dy_g, false, col, true, o, cols, ck, 1.0, seq);
         }
@@ -1494,6 +1629,63 @@ mod tests {
                 "conv results for {g:?} depend on the thread count"
             );
         }
+    }
+
+    /// The `_pre` kernels on x give the same bits as the plain kernels on
+    /// `relu(x·scale + shift)` written out first (`bn_apply`), on every path:
+    /// per image, grouped, pointwise, 3×3/2 and Winograd. Padding must stay
+    /// zero: a positive shift would make relu(0·scale + shift) > 0.
+    #[test]
+    fn input_affine_matches_the_transformed_input_bit_for_bit() {
+        for (k, (xs, ws, s, p)) in CASES.iter().enumerate() {
+            let g = Conv2dGeom::new(xs, ws, *s, *p);
+            let x = rnd(xs.iter().product(), 10 + k as u64);
+            let w = rnd(ws.iter().product(), 20 + k as u64);
+            let dy = rnd(g.n * g.o * g.hw_out(), 30 + k as u64);
+            let scale: Vec<f32> = (0..g.c).map(|i| 0.5 + 0.3 * i as f32).collect();
+            let shift: Vec<f32> = (0..g.c).map(|i| 0.25 - 0.2 * i as f32).collect();
+            let mut y = vec![0.0; x.len()];
+            let hw = g.h * g.w;
+            crate::norm::bn_apply(&mut y, &x, &scale, &shift, g.n, g.c, hw, true);
+            let pre = Some(InputAffine {
+                scale: &scale,
+                shift: &shift,
+            });
+            let mut out = vec![f32::NAN; g.n * g.o * g.hw_out()];
+            let mut scratch = vec![f32::NAN; g.scratch_len_pre()];
+            conv2d_forward_pre(&mut out, &x, pre, &w, None, &g, &mut scratch);
+            assert!(out == forward(&y, &w, None, &g), "forward, case {k}: {g:?}");
+            let (mut dx, mut dw) = (vec![0.0; x.len()], vec![0.0; w.len()]);
+            let mut partials = vec![f32::NAN; g.partials_len()];
+            conv2d_backward_pre(
+                Some((&mut dx, Acc::Add)),
+                Some(&mut dw),
+                &dy,
+                &x,
+                pre,
+                &w,
+                &g,
+                &mut scratch,
+                &mut partials,
+            );
+            let (dx_ref, dw_ref) = backward(&dy, &y, &w, &g);
+            assert!(dw == dw_ref, "weight gradient, case {k}: {g:?}");
+            assert!(dx == dx_ref, "input gradient, case {k}: {g:?}");
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "input affine scale 2 / shift 3 entries for 3 input channels")]
+    fn input_affine_of_the_wrong_length_is_named() {
+        let g = Conv2dGeom::new(&[1, 3, 4, 4], &[2, 3, 3, 3], 1, 1);
+        let (x, w) = (vec![0.0; 48], vec![0.0; 54]);
+        let mut out = vec![0.0; 32];
+        let mut scratch = vec![0.0; g.scratch_len_pre()];
+        let pre = Some(InputAffine {
+            scale: &[1.0, 1.0],
+            shift: &[0.0, 0.0, 0.0],
+        });
+        conv2d_forward_pre(&mut out, &x, pre, &w, None, &g, &mut scratch);
     }
 
     #[test]

@@ -283,6 +283,35 @@ pub fn bn_apply(
     }
 }
 
+/// `out = relu(x·scale[ch] + shift[ch])` over whole images `[k, c, s]`, on
+/// the calling thread: [`bn_apply`]'s arithmetic (the same bits), for
+/// kernels that apply a batch norm + ReLU to data they are about to read
+/// (`conv::InputAffine`).
+///
+/// # Panics
+/// If the lengths disagree.
+#[track_caller]
+pub fn affine_relu_images(
+    out: &mut [f32],
+    x: &[f32],
+    scale: &[f32],
+    shift: &[f32],
+    c: usize,
+    s: usize,
+) {
+    check_len("affine_relu_images: out", out.len(), x.len());
+    check_len("affine_relu_images: scale", scale.len(), c);
+    check_len("affine_relu_images: shift", shift.len(), c);
+    assert!(
+        c * s > 0 && x.len().is_multiple_of(c * s),
+        "affine_relu_images: {} values are not whole images of [{c}, {s}]",
+        x.len()
+    );
+    for (i, (o, xc)) in out.chunks_exact_mut(s).zip(x.chunks_exact(s)).enumerate() {
+        affine_run(o, xc, scale[i % c], shift[i % c], true);
+    }
+}
+
 /// `o = x·a + b` (ReLU'd if `relu`) over a contiguous run.
 fn affine_run(o: &mut [f32], x: &[f32], a: f32, b: f32, relu: bool) {
     let (av, bv) = (f32x8::splat(a), f32x8::splat(b));

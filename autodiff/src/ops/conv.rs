@@ -11,8 +11,13 @@
 //! method below, a `backward_<op>` and a check in `tests/gradcheck_conv.rs`.
 
 use crate::backward::BackwardCtx;
+use crate::ops::norm::{backward_batch_norm, bn_stat_parents, saved_affine, BnMode, BnSaved};
 use crate::tape::{Op, Tape, Var};
-use tensor::conv::{conv2d_backward, conv2d_bias_grad, conv2d_forward, Conv2dGeom};
+use tensor::conv::{
+    conv2d_backward, conv2d_backward_pre, conv2d_bias_grad, conv2d_forward, conv2d_forward_pre,
+    Conv2dGeom, InputAffine,
+};
+use tensor::matmul::Acc;
 use tensor::Tensor;
 
 /// Recorded ops of this family.
@@ -23,6 +28,17 @@ pub enum ConvOp {
         x: Var,
         w: Var,
         bias: Option<Var>,
+        stride: usize,
+        padding: usize,
+    },
+    /// out = conv2d(ReLU(BN(x)), w), no bias: the batch norm's statistics
+    /// and backward are those of `NormOp::BatchNorm` with ReLU.
+    BnReluConv2d {
+        x: Var,
+        gamma: Var,
+        beta: Var,
+        saved: BnSaved,
+        w: Var,
         stride: usize,
         padding: usize,
     },
@@ -80,15 +96,135 @@ impl Tape {
     }
 }
 
+impl Tape {
+    /// `conv2d(relu(batch_norm(x, γ, β)), w)` without a bias: a batch norm +
+    /// ReLU folded into the convolution that reads it. The activation is
+    /// applied image by image as the convolution reads x (and again in the
+    /// backward's weight gradient), so it is never stored: one pass over a
+    /// tensor of x's size is written and read fewer, and the tape holds one
+    /// tensor fewer. Same values, bit for bit, as `batch_norm_relu` then
+    /// `conv2d`; in train mode the batch statistics are recorded the same way.
+    ///
+    /// Derivative: that of the composition (the convolution's input gradient
+    /// goes through `batch_norm_relu`'s backward).
+    ///
+    /// # Panics
+    /// As [`Tape::batch_norm`] and [`Tape::conv2d`].
+    #[allow(clippy::too_many_arguments)]
+    #[track_caller]
+    pub fn bn_relu_conv2d(
+        &mut self,
+        x: Var,
+        gamma: Var,
+        beta: Var,
+        mode: BnMode,
+        eps: f32,
+        w: Var,
+        stride: usize,
+        padding: usize,
+    ) -> Var {
+        let g = Conv2dGeom::new(self.shape(x), self.shape(w), stride, padding);
+        let (scale, shift, saved) = self.bn_prepare("bn_relu_conv2d", x, gamma, beta, mode, eps);
+        let mut out = self.alloc(&g.out_shape());
+        let mut scratch = self.pool.take_uninit(g.scratch_len_pre());
+        conv2d_forward_pre(
+            out.data_mut(),
+            self.value(x).data(),
+            Some(InputAffine {
+                scale: &scale,
+                shift: &shift,
+            }),
+            self.value(w).data(),
+            None,
+            &g,
+            &mut scratch,
+        );
+        self.pool.put(scratch);
+        let mut parents = vec![x, gamma, beta, w];
+        parents.extend(bn_stat_parents(mode));
+        let op = ConvOp::BnReluConv2d {
+            x,
+            gamma,
+            beta,
+            saved,
+            w,
+            stride,
+            padding,
+        };
+        self.push(out, Op::Conv(op), &parents)
+    }
+}
+
 pub(crate) fn backward(ctx: &mut BackwardCtx, _out: Var, op: &ConvOp, g: &Tensor) {
-    match *op {
+    match op {
         ConvOp::Conv2d {
             x,
             w,
             bias,
             stride,
             padding,
-        } => backward_conv2d(ctx, g, x, w, bias, stride, padding),
+        } => backward_conv2d(ctx, g, *x, *w, *bias, *stride, *padding),
+        ConvOp::BnReluConv2d {
+            x,
+            gamma,
+            beta,
+            saved,
+            w,
+            stride,
+            padding,
+        } => backward_bn_relu_conv2d(ctx, g, [*x, *gamma, *beta, *w], saved, *stride, *padding),
+    }
+}
+
+/// The convolution's backward on the activation recomputed from x (weight
+/// gradient, and the activation's gradient into a pooled buffer), then the
+/// batch norm + ReLU backward with that gradient.
+fn backward_bn_relu_conv2d(
+    ctx: &mut BackwardCtx,
+    dy: &Tensor,
+    [x, gamma, beta, w]: [Var; 4],
+    saved: &BnSaved,
+    stride: usize,
+    padding: usize,
+) {
+    let (xv, wv) = (ctx.value(x), ctx.value(w));
+    let g = Conv2dGeom::new(xv.shape(), wv.shape(), stride, padding);
+    let stats = match *saved {
+        BnSaved::Eval { mean, var, .. } => ctx.needs(mean) || ctx.needs(var),
+        BnSaved::Train { .. } => false,
+    };
+    let need_bn = stats || ctx.needs(x) || ctx.needs(gamma) || ctx.needs(beta);
+    let need_w = ctx.needs(w);
+    if !need_bn && !need_w {
+        return;
+    }
+    let (_, _, scale, shift) = saved_affine(ctx, gamma, beta, saved);
+    let mut dw = need_w.then(|| ctx.alloc_zeroed(wv.shape()));
+    let mut dact = need_bn.then(|| ctx.alloc(xv.shape()));
+    let mut scratch = ctx.alloc(&[g.scratch_len_pre()]);
+    let mut partials = ctx.alloc(&[if need_w { g.partials_len() } else { 0 }]);
+    conv2d_backward_pre(
+        dact.as_mut().map(|t| (t.data_mut(), Acc::Replace)),
+        dw.as_mut().map(|t| t.data_mut()),
+        dy.data(),
+        xv.data(),
+        Some(InputAffine {
+            scale: &scale,
+            shift: &shift,
+        }),
+        wv.data(),
+        &g,
+        scratch.data_mut(),
+        partials.data_mut(),
+    );
+    ctx.recycle(scratch);
+    ctx.recycle(partials);
+    if let Some(dw) = dw {
+        ctx.accumulate(w, dw);
+    }
+    if let Some(dact) = dact {
+        backward_batch_norm(ctx, &dact, [x, gamma, beta], saved, true);
+        ctx.recycle(dact);
     }
 }
 

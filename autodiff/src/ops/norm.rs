@@ -13,8 +13,11 @@
 //! - eval:  dx = γr·dy, dμ = −γr·Σ dy, dσ² = −½γr³·Σ dy·(x − μ);
 //! - FiLM y = γ[n,c]·x + β[n,c]: dx = γ·dy, dγ = Σ_hw dy·x, dβ = Σ_hw dy.
 //!
-//! `batch_norm_relu` is ReLU(BN(x)) in the same two passes; its backward masks
-//! dy by the saved output (`y > 0`), so nothing extra is stored.
+//! `batch_norm_relu` is ReLU(BN(x)) in the same two passes; its backward
+//! recomputes the ReLU mask from x and the forward's scale and shift, so it
+//! reads no output. `Tape::bn_relu_conv2d` (in `ops::conv`) folds ReLU(BN(x))
+//! into the convolution that reads it and shares this module's statistics
+//! and backward.
 //!
 //! To add an op: a variant in [`NormOp`], a `Tape` method, a `backward_<op>`,
 //! and a check in `tests/gradcheck_norm.rs`.
@@ -118,6 +121,46 @@ impl Tape {
     ) -> Var {
         let shape = self.shape(x).to_vec();
         let (n, c, s) = bn_dims(name, &shape);
+        let (scale, shift, saved) = self.bn_prepare(name, x, gamma, beta, mode, eps);
+        let mut out = self.alloc(&shape);
+        bn_apply(
+            out.data_mut(),
+            self.value(x).data(),
+            &scale,
+            &shift,
+            n,
+            c,
+            s,
+            relu,
+        );
+        let mut parents = vec![x, gamma, beta];
+        parents.extend(bn_stat_parents(mode));
+        let op = NormOp::BatchNorm {
+            x,
+            gamma,
+            beta,
+            saved,
+            relu,
+        };
+        self.push(out, Op::Norm(op), &parents)
+    }
+
+    /// The statistics of a batch norm of x (checked against γ, β), recorded
+    /// in train mode: per-channel `(scale, shift)` (see [`bn_affine`]) and
+    /// what the backward needs. Shared with the fused
+    /// [`Tape::bn_relu_conv2d`](crate::Tape::bn_relu_conv2d).
+    #[track_caller]
+    pub(crate) fn bn_prepare(
+        &mut self,
+        name: &str,
+        x: Var,
+        gamma: Var,
+        beta: Var,
+        mode: BnMode,
+        eps: f32,
+    ) -> (Vec<f32>, Vec<f32>, BnSaved) {
+        let shape = self.shape(x).to_vec();
+        let (n, c, s) = bn_dims(name, &shape);
         let mut checked = vec![("gamma", gamma), ("beta", beta)];
         if let BnMode::Eval { mean, var } = mode {
             checked.extend([("mean", mean), ("var", var)]);
@@ -173,30 +216,8 @@ impl Tape {
         };
         let (gv, bv) = (self.value(gamma).data(), self.value(beta).data());
         let (scale, shift) = bn_affine(gv, bv, &mean, &rstd);
-        let mut out = self.alloc(&shape);
-        bn_apply(
-            out.data_mut(),
-            self.value(x).data(),
-            &scale,
-            &shift,
-            n,
-            c,
-            s,
-            relu,
-        );
-        let mut parents = vec![x, gamma, beta];
-        if let BnMode::Eval { mean, var } = mode {
-            parents.extend([mean, var]);
-        }
         let saved = saved.unwrap_or(BnSaved::Train { mean, rstd });
-        let op = NormOp::BatchNorm {
-            x,
-            gamma,
-            beta,
-            saved,
-            relu,
-        };
-        self.push(out, Op::Norm(op), &parents)
+        (scale, shift, saved)
     }
 
     /// FiLM: x `[N, C, ...]`, γ, β `[N, C]` → γ[n, c]·x[n, c, ..] + β[n, c].
@@ -236,6 +257,38 @@ impl Tape {
     }
 }
 
+/// `(mean, rstd, scale, shift)` of a recorded batch norm, as its forward
+/// computed them.
+pub(crate) fn saved_affine(
+    ctx: &BackwardCtx,
+    gamma: Var,
+    beta: Var,
+    saved: &BnSaved,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (mean, rstd): (Vec<f32>, Vec<f32>) = match saved {
+        BnSaved::Train { mean, rstd } => (mean.clone(), rstd.clone()),
+        BnSaved::Eval { mean, var, eps } => (
+            ctx.value(*mean).data().to_vec(),
+            ctx.value(*var)
+                .data()
+                .iter()
+                .map(|v| 1.0 / (v + eps).sqrt())
+                .collect(),
+        ),
+    };
+    let (gv, bv) = (ctx.value(gamma).data(), ctx.value(beta).data());
+    let (scale, shift) = bn_affine(gv, bv, &mean, &rstd);
+    (mean, rstd, scale, shift)
+}
+
+/// The statistics' nodes of an eval-mode batch norm (parents of its node).
+pub(crate) fn bn_stat_parents(mode: BnMode) -> Vec<Var> {
+    match mode {
+        BnMode::Eval { mean, var } => vec![mean, var],
+        BnMode::Train { .. } => Vec::new(),
+    }
+}
+
 /// Batch norm as `y = x·scale + shift` per channel: `scale = γ·rstd`,
 /// `shift = β − μ·scale`. The forward and the backward (which recomputes the
 /// fused ReLU's mask from them) both call this, so both get the same bits.
@@ -260,7 +313,7 @@ pub(crate) fn backward(ctx: &mut BackwardCtx, op: &NormOp, g: &Tensor) {
     }
 }
 
-fn backward_batch_norm(
+pub(crate) fn backward_batch_norm(
     ctx: &mut BackwardCtx,
     dy: &Tensor,
     [x, gamma, beta]: [Var; 3],
@@ -269,21 +322,9 @@ fn backward_batch_norm(
 ) {
     let xv = ctx.value(x);
     let (n, c, s) = bn_dims("batch_norm backward", xv.shape());
-    let gv = ctx.value(gamma).data();
-    let (mean, rstd): (Vec<f32>, Vec<f32>) = match saved {
-        BnSaved::Train { mean, rstd } => (mean.clone(), rstd.clone()),
-        BnSaved::Eval { mean, var, eps } => (
-            ctx.value(*mean).data().to_vec(),
-            ctx.value(*var)
-                .data()
-                .iter()
-                .map(|v| 1.0 / (v + eps).sqrt())
-                .collect(),
-        ),
-    };
     // The forward's scale and shift (the same function, so the same bits):
     // the fused ReLU's mask is recomputed from x instead of read from `out`.
-    let (k, shift) = bn_affine(gv, ctx.value(beta).data(), &mean, &rstd);
+    let (mean, rstd, k, shift) = saved_affine(ctx, gamma, beta, saved);
     let mask = relu.then_some(ReluMask {
         scale: &k,
         shift: &shift,
