@@ -57,16 +57,10 @@ impl Encoder {
     /// batch statistics on the tape; fold them with [`Encoder::fold_bn`].
     ///
     /// Each BN + ReLU but the last runs inside the next convolution
-    /// (`BatchNorm::forward_relu_conv`), so those activations are never
-    /// stored; the values are those of the layer-by-layer
-    /// [`Encoder::forward_unfused`].
+    /// (`nn::conv_bn_relu_stack`), so those activations are never stored;
+    /// the values are those of the layer-by-layer [`Encoder::forward_unfused`].
     pub fn forward(&self, tape: &mut Tape, params: &Params, x: Var, mode: Mode) -> Var {
-        let (last, rest) = self.bns.split_last().expect("an encoder has layers");
-        let mut h = self.convs[0].forward(tape, params, x);
-        for (bn, conv) in rest.iter().zip(&self.convs[1..]) {
-            h = bn.forward_relu_conv(tape, params, h, mode, conv);
-        }
-        last.forward_relu(tape, params, h, mode)
+        nn::conv_bn_relu_stack(tape, params, &self.convs, &self.bns, x, mode)
     }
 
     /// [`Encoder::forward`] one op per layer (conv, then BN + ReLU), for

@@ -433,8 +433,17 @@ impl AgentNet {
         tape.clear();
         let n = prev_actions.len();
         let s = self.obs_size;
-        let mut o = tape.alloc(&[n, self.in_channels, s, s]);
-        o.data_mut().copy_from_slice(obs);
+        let shape = [n, self.in_channels, s, s];
+        assert_eq!(
+            obs.len(),
+            shape.iter().product::<usize>(),
+            "AgentNet::act: {} observation values for {n} actors of {:?}",
+            obs.len(),
+            &shape[1..]
+        );
+        let mut o = tape.alloc(&shape);
+        // 4.8 MB at 32 actors: on both threads.
+        tensor::par::copy(o.data_mut(), obs);
         let o = tape.input(o);
         let e = tape.input(goal_enc.clone());
         let h0 = tape.input(state.0.clone());

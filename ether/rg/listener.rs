@@ -192,9 +192,9 @@ impl Listener {
             let e = encoder.expect("Listener::features: listener_shares_encoder needs the encoder");
             h = e.forward(tape, params, h, mode);
         }
-        for (conv, bn) in self.convs.iter().zip(&self.bns) {
-            let c = conv.forward(tape, params, h);
-            h = bn.forward_relu(tape, params, c, mode);
+        if !self.convs.is_empty() {
+            // BN + ReLU folded into the next conv (the same values).
+            h = nn::conv_bn_relu_stack(tape, params, &self.convs, &self.bns, h, mode);
         }
         let n = tape.shape(h)[0];
         let flat = tape.shape(h)[1..].iter().product();

@@ -197,6 +197,36 @@ pub fn fold_bn_updates(params: &mut Params, updates: &[BnUpdate], momentum: f32)
     }
 }
 
+/// `conv → BN → ReLU` layers in a row, `convs[i]` then `bns[i]`: each BN +
+/// ReLU but the last runs inside the next convolution
+/// ([`BatchNorm::forward_relu_conv`]), so only the convolutions' outputs and
+/// the last activation are stored. Same values as the layer-by-layer calls.
+///
+/// # Panics
+/// If the lists are empty or of different lengths, a convolution after the
+/// first has a bias, or as the layers.
+#[track_caller]
+pub fn conv_bn_relu_stack(
+    tape: &mut Tape,
+    params: &Params,
+    convs: &[crate::Conv2d],
+    bns: &[BatchNorm],
+    x: Var,
+    mode: Mode,
+) -> Var {
+    assert!(
+        !convs.is_empty() && convs.len() == bns.len(),
+        "conv_bn_relu_stack: {} convolutions and {} batch norms",
+        convs.len(),
+        bns.len()
+    );
+    let mut h = convs[0].forward(tape, params, x);
+    for (bn, conv) in bns.iter().zip(&convs[1..]) {
+        h = bn.forward_relu_conv(tape, params, h, mode, conv);
+    }
+    bns[bns.len() - 1].forward_relu(tape, params, h, mode)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
