@@ -14,8 +14,8 @@ use crate::backward::BackwardCtx;
 use crate::ops::norm::{backward_batch_norm, bn_stat_parents, saved_affine, BnMode, BnSaved};
 use crate::tape::{Op, Tape, Var};
 use tensor::conv::{
-    conv2d_backward, conv2d_backward_pre, conv2d_bias_grad, conv2d_forward, conv2d_forward_pre,
-    Conv2dGeom, InputAffine,
+    conv2d_backward_pre, conv2d_bias_grad, conv2d_forward, conv2d_forward_pre, Conv2dGeom,
+    InputAffine,
 };
 use tensor::matmul::Acc;
 use tensor::Tensor;
@@ -176,6 +176,63 @@ pub(crate) fn backward(ctx: &mut BackwardCtx, _out: Var, op: &ConvOp, g: &Tensor
     }
 }
 
+/// Where a convolution's backward puts its input gradient.
+enum DxTo<'t> {
+    /// Nowhere (the input needs none).
+    Skip,
+    /// The input's own gradient slot.
+    Slot(Var),
+    /// A buffer of the input's shape, overwritten.
+    Buffer(&'t mut Tensor),
+}
+
+/// A convolution's backward with scratch from the pool: dW accumulated into
+/// w's gradient (when it needs one) and the input gradient into `dx`.
+#[allow(clippy::too_many_arguments)]
+fn conv_grads(
+    ctx: &mut BackwardCtx,
+    dy: &Tensor,
+    xv: &Tensor,
+    w: Var,
+    g: &Conv2dGeom,
+    pre: Option<InputAffine<'_>>,
+    dx: DxTo<'_>,
+) {
+    let wv = ctx.value(w);
+    let need_w = ctx.needs(w);
+    // dw is computed into its own pooled tensor (tiny) so that dx can borrow
+    // its gradient slot at the same time; it is then moved or added in.
+    let mut dw = need_w.then(|| ctx.alloc_zeroed(wv.shape()));
+    let len = if pre.is_some() {
+        g.scratch_len_pre()
+    } else {
+        g.scratch_len()
+    };
+    let mut scratch = ctx.alloc(&[len]);
+    let mut partials = ctx.alloc(&[if need_w { g.partials_len() } else { 0 }]);
+    let dx = match dx {
+        DxTo::Skip => None,
+        DxTo::Slot(x) => ctx.grad_slot(x),
+        DxTo::Buffer(t) => Some((t.data_mut(), Acc::Replace)),
+    };
+    conv2d_backward_pre(
+        dx,
+        dw.as_mut().map(|t| t.data_mut()),
+        dy.data(),
+        xv.data(),
+        pre,
+        wv.data(),
+        g,
+        scratch.data_mut(),
+        partials.data_mut(),
+    );
+    ctx.recycle(scratch);
+    ctx.recycle(partials);
+    if let Some(dw) = dw {
+        ctx.accumulate(w, dw);
+    }
+}
+
 /// The convolution's backward on the activation recomputed from x (weight
 /// gradient, and the activation's gradient into a pooled buffer), then the
 /// batch norm + ReLU backward with that gradient.
@@ -194,34 +251,17 @@ fn backward_bn_relu_conv2d(
         BnSaved::Train { .. } => false,
     };
     let need_bn = stats || ctx.needs(x) || ctx.needs(gamma) || ctx.needs(beta);
-    let need_w = ctx.needs(w);
-    if !need_bn && !need_w {
+    if !need_bn && !ctx.needs(w) {
         return;
     }
     let (_, _, scale, shift) = saved_affine(ctx, gamma, beta, saved);
-    let mut dw = need_w.then(|| ctx.alloc_zeroed(wv.shape()));
+    let pre = Some(InputAffine {
+        scale: &scale,
+        shift: &shift,
+    });
     let mut dact = need_bn.then(|| ctx.alloc(xv.shape()));
-    let mut scratch = ctx.alloc(&[g.scratch_len_pre()]);
-    let mut partials = ctx.alloc(&[if need_w { g.partials_len() } else { 0 }]);
-    conv2d_backward_pre(
-        dact.as_mut().map(|t| (t.data_mut(), Acc::Replace)),
-        dw.as_mut().map(|t| t.data_mut()),
-        dy.data(),
-        xv.data(),
-        Some(InputAffine {
-            scale: &scale,
-            shift: &shift,
-        }),
-        wv.data(),
-        &g,
-        scratch.data_mut(),
-        partials.data_mut(),
-    );
-    ctx.recycle(scratch);
-    ctx.recycle(partials);
-    if let Some(dw) = dw {
-        ctx.accumulate(w, dw);
-    }
+    let to = dact.as_mut().map_or(DxTo::Skip, DxTo::Buffer);
+    conv_grads(ctx, dy, xv, w, &g, pre, to);
     if let Some(dact) = dact {
         backward_batch_norm(ctx, &dact, [x, gamma, beta], saved, true);
         ctx.recycle(dact);
@@ -244,31 +284,12 @@ fn backward_conv2d(
             conv2d_bias_grad(db, dy.data(), &g);
         }
     }
-    let (need_x, need_w) = (ctx.needs(x), ctx.needs(w));
-    if !need_x && !need_w {
+    let need_x = ctx.needs(x);
+    if !need_x && !ctx.needs(w) {
         return;
     }
-    // dw is computed into its own pooled tensor (tiny) so that dx can borrow
-    // its gradient slot at the same time; it is then moved or added in.
-    let mut dw = need_w.then(|| ctx.alloc_zeroed(wv.shape()));
-    let mut scratch = ctx.alloc(&[g.scratch_len()]);
-    let mut partials = ctx.alloc(&[if need_w { g.partials_len() } else { 0 }]);
-    let dx = if need_x { ctx.grad_slot(x) } else { None };
-    conv2d_backward(
-        dx,
-        dw.as_mut().map(|t| t.data_mut()),
-        dy.data(),
-        xv.data(),
-        wv.data(),
-        &g,
-        scratch.data_mut(),
-        partials.data_mut(),
-    );
-    ctx.recycle(scratch);
-    ctx.recycle(partials);
-    if let Some(dw) = dw {
-        ctx.accumulate(w, dw);
-    }
+    let to = if need_x { DxTo::Slot(x) } else { DxTo::Skip };
+    conv_grads(ctx, dy, xv, w, &g, None, to);
 }
 
 #[cfg(test)]
