@@ -552,6 +552,39 @@ fn lane_mask(n: usize) -> std::arch::x86_64::__m256i {
     }
 }
 
+/// Stores the first `n < 8` lanes of `v` at `dst` with plain 4-, 2- and
+/// 1-lane stores. A masked store (`vmaskmovps` to memory) would do it in one
+/// instruction, but on AMD Zen 3 it costs tens of cycles: in the 3×3/2
+/// im2col the row tails' masked stores took about half of the whole pass.
+///
+/// # Safety
+/// AVX2 must be available and `dst..dst + n` writable.
+#[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+#[inline(always)]
+unsafe fn store_first(dst: *mut f32, v: std::arch::x86_64::__m256, n: usize) {
+    use std::arch::x86_64::*;
+    debug_assert!(n < 8);
+    // SAFETY: each store writes lanes below `n` only, inside `dst..dst + n`.
+    unsafe {
+        let mut part = _mm256_castps256_ps128(v);
+        let mut k = 0;
+        if n & 4 != 0 {
+            _mm_storeu_ps(dst, part);
+            part = _mm256_extractf128_ps::<1>(v);
+            k = 4;
+        }
+        if n & 2 != 0 {
+            // Unaligned: `_mm_storel_epi64` writes through a byte copy.
+            _mm_storel_epi64(dst.add(k).cast::<__m128i>(), _mm_castps_si128(part));
+            part = _mm_movehl_ps(part, part);
+            k += 2;
+        }
+        if n & 1 != 0 {
+            _mm_store_ss(dst.add(k), part);
+        }
+    }
+}
+
 /// One input row of a 3×3/2 pad-1 conv into its three taps:
 /// `d1[ox] = row[2·ox]`, `d2[ox] = row[2·ox + 1]`, `d0[ox] = row[2·ox − 1]`
 /// (0 for `ox = 0`). `row.len() = 2·wo` for `wo = d0.len()`. Eight outputs
@@ -603,10 +636,9 @@ fn split_taps(d0: &mut [f32], d1: &mut [f32], d2: &mut [f32], row: &[f32]) {
                 _mm256_storeu_ps(p1, even);
                 _mm256_storeu_ps(p2, odd);
             } else {
-                let m = mask(n);
-                _mm256_maskstore_ps(p0, m, tap0);
-                _mm256_maskstore_ps(p1, m, even);
-                _mm256_maskstore_ps(p2, m, odd);
+                store_first(p0, tap0, n);
+                store_first(p1, even, n);
+                store_first(p2, odd, n);
             }
             ox += 8;
         }
@@ -678,18 +710,29 @@ fn merge_taps(row: &mut [f32], d0: &[f32], d1: &[f32], d2: &[f32], first: bool) 
         let mut ox = 0;
         while ox < wo {
             let n = (wo - ox).min(8);
-            let m = mask(n);
-            let (e, o) = (
-                _mm256_maskload_ps(d1.as_ptr().add(ox), m),
-                _mm256_maskload_ps(d2.as_ptr().add(ox), m),
-            );
+            let (e, o) = if n == 8 {
+                (
+                    _mm256_loadu_ps(d1.as_ptr().add(ox)),
+                    _mm256_loadu_ps(d2.as_ptr().add(ox)),
+                )
+            } else {
+                let m = mask(n);
+                (
+                    _mm256_maskload_ps(d1.as_ptr().add(ox), m),
+                    _mm256_maskload_ps(d2.as_ptr().add(ox), m),
+                )
+            };
             // d0[ox + 1 + k] where it exists, −0.0 (the identity) elsewhere.
-            let m0 = mask((wo - ox - 1).min(8));
-            let s = _mm256_blendv_ps(
-                neg0,
-                _mm256_maskload_ps(d0.as_ptr().add(ox + 1), m0),
-                _mm256_castsi256_ps(m0),
-            );
+            let s = if wo - ox > 8 {
+                _mm256_loadu_ps(d0.as_ptr().add(ox + 1))
+            } else {
+                let m0 = mask(wo - ox - 1);
+                _mm256_blendv_ps(
+                    neg0,
+                    _mm256_maskload_ps(d0.as_ptr().add(ox + 1), m0),
+                    _mm256_castsi256_ps(m0),
+                )
+            };
             // [e0 o0 e1 o1 | e4 o4 e5 o5], [e2 o2 e3 o3 | e6 o6 e7 o7] → rows.
             let (lo, hi) = (_mm256_unpacklo_ps(e, o), _mm256_unpackhi_ps(e, o));
             let a0 = _mm256_permute2f128_ps::<0x20>(lo, hi);
@@ -698,17 +741,37 @@ fn merge_taps(row: &mut [f32], d0: &[f32], d1: &[f32], d2: &[f32], first: bool) 
             let b0 = _mm256_permute2f128_ps::<0x20>(zlo, zhi);
             let b1 = _mm256_permute2f128_ps::<0x31>(zlo, zhi);
             let p = row.as_mut_ptr().add(2 * ox);
-            let (r0, r1) = (mask((2 * n).min(8)), mask((2 * n).saturating_sub(8)));
-            let (v0, v1) = if first {
-                (_mm256_add_ps(a0, b0), _mm256_add_ps(a1, b1))
+            if n == 8 {
+                let (v0, v1) = if first {
+                    (_mm256_add_ps(a0, b0), _mm256_add_ps(a1, b1))
+                } else {
+                    (
+                        _mm256_add_ps(_mm256_add_ps(_mm256_loadu_ps(p), a0), b0),
+                        _mm256_add_ps(_mm256_add_ps(_mm256_loadu_ps(p.add(8)), a1), b1),
+                    )
+                };
+                _mm256_storeu_ps(p, v0);
+                _mm256_storeu_ps(p.add(8), v1);
             } else {
-                (
-                    _mm256_add_ps(_mm256_add_ps(_mm256_maskload_ps(p, r0), a0), b0),
-                    _mm256_add_ps(_mm256_add_ps(_mm256_maskload_ps(p.add(8), r1), a1), b1),
-                )
-            };
-            _mm256_maskstore_ps(p, r0, v0);
-            _mm256_maskstore_ps(p.add(8), r1, v1);
+                let (n0, n1) = ((2 * n).min(8), (2 * n).saturating_sub(8));
+                let (v0, v1) = if first {
+                    (_mm256_add_ps(a0, b0), _mm256_add_ps(a1, b1))
+                } else {
+                    (
+                        _mm256_add_ps(_mm256_add_ps(_mm256_maskload_ps(p, mask(n0)), a0), b0),
+                        _mm256_add_ps(
+                            _mm256_add_ps(_mm256_maskload_ps(p.add(8), mask(n1)), a1),
+                            b1,
+                        ),
+                    )
+                };
+                if n0 == 8 {
+                    _mm256_storeu_ps(p, v0);
+                } else {
+                    store_first(p, v0, n0);
+                }
+                store_first(p.add(8), v1, n1);
+            }
             ox += 8;
         }
     }
