@@ -552,20 +552,44 @@ fn lane_mask(n: usize) -> std::arch::x86_64::__m256i {
     }
 }
 
-/// Stores the first `n < 8` lanes of `v` at `dst` with plain 4-, 2- and
-/// 1-lane stores. A masked store (`vmaskmovps` to memory) would do it in one
-/// instruction, but on AMD Zen 3 it costs tens of cycles: in the 3×3/2
-/// im2col the row tails' masked stores took about half of the whole pass.
+/// The first `n ≤ 8` lanes at `src`, the others 0: one plain load when
+/// `n = 8`, a masked load otherwise.
+///
+/// # Safety
+/// AVX2 must be available and `src..src + n` readable.
+#[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+#[inline(always)]
+unsafe fn load_lanes(src: *const f32, n: usize) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    // SAFETY: AVX2 is enabled; the loads read lanes below `n` only.
+    unsafe {
+        if n == 8 {
+            _mm256_loadu_ps(src)
+        } else {
+            _mm256_maskload_ps(src, lane_mask(n))
+        }
+    }
+}
+
+/// Stores the first `n ≤ 8` lanes of `v` at `dst` with plain stores: one of
+/// 8 lanes, or 4-, 2- and 1-lane ones as `n`'s bits say. A masked store
+/// (`vmaskmovps` to memory) would take one instruction, but on AMD Zen 3 it
+/// costs tens of cycles: in the 3×3/2 im2col the row tails' masked stores
+/// took about half of the whole pass.
 ///
 /// # Safety
 /// AVX2 must be available and `dst..dst + n` writable.
 #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
 #[inline(always)]
-unsafe fn store_first(dst: *mut f32, v: std::arch::x86_64::__m256, n: usize) {
+unsafe fn store_lanes(dst: *mut f32, v: std::arch::x86_64::__m256, n: usize) {
     use std::arch::x86_64::*;
-    debug_assert!(n < 8);
+    debug_assert!(n <= 8);
     // SAFETY: each store writes lanes below `n` only, inside `dst..dst + n`.
     unsafe {
+        if n == 8 {
+            _mm256_storeu_ps(dst, v);
+            return;
+        }
         let mut part = _mm256_castps256_ps128(v);
         let mut k = 0;
         if n & 4 != 0 {
@@ -600,21 +624,16 @@ fn split_taps(d0: &mut [f32], d1: &mut [f32], d2: &mut [f32], row: &[f32]) {
     // the masks cover only the `n ≤ 8` outputs left and their `2·n` inputs).
     unsafe {
         use std::arch::x86_64::*;
-        let mask = lane_mask;
         let up = _mm256_setr_epi32(7, 0, 1, 2, 3, 4, 5, 6);
         let mut carry = _mm256_setzero_ps();
         let mut ox = 0;
         while ox < wo {
             let n = (wo - ox).min(8);
             let src = row.as_ptr().add(2 * ox);
-            let (a, b) = if n == 8 {
-                (_mm256_loadu_ps(src), _mm256_loadu_ps(src.add(8)))
-            } else {
-                (
-                    _mm256_maskload_ps(src, mask((2 * n).min(8))),
-                    _mm256_maskload_ps(src.add(8), mask((2 * n).saturating_sub(8))),
-                )
-            };
+            let (a, b) = (
+                load_lanes(src, (2 * n).min(8)),
+                load_lanes(src.add(8), (2 * n).saturating_sub(8)),
+            );
             // [a0 a2 b0 b2 | a4 a6 b4 b6] → [a0 a2 a4 a6 b0 b2 b4 b6].
             let even = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(
                 _mm256_shuffle_ps::<0b10_00_10_00>(a, b),
@@ -631,15 +650,9 @@ fn split_taps(d0: &mut [f32], d1: &mut [f32], d2: &mut [f32], row: &[f32]) {
                 d1.as_mut_ptr().add(ox),
                 d2.as_mut_ptr().add(ox),
             );
-            if n == 8 {
-                _mm256_storeu_ps(p0, tap0);
-                _mm256_storeu_ps(p1, even);
-                _mm256_storeu_ps(p2, odd);
-            } else {
-                store_first(p0, tap0, n);
-                store_first(p1, even, n);
-                store_first(p2, odd, n);
-            }
+            store_lanes(p0, tap0, n);
+            store_lanes(p1, even, n);
+            store_lanes(p2, odd, n);
             ox += 8;
         }
     }
@@ -705,28 +718,19 @@ fn merge_taps(row: &mut [f32], d0: &[f32], d1: &[f32], d2: &[f32], first: bool) 
     // `2·n` inputs, and the `n − 1` values of `d0` after column `ox`).
     unsafe {
         use std::arch::x86_64::*;
-        let mask = lane_mask;
         let neg0 = _mm256_set1_ps(-0.0);
         let mut ox = 0;
         while ox < wo {
             let n = (wo - ox).min(8);
-            let (e, o) = if n == 8 {
-                (
-                    _mm256_loadu_ps(d1.as_ptr().add(ox)),
-                    _mm256_loadu_ps(d2.as_ptr().add(ox)),
-                )
-            } else {
-                let m = mask(n);
-                (
-                    _mm256_maskload_ps(d1.as_ptr().add(ox), m),
-                    _mm256_maskload_ps(d2.as_ptr().add(ox), m),
-                )
-            };
+            let (e, o) = (
+                load_lanes(d1.as_ptr().add(ox), n),
+                load_lanes(d2.as_ptr().add(ox), n),
+            );
             // d0[ox + 1 + k] where it exists, −0.0 (the identity) elsewhere.
             let s = if wo - ox > 8 {
                 _mm256_loadu_ps(d0.as_ptr().add(ox + 1))
             } else {
-                let m0 = mask(wo - ox - 1);
+                let m0 = lane_mask(wo - ox - 1);
                 _mm256_blendv_ps(
                     neg0,
                     _mm256_maskload_ps(d0.as_ptr().add(ox + 1), m0),
@@ -741,37 +745,17 @@ fn merge_taps(row: &mut [f32], d0: &[f32], d1: &[f32], d2: &[f32], first: bool) 
             let b0 = _mm256_permute2f128_ps::<0x20>(zlo, zhi);
             let b1 = _mm256_permute2f128_ps::<0x31>(zlo, zhi);
             let p = row.as_mut_ptr().add(2 * ox);
-            if n == 8 {
-                let (v0, v1) = if first {
-                    (_mm256_add_ps(a0, b0), _mm256_add_ps(a1, b1))
-                } else {
-                    (
-                        _mm256_add_ps(_mm256_add_ps(_mm256_loadu_ps(p), a0), b0),
-                        _mm256_add_ps(_mm256_add_ps(_mm256_loadu_ps(p.add(8)), a1), b1),
-                    )
-                };
-                _mm256_storeu_ps(p, v0);
-                _mm256_storeu_ps(p.add(8), v1);
+            let (n0, n1) = ((2 * n).min(8), (2 * n).saturating_sub(8));
+            let (v0, v1) = if first {
+                (_mm256_add_ps(a0, b0), _mm256_add_ps(a1, b1))
             } else {
-                let (n0, n1) = ((2 * n).min(8), (2 * n).saturating_sub(8));
-                let (v0, v1) = if first {
-                    (_mm256_add_ps(a0, b0), _mm256_add_ps(a1, b1))
-                } else {
-                    (
-                        _mm256_add_ps(_mm256_add_ps(_mm256_maskload_ps(p, mask(n0)), a0), b0),
-                        _mm256_add_ps(
-                            _mm256_add_ps(_mm256_maskload_ps(p.add(8), mask(n1)), a1),
-                            b1,
-                        ),
-                    )
-                };
-                if n0 == 8 {
-                    _mm256_storeu_ps(p, v0);
-                } else {
-                    store_first(p, v0, n0);
-                }
-                store_first(p.add(8), v1, n1);
-            }
+                (
+                    _mm256_add_ps(_mm256_add_ps(load_lanes(p, n0), a0), b0),
+                    _mm256_add_ps(_mm256_add_ps(load_lanes(p.add(8), n1), a1), b1),
+                )
+            };
+            store_lanes(p, v0, n0);
+            store_lanes(p.add(8), v1, n1);
             ox += 8;
         }
     }
