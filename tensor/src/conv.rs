@@ -35,6 +35,8 @@
 //! signatures (destination first, scratch passed in), dispatch on
 //! [`Conv2dGeom`], and test it against [`conv2d_naive`] below.
 
+#[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+use crate::lanes::{lane_mask, load_lanes, store_lanes};
 use crate::matmul::{gemm, Acc};
 use rayon::prelude::*;
 use wide::f32x8;
@@ -536,77 +538,6 @@ fn check_taps(op: &str, d0: &[f32], d1: &[f32], d2: &[f32], row: &[f32]) -> usiz
         row.len()
     );
     wo
-}
-
-/// An AVX2 lane mask whose lane k is on when k < n.
-#[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
-#[inline(always)]
-fn lane_mask(n: usize) -> std::arch::x86_64::__m256i {
-    use std::arch::x86_64::*;
-    // SAFETY: AVX2 is enabled at compile time.
-    unsafe {
-        _mm256_cmpgt_epi32(
-            _mm256_set1_epi32(n as i32),
-            _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
-        )
-    }
-}
-
-/// The first `n ≤ 8` lanes at `src`, the others 0: one plain load when
-/// `n = 8`, a masked load otherwise.
-///
-/// # Safety
-/// AVX2 must be available and `src..src + n` readable.
-#[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
-#[inline(always)]
-unsafe fn load_lanes(src: *const f32, n: usize) -> std::arch::x86_64::__m256 {
-    use std::arch::x86_64::*;
-    // SAFETY: AVX2 is enabled; the loads read lanes below `n` only.
-    unsafe {
-        if n == 8 {
-            _mm256_loadu_ps(src)
-        } else {
-            _mm256_maskload_ps(src, lane_mask(n))
-        }
-    }
-}
-
-/// Stores the first `n ≤ 8` lanes of `v` at `dst` with plain stores: one of
-/// 8 lanes, or 4-, 2- and 1-lane ones as `n`'s bits say. A masked store
-/// (`vmaskmovps` to memory) would take one instruction, but on AMD Zen 3 it
-/// costs tens of cycles: in the 3×3/2 im2col the row tails' masked stores
-/// took about half of the whole pass.
-///
-/// # Safety
-/// AVX2 must be available and `dst..dst + n` writable.
-#[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
-#[inline(always)]
-unsafe fn store_lanes(dst: *mut f32, v: std::arch::x86_64::__m256, n: usize) {
-    use std::arch::x86_64::*;
-    debug_assert!(n <= 8);
-    // SAFETY: each store writes lanes below `n` only, inside `dst..dst + n`.
-    unsafe {
-        if n == 8 {
-            _mm256_storeu_ps(dst, v);
-            return;
-        }
-        let mut part = _mm256_castps256_ps128(v);
-        let mut k = 0;
-        if n & 4 != 0 {
-            _mm_storeu_ps(dst, part);
-            part = _mm256_extractf128_ps::<1>(v);
-            k = 4;
-        }
-        if n & 2 != 0 {
-            // Unaligned: `_mm_storel_epi64` writes through a byte copy.
-            _mm_storel_epi64(dst.add(k).cast::<__m128i>(), _mm_castps_si128(part));
-            part = _mm_movehl_ps(part, part);
-            k += 2;
-        }
-        if n & 1 != 0 {
-            _mm_store_ss(dst.add(k), part);
-        }
-    }
 }
 
 /// One input row of a 3×3/2 pad-1 conv into its three taps:

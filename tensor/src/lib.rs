@@ -16,6 +16,7 @@
 //! - [`norm`]: batch normalisation and FiLM kernels.
 //! - [`loss`]: cross-entropy, MSE, hinge, cosine / L2-normalise kernels.
 //! - [`rnn`]: fused LSTM / GRU cell kernels.
+//! - `lanes`: partial AVX2 loads and stores (a row's last `n < 8` values) shared by conv and sgemm.
 //! - [`pool`]: a size-keyed buffer pool so hot loops reuse memory.
 //! - [`par`]: the thresholds and helpers that decide when to use rayon.
 //!
@@ -24,6 +25,8 @@
 
 pub mod conv;
 pub mod elementwise;
+#[cfg(target_arch = "x86_64")]
+mod lanes;
 pub mod loss;
 pub mod matmul;
 pub mod norm;

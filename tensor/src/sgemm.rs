@@ -17,7 +17,8 @@
 //! 6×16 tile in 12 ymm registers (the most that leaves room for the two B
 //! vectors and the broadcast), and smaller blocks for a 512 KiB L2. Row tails
 //! use the same kernel with fewer rows (a const parameter), column tails
-//! masked stores.
+//! partial vectors (masked stores on AVX-512; masked loads and 4/2/1-lane
+//! plain stores on AVX2, where a masked store is slow on AMD Zen 3).
 //!
 //! Threads: the product is cut into contiguous blocks of C rows or columns
 //! (the longer side), one per thread, each a sequential GEMM with its own
@@ -34,6 +35,9 @@
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
 use std::cell::Cell;
+
+#[cfg(target_arch = "x86_64")]
+use crate::lanes::{load_lanes, store_lanes};
 
 /// The register kernel this process uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -770,19 +774,20 @@ unsafe fn kernel_avx2<const R: usize, const PFA: bool>(
         b = b.add(16);
     }
     let va = _mm256_set1_ps(alpha);
-    // Full tiles load and store plainly; a column tail uses lanes j < w of the
-    // two vectors (masked moves are slow on some CPUs, so only for tails).
+    // Full tiles load and store plainly. A column tail uses lanes j < w of
+    // the two vectors: loaded masked, stored as 4-, 2- and 1-lane plain
+    // stores (`lanes::store_lanes`; a masked store costs tens of cycles on
+    // AMD Zen 3, and conv1's [32, 108] weight gradient ends every row tile
+    // on a 12-column tail).
     let full = w == 16;
-    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-    let m0 = _mm256_cmpgt_epi32(_mm256_set1_epi32(w as i32), lane);
-    let m1 = _mm256_cmpgt_epi32(_mm256_set1_epi32(w as i32 - 8), lane);
+    let (n0, n1) = (w.min(8), w.saturating_sub(8));
     for r in 0..R {
         let (p0, p1) = (c.add(r * ldc), c.add(r * ldc + 8));
         let (x0, x1) = if add {
             let (c0, c1) = if full {
                 (_mm256_loadu_ps(p0), _mm256_loadu_ps(p1))
             } else {
-                (_mm256_maskload_ps(p0, m0), _mm256_maskload_ps(p1, m1))
+                (load_lanes(p0, n0), load_lanes(p1, n1))
             };
             (
                 _mm256_fmadd_ps(lo[r], va, c0),
@@ -795,8 +800,8 @@ unsafe fn kernel_avx2<const R: usize, const PFA: bool>(
             _mm256_storeu_ps(p0, x0);
             _mm256_storeu_ps(p1, x1);
         } else {
-            _mm256_maskstore_ps(p0, m0, x0);
-            _mm256_maskstore_ps(p1, m1, x1);
+            store_lanes(p0, x0, n0);
+            store_lanes(p1, x1, n1);
         }
     }
 }
