@@ -38,8 +38,16 @@ fn main() {
     }
     let commit = match git(&["rev-parse", "HEAD"]) {
         Some(c) => {
-            let dirty = git(&["status", "--porcelain", "--untracked-files=no"])
-                .is_some_and(|s| !s.is_empty());
+            // `--no-optional-locks`: a plain `git status` refreshes and
+            // rewrites the index, which is itself a rerun trigger above, so
+            // the next cargo command would rebuild the crate for nothing.
+            let dirty = git(&[
+                "--no-optional-locks",
+                "status",
+                "--porcelain",
+                "--untracked-files=no",
+            ])
+            .is_some_and(|s| !s.is_empty());
             if dirty {
                 format!("{c}-dirty")
             } else {

@@ -6,7 +6,7 @@
 //! [`FixtureSet::load`] validates everything up front, so a malformed file
 //! is reported with its path and line before any comparison runs.
 //! [`FixtureSet::replay`] returns a [`ReplayReport`]; both `ether env
-//! replay` and `tests/env_replay.rs` use it. To check a new recorded
+//! replay` and `tests/suite/env_replay.rs` use it. To check a new recorded
 //! field, parse it in the `*Rec` structs, carry it into [`StepRecord`] and
 //! compare it in `replay_episode`.
 

@@ -1,6 +1,6 @@
 //! Random level generation for one reset (spec §4.1), driven by an RNG the
 //! caller passes in (the port matches upstream's distribution, not numpy's
-//! stream, §4.4). `tests/env_generator.rs` checks the histograms against
+//! stream, §4.4). `tests/suite/env_generator.rs` checks the histograms against
 //! `generation_stats.json`.
 //!
 //! To change the level (more objects, another room size), change the

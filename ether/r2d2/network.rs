@@ -615,7 +615,7 @@ pub(crate) mod tests {
     /// unroll with a reset, and the head. BN in eval mode: in train mode at
     /// these tiny batches (6 rows) the check fails at 3–6e-2 for every eps
     /// tried (kinks of ReLU after batch statistics of 6 samples); train-mode
-    /// BN backward is covered by the op checks in tests/gradcheck_norm.rs.
+    /// BN backward is covered by the op checks in tests/suite/gradcheck_norm.rs.
     #[test]
     fn agent_net_directional_gradcheck() {
         let mut rng = ChaCha8Rng::seed_from_u64(2);

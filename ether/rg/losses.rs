@@ -6,7 +6,7 @@
 //! information bonus and collision penalty against the speaker's language
 //! collapsing. To add a
 //! loss: a function here taking the tape and the speaker / listener
-//! outputs, and a test in `tests/rg_game.rs` against a hand computation.
+//! outputs, and a test in `tests/suite/rg_game.rs` against a hand computation.
 
 use crate::env::tokenizer::{EOS, GOAL_LEN, VOCAB};
 use crate::rg::config::CoMode;

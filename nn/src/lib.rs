@@ -13,7 +13,7 @@
 //! [`optim`] (Adam, gradient clipping); [`target`] (Polyak / hard target
 //! updates); [`checkpoint`] (safetensors files).
 //! To add a layer: a new file following [`linear`], a `pub mod` and
-//! re-export here, and a test in `tests/nn_layers.rs` (shapes + gradcheck).
+//! re-export here, and a test in `tests/suite/nn_layers.rs` (shapes + gradcheck).
 
 pub mod batch_norm;
 pub mod checkpoint;

@@ -8,7 +8,7 @@
 //! (e.g. the encoder's first convolution on images).
 //!
 //! To add an op (e.g. a fused conv + BN): a variant in [`ConvOp`], a `Tape`
-//! method below, a `backward_<op>` and a check in `tests/gradcheck_conv.rs`.
+//! method below, a `backward_<op>` and a check in `tests/suite/gradcheck_conv.rs`.
 
 use crate::backward::BackwardCtx;
 use crate::ops::norm::{backward_batch_norm, bn_stat_parents, saved_affine, BnMode, BnSaved};

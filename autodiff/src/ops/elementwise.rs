@@ -12,7 +12,7 @@
 //!
 //! To add an op: a variant below, a `Tape` method (usually through
 //! `unary`/`binary`), and a `backward_<op>` arm; then a gradient check in
-//! `tests/gradcheck_elementwise.rs`.
+//! `tests/suite/gradcheck_elementwise.rs`.
 
 use crate::backward::BackwardCtx;
 use crate::tape::{Op, Tape, Var};

@@ -7,7 +7,7 @@
 //! targets) is saved in the op; targets and weights are copied only when a
 //! gradient is wanted (the tape drops the op otherwise). To add a
 //! loss: kernels there, a variant here, a `Tape` method, an arm in
-//! [`backward`], and a check in `tests/gradcheck_loss.rs`.
+//! [`backward`], and a check in `tests/suite/gradcheck_loss.rs`.
 
 use crate::backward::BackwardCtx;
 use crate::tape::{Op, Tape, Var};

@@ -20,7 +20,7 @@
 //! and backward.
 //!
 //! To add an op: a variant in [`NormOp`], a `Tape` method, a `backward_<op>`,
-//! and a check in `tests/gradcheck_norm.rs`.
+//! and a check in `tests/suite/gradcheck_norm.rs`.
 
 use crate::backward::BackwardCtx;
 use crate::params::ParamId;

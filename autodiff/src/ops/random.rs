@@ -9,7 +9,7 @@
 //! in a constant node on the tape, so its buffer is pooled like any other and
 //! is only created when a gradient is wanted. To add an op: a variant here, a
 //! `Tape` method, an arm in [`backward`], and a check with fixed randomness in
-//! `tests/gradcheck_random.rs`.
+//! `tests/suite/gradcheck_random.rs`.
 
 use crate::backward::BackwardCtx;
 use crate::tape::{Op, Tape, Var};

@@ -6,7 +6,7 @@
 //! Softmax backwards read the forward output from the tape.
 //!
 //! To add an op: a variant, a `Tape` method, a `backward` arm, and a check
-//! in `tests/gradcheck_reduce.rs`.
+//! in `tests/suite/gradcheck_reduce.rs`.
 
 use crate::backward::BackwardCtx;
 use crate::tape::{Op, Tape, Var};

@@ -26,7 +26,7 @@
 //!
 //! To add a cell variant: kernels in `tensor/src/rnn.rs`, a variant here, a
 //! `Tape` method, an arm in [`backward`], a 3-step unroll gradcheck in
-//! `tests/gradcheck_rnn.rs` and a composed reference in `tests/fused_vs_composed.rs`.
+//! `tests/suite/gradcheck_rnn.rs` and a composed reference in `tests/suite/fused_vs_composed.rs`.
 
 use crate::backward::BackwardCtx;
 use crate::tape::{Op, Tape, Var};

@@ -8,7 +8,7 @@
 //! broadcast_to by summing over the broadcast dimensions.
 //!
 //! To add an op: a variant, a `Tape` method, a `backward` arm, and a check
-//! in `tests/gradcheck_shape.rs`.
+//! in `tests/suite/gradcheck_shape.rs`.
 
 use crate::backward::BackwardCtx;
 use crate::tape::{Op, Tape, Var};

@@ -6,8 +6,7 @@
 //! gate state and RNGs), also after a SIGKILL at varying moments; bad agent
 //! arguments name the problem.
 
-mod common;
-use common::{ether, kill_after_first_checkpoint_and_resume, smoke_train, stderr, TmpDir};
+use crate::common::{ether, kill_after_first_checkpoint_and_resume, smoke_train, stderr, TmpDir};
 use std::path::PathBuf;
 
 fn tmp(name: &str) -> TmpDir {

@@ -3,10 +3,7 @@
 //! PNG and a GIF a person can open; plain `ether` lists the subcommands and
 //! says honestly what is not implemented.
 
-#[allow(dead_code)] // the smoke-run helpers are for the training tests
-mod common;
-
-use common::{ether, TmpDir};
+use crate::common::{ether, TmpDir};
 use std::path::PathBuf;
 
 fn fixtures() -> PathBuf {

@@ -2,7 +2,7 @@
 //! epoch, writes the run folder, resumes bit for bit; bad input is an error
 //! naming the problem.
 //! The full smoke run (`--episodes 200`, 6 epochs, about 70 s optimised) is
-//! `cargo test --test rg_cli -- --ignored`.
+//! `cargo test --test suite rg_cli -- --ignored`.
 
 use std::path::PathBuf;
 use std::process::Command;

@@ -1,4 +1,4 @@
-//! Helpers shared by the CLI integration tests (`mod common;` in a test file).
+//! Helpers shared by the CLI integration tests (`use crate::common::...`).
 
 use std::ffi::OsStr;
 use std::ops::Deref;

@@ -6,8 +6,7 @@
 //! with the same metrics.jsonl as an uninterrupted one;
 //! bad input fails with a message naming the problem and overwrites nothing.
 
-mod common;
-use common::{ether, kill_after_first_checkpoint_and_resume, smoke_train, stderr, TmpDir};
+use crate::common::{ether, kill_after_first_checkpoint_and_resume, smoke_train, stderr, TmpDir};
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
