@@ -4,12 +4,8 @@
 //! The full smoke run (`--episodes 200`, 6 epochs, about 70 s optimised) is
 //! `cargo test --test suite rg_cli -- --ignored`.
 
+use crate::common::ether;
 use std::path::PathBuf;
-use std::process::Command;
-
-fn ether() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_ether"))
-}
 
 fn smoke() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/smoke.toml")
