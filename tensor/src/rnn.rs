@@ -350,9 +350,17 @@ fn ld(s: &[f32], j: usize, n: usize) -> f32x8 {
     }
 }
 
+/// Stores lanes `0..n` of `v` at `d[j..j+n]` (n ≤ 8). A full vector takes
+/// the constant-length branch, which compiles to one vector store; the
+/// variable-length copy alone was a call to libc's `memmove` for every 8
+/// values (0.8 % of `lstm1024/seq_fwd_bwd`'s samples on a Zen 3).
 #[inline(always)]
 fn st(d: &mut [f32], j: usize, n: usize, v: f32x8) {
-    d[j..j + n].copy_from_slice(&v.to_array()[..n]);
+    if n == L {
+        d[j..j + L].copy_from_slice(&v.to_array());
+    } else {
+        d[j..j + n].copy_from_slice(&v.to_array()[..n]);
+    }
 }
 
 /// Run `f(r, rows...)` over rows `0..b` of per-row chunks, in parallel when
