@@ -73,6 +73,17 @@ pub fn smoke_train(agent: &str, out: &Path, extra: &[&str]) -> Output {
         .expect("runs")
 }
 
+/// `ether train --quiet <extra>... --resume <out>`, run to completion.
+pub fn resume_train(out: &Path, extra: &[&str]) -> Output {
+    ether()
+        .args(["train", "--quiet"])
+        .args(extra)
+        .arg("--resume")
+        .arg(out)
+        .output()
+        .expect("runs")
+}
+
 /// A finished command's stderr as text.
 pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
@@ -110,11 +121,7 @@ pub fn kill_after_first_checkpoint_and_resume(
     let finished = child.wait().expect("wait").success();
     eprintln!("{agent}: SIGKILL {delay_ms} ms after the first checkpoint; finished before the kill: {finished}");
     if !finished {
-        let o = ether()
-            .args(["train", "--quiet", "--resume"])
-            .arg(out)
-            .output()
-            .expect("ether resumes");
+        let o = resume_train(out, &[]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     }
     finished

@@ -6,7 +6,9 @@
 //! gate state and RNGs), also after a SIGKILL at varying moments; bad agent
 //! arguments name the problem.
 
-use crate::common::{ether, kill_after_first_checkpoint_and_resume, smoke_train, stderr, TmpDir};
+use crate::common::{
+    ether, kill_after_first_checkpoint_and_resume, resume_train, smoke_train, stderr, TmpDir,
+};
 use std::path::PathBuf;
 
 fn tmp(name: &str) -> TmpDir {
@@ -52,11 +54,7 @@ fn every_agent_smoke_runs_and_resumes() {
         } else {
             assert!(!m.contains("rg/accuracy"), "{agent} trained an RG");
         }
-        let o = ether()
-            .args(["train", "--quiet", "--budget", "720", "--resume"])
-            .arg(&d)
-            .output()
-            .unwrap();
+        let o = resume_train(&d, &["--budget", "720"]);
         assert!(o.status.success(), "{agent} resume: {}", stderr(&o));
         let after = std::fs::read_to_string(d.join("metrics.jsonl")).unwrap();
         assert!(after.starts_with(&m) && after.len() > m.len(), "{agent}");
@@ -73,11 +71,7 @@ fn ether_plus_resume_is_exact() {
     assert!(smoke_train("ether+", &a, &["--budget", "480"])
         .status
         .success());
-    let o = ether()
-        .args(["train", "--quiet", "--budget", "720", "--resume"])
-        .arg(&a)
-        .output()
-        .unwrap();
+    let o = resume_train(&a, &["--budget", "720"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let got = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
     assert!(want.contains("rg/accuracy") && want.contains("her/copies"));

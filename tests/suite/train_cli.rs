@@ -6,7 +6,9 @@
 //! with the same metrics.jsonl as an uninterrupted one;
 //! bad input fails with a message naming the problem and overwrites nothing.
 
-use crate::common::{ether, kill_after_first_checkpoint_and_resume, smoke_train, stderr, TmpDir};
+use crate::common::{
+    ether, kill_after_first_checkpoint_and_resume, resume_train, smoke_train, stderr, TmpDir,
+};
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
@@ -63,11 +65,7 @@ fn resume_warns_when_the_commit_differs() {
     let text = std::fs::read_to_string(&cp).unwrap();
     let body = text.split_once('\n').unwrap().1;
     std::fs::write(&cp, format!("# git commit 0123abc\n{body}")).unwrap();
-    let o = ether()
-        .args(["train", "--quiet", "--budget", "720", "--resume"])
-        .arg(&*d)
-        .output()
-        .expect("runs");
+    let o = resume_train(&d, &["--budget", "720"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let err = stderr(&o);
     assert!(
@@ -131,11 +129,7 @@ fn resume_continues_from_the_checkpoint() {
     let o = smoke(&a, &[]);
     assert!(o.status.success(), "{}", stderr(&o));
     let before = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
-    let o = ether()
-        .args(["train", "--quiet", "--budget", "720", "--resume"])
-        .arg(&a)
-        .output()
-        .unwrap();
+    let o = resume_train(&a, &["--budget", "720"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let after = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
     assert!(after.starts_with(&before) && after.len() > before.len());
@@ -224,11 +218,7 @@ fn resume_is_exact() {
     // Stop at a checkpoint (budget 480), continue to 720.
     let a = tmp("exact");
     assert!(smoke(&a, &["--budget", "480"]).status.success());
-    let o = ether()
-        .args(["train", "--quiet", "--budget", "720", "--resume"])
-        .arg(&a)
-        .output()
-        .unwrap();
+    let o = resume_train(&a, &["--budget", "720"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let got = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
     // The short run's final eval at 480 is also the long run's eval at 480.
