@@ -498,34 +498,142 @@ impl Conv2dGeom {
 /// row `i` reads input row `y = 2·oy + i − 1`, whose even columns are tap
 /// `j = 1`, odd columns tap 2, and odd columns shifted right by one tap 0.
 fn im2col_k3s2p1(col: &mut [f32], ld: usize, x: &[f32], g: &Conv2dGeom) {
-    let wo = g.wo;
+    let (wo, hw) = (g.wo, g.hw_out());
+    assert!(
+        x.len() == g.c * g.h * g.w
+            && g.w == 2 * wo
+            && ld >= hw
+            && col.len() >= (g.ck() - 1) * ld + hw,
+        "im2col_k3s2p1: image {} for {g:?}, columns {} with row stride {ld}",
+        x.len(),
+        col.len()
+    );
+    // First output column of the last (possibly partial) 8-lane block of a row.
+    let last_block = (wo.max(1) - 1) / 8 * 8;
     for c in 0..g.c {
-        let img = &x[c * g.h * g.w..(c + 1) * g.h * g.w];
         // Output rows outer, kernel rows inner: input rows are read in
         // increasing order (2·oy − 1, 2·oy, 2·oy + 1), a stream the hardware
         // prefetcher follows.
         for oy in 0..g.ho {
             for i in 0..3 {
-                let r0 = (c * 3 + i) * 3;
-                let at = |j: usize| (r0 + j) * ld + oy * wo;
+                let at = ((c * 3 + i) * 3) * ld + oy * wo;
                 let y = (2 * oy + i).wrapping_sub(1);
-                let (head, t2) = col.split_at_mut(at(2));
-                let (head, t1) = head.split_at_mut(at(1));
-                let d0 = &mut head[at(0)..at(0) + wo];
-                let (d1, d2) = (&mut t1[..wo], &mut t2[..wo]);
                 if y >= g.h {
-                    d0.fill(0.0);
-                    d1.fill(0.0);
-                    d2.fill(0.0);
+                    for j in 0..3 {
+                        col[at + j * ld..at + j * ld + wo].fill(0.0);
+                    }
                     continue;
                 }
-                split_taps(d0, d1, d2, &img[y * g.w..(y + 1) * g.w]);
+                let src = (c * g.h + y) * g.w;
+                // Whole-vector stores may run past this output row while they
+                // stay inside this image's tap row: the values they overwrite
+                // belong to later output rows, written after this one.
+                let spill = oy * wo + last_block + 8 <= hw;
+                // SAFETY: the assert above bounds tap row `j`'s `wo` values at
+                // `at + j·ld` (row `(c·3 + i)·3 + j < ck`, `oy·wo + wo ≤ hw`)
+                // and the input row at `src`; with `spill` the last block's
+                // 8 lanes end inside the tap row (`≤ hw`).
+                unsafe {
+                    split_taps_raw(
+                        col.as_mut_ptr().add(at),
+                        ld,
+                        x.as_ptr().add(src),
+                        x.len() - src,
+                        wo,
+                        spill,
+                    );
+                }
             }
         }
     }
 }
 
-/// The lengths [`split_taps`] and [`merge_taps`] work on: three taps of
+/// One input row of a 3×3/2 pad-1 conv into its three taps, the tap rows
+/// `j` at `d + j·ld`: `d1[ox] = row[2·ox]`, `d2[ox] = row[2·ox + 1]`,
+/// `d0[ox] = row[2·ox − 1]` (0 for `ox = 0`), for `ox < wo`; `avail ≥ 2·wo`
+/// values at `row` are readable. Eight outputs at a time on x86-64 with AVX2
+/// (two loads deinterleaved by shuffles; tap 0 is tap 2 moved one lane up,
+/// with the last odd value of the previous eight carried in); elsewhere
+/// element by element. Both move the same values.
+///
+/// With `spill` the AVX2 path stores whole vectors at the end of each tap
+/// row, overwriting up to 7 values past its `wo` (the caller makes sure they
+/// are written again later), and reads whole vectors past the row's end
+/// where `avail` allows; the extra values land only in those spilled lanes. So a
+/// row of 28 takes four plain loads and stores per tap instead of ending
+/// in masked loads and split stores.
+///
+/// # Safety
+/// `row..row + avail` readable; `d + j·ld ..+ wo` writable for `j` in 0..3
+/// (with `spill`, up to the end of the last 8-lane block: `..+ 8·⌈wo/8⌉`),
+/// none of it overlapping `row`.
+#[allow(unused_variables)]
+unsafe fn split_taps_raw(
+    d: *mut f32,
+    ld: usize,
+    row: *const f32,
+    avail: usize,
+    wo: usize,
+    spill: bool,
+) {
+    debug_assert!(avail >= 2 * wo);
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+    // SAFETY: AVX2 is enabled at compile time. Loads: whole vectors only
+    // where `2·ox + 16 ≤ avail`, else masked to the `2·n` inputs left. Stores:
+    // whole vectors where `n = 8` or `spill` allows, else the `n` lanes left.
+    unsafe {
+        use std::arch::x86_64::*;
+        let up = _mm256_setr_epi32(7, 0, 1, 2, 3, 4, 5, 6);
+        let top = _mm256_set1_epi32(7);
+        let (d0, d1, d2) = (d, d.add(ld), d.add(2 * ld));
+        let mut carry = _mm256_setzero_ps();
+        let mut ox = 0;
+        while ox < wo {
+            let n = (wo - ox).min(8);
+            let src = row.add(2 * ox);
+            let (a, b) = if 2 * ox + 16 <= avail {
+                (_mm256_loadu_ps(src), _mm256_loadu_ps(src.add(8)))
+            } else {
+                (
+                    load_lanes(src, (2 * n).min(8)),
+                    load_lanes(src.add(8), (2 * n).saturating_sub(8)),
+                )
+            };
+            // [a0 a2 b0 b2 | a4 a6 b4 b6] → [a0 a2 a4 a6 b0 b2 b4 b6].
+            let even = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(
+                _mm256_shuffle_ps::<0b10_00_10_00>(a, b),
+            )));
+            let odd = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(
+                _mm256_shuffle_ps::<0b11_01_11_01>(a, b),
+            )));
+            // Tap 0: the odd values one lane up, lane 0 the carried one.
+            let tap0 = _mm256_blend_ps::<1>(_mm256_permutevar8x32_ps(odd, up), carry);
+            carry = _mm256_permutevar8x32_ps(odd, top);
+            if n == 8 || spill {
+                _mm256_storeu_ps(d0.add(ox), tap0);
+                _mm256_storeu_ps(d1.add(ox), even);
+                _mm256_storeu_ps(d2.add(ox), odd);
+            } else {
+                store_lanes(d0.add(ox), tap0, n);
+                store_lanes(d1.add(ox), even, n);
+                store_lanes(d2.add(ox), odd, n);
+            }
+            ox += 8;
+        }
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
+    // SAFETY: the caller's bounds, value by value.
+    unsafe {
+        let (d0, d1, d2) = (d, d.add(ld), d.add(2 * ld));
+        for ox in 0..wo {
+            *d1.add(ox) = *row.add(2 * ox);
+            *d2.add(ox) = *row.add(2 * ox + 1);
+            *d0.add(ox) = if ox == 0 { 0.0 } else { *row.add(2 * ox - 1) };
+        }
+    }
+}
+
+/// The lengths [`merge_taps`] works on: three taps of
 /// `wo` values and a row of `2·wo`; returns `wo`.
 #[track_caller]
 fn check_taps(op: &str, d0: &[f32], d1: &[f32], d2: &[f32], row: &[f32]) -> usize {
@@ -538,65 +646,6 @@ fn check_taps(op: &str, d0: &[f32], d1: &[f32], d2: &[f32], row: &[f32]) -> usiz
         row.len()
     );
     wo
-}
-
-/// One input row of a 3×3/2 pad-1 conv into its three taps:
-/// `d1[ox] = row[2·ox]`, `d2[ox] = row[2·ox + 1]`, `d0[ox] = row[2·ox − 1]`
-/// (0 for `ox = 0`). `row.len() = 2·wo` for `wo = d0.len()`. Eight outputs
-/// at a time on x86-64 with AVX2 (two loads deinterleaved by shuffles; tap 0
-/// is tap 2 moved one lane up, with the last odd value of the previous eight
-/// carried in), masked at the row's end; elsewhere element by element. Both
-/// move the same values.
-fn split_taps(d0: &mut [f32], d1: &mut [f32], d2: &mut [f32], row: &[f32]) {
-    let wo = check_taps("split_taps", d0, d1, d2, row);
-    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
-    // SAFETY: AVX2 is enabled at compile time; every load reads inside `row`
-    // and every store writes inside `d0`, `d1`, `d2` (lengths checked above;
-    // the masks cover only the `n ≤ 8` outputs left and their `2·n` inputs).
-    unsafe {
-        use std::arch::x86_64::*;
-        let up = _mm256_setr_epi32(7, 0, 1, 2, 3, 4, 5, 6);
-        let mut carry = _mm256_setzero_ps();
-        let mut ox = 0;
-        while ox < wo {
-            let n = (wo - ox).min(8);
-            let src = row.as_ptr().add(2 * ox);
-            let (a, b) = (
-                load_lanes(src, (2 * n).min(8)),
-                load_lanes(src.add(8), (2 * n).saturating_sub(8)),
-            );
-            // [a0 a2 b0 b2 | a4 a6 b4 b6] → [a0 a2 a4 a6 b0 b2 b4 b6].
-            let even = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(
-                _mm256_shuffle_ps::<0b10_00_10_00>(a, b),
-            )));
-            let odd = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(
-                _mm256_shuffle_ps::<0b11_01_11_01>(a, b),
-            )));
-            // Tap 0: the odd values one lane up, lane 0 the carried one.
-            let shifted = _mm256_permutevar8x32_ps(odd, up);
-            let tap0 = _mm256_blend_ps::<1>(shifted, carry);
-            carry = _mm256_permutevar8x32_ps(odd, _mm256_set1_epi32(7));
-            let (p0, p1, p2) = (
-                d0.as_mut_ptr().add(ox),
-                d1.as_mut_ptr().add(ox),
-                d2.as_mut_ptr().add(ox),
-            );
-            store_lanes(p0, tap0, n);
-            store_lanes(p1, even, n);
-            store_lanes(p2, odd, n);
-            ox += 8;
-        }
-    }
-    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
-    {
-        for ((e, o), p) in d1.iter_mut().zip(d2.iter_mut()).zip(row.chunks_exact(2)) {
-            (*e, *o) = (p[0], p[1]);
-        }
-        d0[0] = 0.0;
-        for (d, p) in d0[1..].iter_mut().zip(row[1..].chunks_exact(2)) {
-            *d = p[0];
-        }
-    }
 }
 
 /// Adjoint of [`im2col_k3s2p1`]: `dx += col2im(col)`, or with `overwrite`
@@ -632,7 +681,7 @@ fn col2im_k3s2p1(dx: &mut [f32], col: &[f32], ld: usize, g: &Conv2dGeom, overwri
     }
 }
 
-/// The adjoint of [`split_taps`] on one input row: `row[2·ox] (+)= d1[ox]`,
+/// The adjoint of [`split_taps_raw`] on one input row: `row[2·ox] (+)= d1[ox]`,
 /// `row[2·ox + 1] (+)= d2[ox]`, then `row[2·ox − 1] += d0[ox]` for `ox ≥ 1`
 /// (tap 0 of output column ox reads input column 2·ox − 1); `first`
 /// writes instead of adding the first two. On x86-64 with AVX2, eight
@@ -1317,7 +1366,7 @@ mod tests {
     /// (`crate::winograd`): FiLM's 7×7 with one full 8-image group per chunk,
     /// and an odd 5×6 map (a tile past the edge on each axis) with 10-image
     /// chunks (a group of 8 and one of 2) and 17 output channels.
-    const CASES: [([usize; 4], [usize; 4], usize, usize); 17] = [
+    const CASES: [([usize; 4], [usize; 4], usize, usize); 19] = [
         ([2, 3, 9, 8], [4, 3, 3, 3], 2, 1),
         ([2, 2, 8, 10], [3, 2, 3, 3], 2, 1),
         ([2, 2, 7, 9], [3, 2, 3, 3], 2, 1),
@@ -1336,20 +1385,82 @@ mod tests {
         // 3×3/2 rows of 19 and 8 outputs: whole and masked SIMD blocks.
         ([2, 3, 9, 38], [4, 3, 3, 3], 2, 1),
         ([3, 2, 6, 16], [3, 2, 3, 3], 2, 1),
+        // Rows of 2 and 3 outputs, shorter than a vector: whole-vector
+        // stores would reach past the tap row (and, grouped, into the next
+        // tap row's first image).
+        ([2, 2, 4, 4], [3, 2, 3, 3], 2, 1),
+        ([12, 2, 6, 6], [3, 2, 3, 3], 2, 1),
     ];
 
     #[test]
-    fn split_taps_matches_the_index_formula() {
+    fn split_taps_match_the_index_formula_and_spill_only_when_allowed() {
+        const SENTINEL: f32 = -7.0;
         for wo in 1..=27 {
-            let row: Vec<f32> = (0..2 * wo).map(|i| i as f32 + 0.5).collect();
-            let (mut d0, mut d1, mut d2) = (vec![-1.0; wo], vec![-1.0; wo], vec![-1.0; wo]);
-            split_taps(&mut d0, &mut d1, &mut d2, &row);
-            for ox in 0..wo {
-                let t0 = if ox == 0 { 0.0 } else { row[2 * ox - 1] };
-                assert_eq!(
-                    (d0[ox], d1[ox], d2[ox]),
-                    (t0, row[2 * ox], row[2 * ox + 1]),
-                    "wo {wo}, ox {ox}"
+            for (spill, extra) in [(false, 0), (false, 16), (true, 0), (true, 16)] {
+                // `extra` readable values past the row (read only in spilled lanes).
+                let row: Vec<f32> = (0..2 * wo + extra).map(|i| i as f32 + 0.5).collect();
+                let ld = wo + 12;
+                let mut d = vec![SENTINEL; 3 * ld];
+                // SAFETY: three rows of `ld ≥ wo + 7` values; `row` holds `2·wo + extra`.
+                unsafe { split_taps_raw(d.as_mut_ptr(), ld, row.as_ptr(), row.len(), wo, spill) };
+                for ox in 0..wo {
+                    let t0 = if ox == 0 { 0.0 } else { row[2 * ox - 1] };
+                    assert_eq!(
+                        (d[ox], d[ld + ox], d[2 * ld + ox]),
+                        (t0, row[2 * ox], row[2 * ox + 1]),
+                        "wo {wo}, ox {ox}, spill {spill}, extra {extra}"
+                    );
+                }
+                for j in 0..3 {
+                    let past = &d[j * ld + wo..(j + 1) * ld];
+                    let touched = past.iter().take_while(|&&v| v != SENTINEL).count();
+                    let limit = if spill { 7 } else { 0 };
+                    assert!(
+                        past[touched..].iter().all(|&v| v == SENTINEL) && touched <= limit,
+                        "wo {wo}, tap {j}, spill {spill}: {touched} values written past the row"
+                    );
+                }
+            }
+        }
+    }
+
+    /// The direct 3×3/2 im2col writes exactly its column matrix: every
+    /// entry by the index formula, nothing past the end (its whole-vector
+    /// stores must stop inside each tap row), for rows of 1 to 12 outputs.
+    #[test]
+    fn im2col_k3s2p1_writes_exactly_its_columns() {
+        const GUARD: f32 = -9.0;
+        for wo in 1..=12 {
+            for h in [1, 2, 5, 6] {
+                let g = Conv2dGeom::new(&[1, 2, h, 2 * wo], &[1, 2, 3, 3], 2, 1);
+                assert!(g.is_k3s2p1_even());
+                let x: Vec<f32> = (0..2 * h * 2 * wo).map(|i| i as f32 + 1.0).collect();
+                let len = g.ck() * g.hw_out();
+                let mut buf = vec![GUARD; len + 40];
+                im2col(&mut buf[..len], &x, &mut [], &g);
+                for r in 0..g.ck() {
+                    let (c, i, j) = (r / 9, r / 3 % 3, r % 3);
+                    for oy in 0..g.ho {
+                        for ox in 0..g.wo {
+                            let (y, xx) = ((2 * oy + i) as isize - 1, (2 * ox + j) as isize - 1);
+                            let inside =
+                                (0..h as isize).contains(&y) && (0..g.w as isize).contains(&xx);
+                            let want = if inside {
+                                x[(c * h + y as usize) * g.w + xx as usize]
+                            } else {
+                                0.0
+                            };
+                            assert_eq!(
+                                buf[r * g.hw_out() + oy * wo + ox],
+                                want,
+                                "wo {wo}, h {h}, row {r}, ({oy}, {ox})"
+                            );
+                        }
+                    }
+                }
+                assert!(
+                    buf[len..].iter().all(|&v| v == GUARD),
+                    "wo {wo}, h {h}: written past the columns"
                 );
             }
         }
@@ -1400,7 +1511,7 @@ mod tests {
             .map(|(xs, ws, s, p)| Conv2dGeom::new(xs, ws, *s, *p).winograd())
             .collect();
         let mut want = vec![false; 13];
-        want.extend([true, true, false, false]);
+        want.extend([true, true, false, false, false, false]);
         assert_eq!(wino, want);
         // Chunks of fewer than 8 images (a batch of 56 or less) stay on im2col.
         let small = Conv2dGeom::new(&[56, 64, 7, 7], &[64, 64, 3, 3], 1, 1);
