@@ -59,6 +59,9 @@ fn check_lstm(op: &str, gi: &[f32], gh: Option<&[f32]>, state: &[f32], b: usize,
 
 /// LSTM forward: `c_out = σ(f) c + σ(i) tanh(g)`, `h_out = σ(o) tanh(c_out)`,
 /// from `pre = gi (+ gh)` `[b, 4h]` and `c` `[b, h]`.
+/// Eight units at a time with [`sigmoid8`] / [`tanh8`], as the sequence
+/// kernels; the backward kernels below recompute the gates with libm's
+/// functions, which differ from these by a few ulp.
 ///
 /// # Panics
 /// If a buffer length disagrees with `[b, 4h]` / `[b, h]`.
@@ -85,14 +88,21 @@ pub fn lstm_fwd(
         let gi = &gi[r * 4 * h..(r + 1) * 4 * h];
         let gh = gh.map(|g| &g[r * 4 * h..(r + 1) * 4 * h]);
         let c = &c[r * h..(r + 1) * h];
-        for j in 0..h {
-            let i = sigmoid(pre(gi, gh, j));
-            let f = sigmoid(pre(gi, gh, h + j));
-            let g = pre(gi, gh, 2 * h + j).tanh();
-            let o = sigmoid(pre(gi, gh, 3 * h + j));
-            let cn = f * c[j] + i * g;
-            co[j] = cn;
-            ho[j] = o * cn.tanh();
+        // Eight units at a time, the gate functions of the sequence kernel
+        // ([`lstm_seq_fwd`]), so a single step and a sequence agree.
+        let p8 = |j: usize, n: usize| match gh {
+            Some(gh) => ld(gi, j, n) + ld(gh, j, n),
+            None => ld(gi, j, n),
+        };
+        for j in (0..h).step_by(L) {
+            let n = L.min(h - j);
+            let i = sigmoid8(p8(j, n));
+            let f = sigmoid8(p8(h + j, n));
+            let g = tanh8(p8(2 * h + j, n));
+            let o = sigmoid8(p8(3 * h + j, n));
+            let cn = f * ld(c, j, n) + i * g;
+            st(co, j, n, cn);
+            st(ho, j, n, o * tanh8(cn));
         }
     };
     if parallel(b, 4 * h) {
