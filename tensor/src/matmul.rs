@@ -142,7 +142,15 @@ pub fn gemm(
 }
 
 /// `dst[c, r] = src[r, c]` for `src` `[rows, cols]` (row-major both), in
-/// 32×32 tiles, parallel over tile columns above [`crate::par::ELEMENTWISE_MIN`].
+/// bands of 8 destination rows (parallel over bands above
+/// [`crate::par::ELEMENTWISE_MIN`]), each filled left to right by 8 × 8
+/// register transposes.
+///
+/// A band keeps only 8 destination lines in flight. The 32 × 32 tiles this
+/// replaced wrote 32 rows `rows` apart at once, and when `4·rows` bytes is a
+/// multiple of 4 KiB (the acting LSTM step's `[32, 4096]` gates, 1024 ×
+/// 1024) those lines all fall in one L1 set and evict one another: 4096 × 32
+/// took 840–1350 µs against 19 µs now, one thread (DEVELOPERS.md).
 ///
 /// Why it exists: faer's GEMM runs `op(A)·B` with a transposed, long-k left
 /// operand (a weight gradient `Gᵀ·X`) at about half its plain speed here,
@@ -160,28 +168,41 @@ pub fn transpose(dst: &mut [f32], src: &[f32], rows: usize, cols: usize) {
         dst.len()
     );
     use rayon::prelude::*;
-    const T: usize = 32;
+    use wide::f32x8;
+    const W: usize = 8;
     if rows == 0 || cols == 0 {
         return;
     }
-    let tile = |c0: usize, d: &mut [f32]| {
+    // Destination rows c0.. (`d`, w ≤ 8 of them) from source columns c0...
+    let band = |c0: usize, d: &mut [f32]| {
         let w = d.len() / rows;
-        for r0 in (0..rows).step_by(T) {
-            for r in r0..(r0 + T).min(rows) {
-                let s = &src[r * cols + c0..r * cols + c0 + w];
-                for (c, &v) in s.iter().enumerate() {
-                    d[c * rows + r] = v;
+        let mut r = 0;
+        if w == W {
+            while r + W <= rows {
+                let v: [f32x8; W] = std::array::from_fn(|k| {
+                    let o = (r + k) * cols + c0;
+                    f32x8::from(<[f32; W]>::try_from(&src[o..o + W]).expect("8 values"))
+                });
+                for (c, t) in f32x8::transpose(v).iter().enumerate() {
+                    d[c * rows + r..c * rows + r + W].copy_from_slice(&t.to_array());
                 }
+                r += W;
+            }
+        }
+        for r in r..rows {
+            let s = &src[r * cols + c0..r * cols + c0 + w];
+            for (c, &v) in s.iter().enumerate() {
+                d[c * rows + r] = v;
             }
         }
     };
     if rows * cols >= crate::par::ELEMENTWISE_MIN {
-        dst.par_chunks_mut(T * rows)
+        dst.par_chunks_mut(W * rows)
             .enumerate()
-            .for_each(|(i, d)| tile(i * T, d));
+            .for_each(|(i, d)| band(i * W, d));
     } else {
-        for (i, d) in dst.chunks_mut(T * rows).enumerate() {
-            tile(i * T, d);
+        for (i, d) in dst.chunks_mut(W * rows).enumerate() {
+            band(i * W, d);
         }
     }
 }
@@ -283,7 +304,17 @@ mod tests {
 
     #[test]
     fn transpose_matches_index_swap() {
-        for (r, c) in [(1, 1), (3, 5), (33, 70), (300, 257)] {
+        // Whole 8 × 8 blocks, row and column tails, serial and parallel.
+        for (r, c) in [
+            (1, 1),
+            (3, 5),
+            (8, 8),
+            (7, 9),
+            (33, 70),
+            (300, 257),
+            (4096, 32),
+            (64, 1031),
+        ] {
             let src: Vec<f32> = (0..r * c).map(|i| i as f32).collect();
             let mut dst = vec![f32::NAN; r * c];
             transpose(&mut dst, &src, r, c);
