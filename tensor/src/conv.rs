@@ -139,9 +139,16 @@ impl Conv2dGeom {
         self.kh == 1 && self.kw == 1 && self.stride == 1 && self.pad == 0
     }
 
-    /// Images per chunk (see [`MAX_CHUNKS`]).
+    /// Images per chunk (see [`MAX_CHUNKS`]); at least
+    /// [`crate::winograd::LANES`] on the Winograd path, whose vectors hold
+    /// one image per lane.
     pub fn chunk_len(&self) -> usize {
-        self.n.div_ceil(MAX_CHUNKS).max(1)
+        let even = self.n.div_ceil(MAX_CHUNKS).max(1);
+        if self.winograd() {
+            even.max(crate::winograd::LANES)
+        } else {
+            even
+        }
     }
 
     /// Number of batch chunks.
@@ -1366,7 +1373,7 @@ mod tests {
     /// (`crate::winograd`): FiLM's 7×7 with one full 8-image group per chunk,
     /// and an odd 5×6 map (a tile past the edge on each axis) with 10-image
     /// chunks (a group of 8 and one of 2) and 17 output channels.
-    const CASES: [([usize; 4], [usize; 4], usize, usize); 19] = [
+    const CASES: [([usize; 4], [usize; 4], usize, usize); 20] = [
         ([2, 3, 9, 8], [4, 3, 3, 3], 2, 1),
         ([2, 2, 8, 10], [3, 2, 3, 3], 2, 1),
         ([2, 2, 7, 9], [3, 2, 3, 3], 2, 1),
@@ -1390,6 +1397,8 @@ mod tests {
         // tap row's first image).
         ([2, 2, 4, 4], [3, 2, 3, 3], 2, 1),
         ([12, 2, 6, 6], [3, 2, 3, 3], 2, 1),
+        // Winograd on a small batch: chunks of 8, 8 and 4 images.
+        ([20, 16, 5, 5], [16, 16, 3, 3], 1, 1),
     ];
 
     #[test]
@@ -1511,11 +1520,20 @@ mod tests {
             .map(|(xs, ws, s, p)| Conv2dGeom::new(xs, ws, *s, *p).winograd())
             .collect();
         let mut want = vec![false; 13];
-        want.extend([true, true, false, false, false, false]);
+        want.extend([true, true, false, false, false, false, true]);
         assert_eq!(wino, want);
-        // Chunks of fewer than 8 images (a batch of 56 or less) stay on im2col.
-        let small = Conv2dGeom::new(&[56, 64, 7, 7], &[64, 64, 3, 3], 1, 1);
-        assert!(!small.winograd());
+        // Fewer than 16 images stay on im2col; from 16 on, Winograd chunks
+        // hold 8 images (acting's 32 actors: 4 chunks), where im2col's would
+        // hold n / 8.
+        let chunking = |n: usize| {
+            let g = Conv2dGeom::new(&[n, 64, 7, 7], &[64, 64, 3, 3], 1, 1);
+            (g.winograd(), g.chunk_len(), g.chunks())
+        };
+        assert_eq!(chunking(15), (false, 2, 8));
+        assert_eq!(chunking(16), (true, 8, 2));
+        assert_eq!(chunking(20), (true, 8, 3));
+        assert_eq!(chunking(32), (true, 8, 4));
+        assert_eq!(chunking(1280), (true, 160, 8));
     }
 
     #[test]

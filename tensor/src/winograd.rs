@@ -33,6 +33,7 @@
 
 use crate::conv::Conv2dGeom;
 use crate::matmul::{gemm, Acc};
+use std::sync::atomic::{AtomicU8, Ordering};
 use wide::f32x8;
 
 /// Images per group: the lanes of the transforms' vectors.
@@ -43,28 +44,54 @@ const XI: usize = 16;
 /// fewer, its GEMMs are too thin to pay for the transforms. The bound itself
 /// is a guess; only FiLM's 64 → 64 was measured (DEVELOPERS.md).
 pub const MIN_CHANNELS: usize = 16;
+/// Images a convolution needs for the Winograd path: two chunks of
+/// [`LANES`], one per core. Acting's 32 actors run as four chunks of 8.
+pub const MIN_BATCH: usize = 2 * LANES;
 
-/// Whether `ETHER_CONV_WINOGRAD` allows the Winograd path (`0` turns it off,
-/// for A/B measurements against im2col).
+/// The path's switch: unset until first read, then on or off.
+static SWITCH: AtomicU8 = AtomicU8::new(UNSET);
+const UNSET: u8 = 0;
+const OFF: u8 = 1;
+const ON: u8 = 2;
+
+/// Whether the Winograd path is allowed: `ETHER_CONV_WINOGRAD` (`0` turns it
+/// off, for A/B measurements against im2col) unless [`set_enabled`] said
+/// otherwise.
 fn enabled() -> bool {
-    use std::sync::OnceLock;
-    static ON: OnceLock<bool> = OnceLock::new();
-    *ON.get_or_init(|| match std::env::var("ETHER_CONV_WINOGRAD") {
-        Err(_) => true,
-        Ok(v) if v == "0" => false,
-        Ok(v) if v == "1" => true,
-        Ok(v) => {
-            eprintln!("ETHER_CONV_WINOGRAD={v:?} is neither 0 nor 1; using 1 (on)");
-            true
+    match SWITCH.load(Ordering::Relaxed) {
+        ON => true,
+        OFF => false,
+        _ => {
+            let on = match std::env::var("ETHER_CONV_WINOGRAD") {
+                Err(_) => true,
+                Ok(v) if v == "0" => false,
+                Ok(v) if v == "1" => true,
+                Ok(v) => {
+                    eprintln!("ETHER_CONV_WINOGRAD={v:?} is neither 0 nor 1; using 1 (on)");
+                    true
+                }
+            };
+            SWITCH.store(if on { ON } else { OFF }, Ordering::Relaxed);
+            on
         }
-    })
+    }
+}
+
+/// Turn the Winograd path on or off for the rest of the process, overriding
+/// `ETHER_CONV_WINOGRAD`: for A/B runs that alternate the two paths in one
+/// process (`examples/winograd_ab.rs`). Call it between convolutions only: a
+/// geometry's scratch sizes and its kernels must see the same setting.
+pub fn set_enabled(on: bool) {
+    SWITCH.store(if on { ON } else { OFF }, Ordering::Relaxed);
 }
 
 impl Conv2dGeom {
     /// Whether this convolution runs as Winograd F(2×2, 3×3): a 3×3 kernel,
     /// stride 1, pad 1, at least [`MIN_CHANNELS`] input and output channels,
-    /// and batch chunks of at least [`LANES`] images (smaller chunks would
-    /// leave lanes empty), unless `ETHER_CONV_WINOGRAD=0`.
+    /// and at least [`MIN_BATCH`] images, unless `ETHER_CONV_WINOGRAD=0`.
+    /// Its batch chunks then hold at least [`LANES`] images
+    /// ([`Conv2dGeom::chunk_len`]), so only a batch's last chunk can leave
+    /// lanes empty.
     pub fn winograd(&self) -> bool {
         self.kh == 3
             && self.kw == 3
@@ -72,7 +99,7 @@ impl Conv2dGeom {
             && self.pad == 1
             && self.c >= MIN_CHANNELS
             && self.o >= MIN_CHANNELS
-            && self.chunk_len() >= LANES
+            && self.n >= MIN_BATCH
             && enabled()
     }
 
