@@ -161,7 +161,7 @@ fn acting(c: &mut Criterion) {
     let s = cfg.env.obs_size;
     let mut p = autodiff::Params::new();
     let net = AgentNet::new(&cfg.net, IN_CHANNELS, s, &mut p, "r2d2", &mut rng(30));
-    let obs = common::uniform(&[n * IN_CHANNELS * s * s], 31);
+    let obs = std::sync::Arc::new(common::uniform(&net.obs_shape(n), 31));
     let e = common::normal(&[n, cfg.net.goal_out], 32);
     let mut r = rng(33);
     let prev_a: Vec<usize> = (0..n).map(|_| r.random_range(0..N_ACTIONS)).collect();
@@ -176,7 +176,7 @@ fn acting(c: &mut Criterion) {
             let (q, h2, c2) = net.act(
                 &mut tape,
                 &p,
-                obs.data(),
+                &obs,
                 &e,
                 &prev_a,
                 &prev_r,

@@ -25,6 +25,7 @@ use nn::{
 };
 use rand::Rng;
 use std::collections::HashMap;
+use std::sync::Arc;
 
 use crate::nets::encoder::Encoder;
 
@@ -286,6 +287,11 @@ impl AgentNet {
         self.in_channels * self.obs_size * self.obs_size
     }
 
+    /// Shape of `n` observations as [`AgentNet::act`] takes them: `[n, C, S, S]`.
+    pub fn obs_shape(&self, n: usize) -> [usize; 4] {
+        [n, self.in_channels, self.obs_size, self.obs_size]
+    }
+
     /// Encode `goals` (ids < 65): embed → GRU over all 10 positions → the
     /// last output → linear; `[G, goal_out]`.
     pub fn encode_goals(&self, tape: &mut Tape, params: &Params, goals: &[[u8; GOAL_LEN]]) -> Var {
@@ -412,7 +418,9 @@ impl AgentNet {
     }
 
     /// One acting step for N actors on a no-grad tape (cleared first, reused
-    /// across steps): obs `[N·obs_len]` in [0, 1], goal encodings `[N,
+    /// across steps): obs `[N, C, S, S]` in [0, 1] (shared with the tape, not
+    /// copied: clear the tape before writing the next step's frames, or
+    /// `Arc::make_mut` copies them), goal encodings `[N,
     /// goal_out]`, previous actions and rewards `[N]`, state (h, c) `[N, H]`
     /// → (Q `[N, 7]`, h′, c′). BatchNorm in `mode` (train while acting, spec
     /// §3.1); in train mode the batch statistics stay on the tape for
@@ -423,7 +431,7 @@ impl AgentNet {
         &self,
         tape: &mut Tape,
         params: &Params,
-        obs: &[f32],
+        obs: &Arc<Tensor>,
         goal_enc: &Tensor,
         prev_actions: &[usize],
         prev_rewards: &[f32],
@@ -432,19 +440,15 @@ impl AgentNet {
     ) -> (Tensor, Tensor, Tensor) {
         tape.clear();
         let n = prev_actions.len();
-        let s = self.obs_size;
-        let shape = [n, self.in_channels, s, s];
+        let shape = self.obs_shape(n);
         assert_eq!(
-            obs.len(),
-            shape.iter().product::<usize>(),
-            "AgentNet::act: {} observation values for {n} actors of {:?}",
-            obs.len(),
+            obs.shape(),
+            &shape,
+            "AgentNet::act: observations {:?} for {n} actors of {:?}",
+            obs.shape(),
             &shape[1..]
         );
-        let mut o = tape.alloc(&shape);
-        // 4.8 MB at 32 actors: on both threads.
-        tensor::par::copy(o.data_mut(), obs);
-        let o = tape.input(o);
+        let o = tape.input(Arc::clone(obs));
         let e = tape.input(goal_enc.clone());
         let h0 = tape.input(state.0.clone());
         let c0 = tape.input(state.1.clone());
@@ -532,6 +536,7 @@ pub(crate) mod tests {
         let obs: Vec<f32> = (0..n * net.obs_len())
             .map(|i| (i % 255) as f32 / 255.0)
             .collect();
+        let obs = Arc::new(Tensor::from_vec(&net.obs_shape(n), obs));
         let e = t.value(g).clone();
         let h = Tensor::zeros(&[n, 1024]);
         let (q, h2, c2) = net.act(
@@ -587,10 +592,14 @@ pub(crate) mod tests {
             }
             let r = s * b..(s + 1) * b;
             let eo = Tensor::from_vec(&[b, 5], e.data()[r.start * 5..r.end * 5].to_vec());
+            let o = Tensor::from_vec(
+                &net.obs_shape(b),
+                obs.data()[r.start * ol..r.end * ol].to_vec(),
+            );
             let (q, h2, c2) = net.act(
                 &mut t2,
                 &p,
-                &obs.data()[r.start * ol..r.end * ol],
+                &Arc::new(o),
                 &eo,
                 &inp.prev_actions[r.clone()],
                 &inp.prev_rewards[r.clone()],

@@ -51,6 +51,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 /// `ether train` arguments.
@@ -224,7 +225,8 @@ fn evaluate(cfg: &Config, net: &AgentNet, params: &Params, index: u64, episodes:
     let mut tape = Tape::no_grad();
     let hsz = net.cfg.lstm_hidden;
     let (mut h, mut c) = (Tensor::zeros(&[n, hsz]), Tensor::zeros(&[n, hsz]));
-    let mut obs = vec![0.0f32; n * env.obs_len()];
+    // Shared with the acting tape, which is cleared before the next write.
+    let mut obs = Arc::new(Tensor::zeros(&net.obs_shape(n)));
     let (mut goals, mut pa, mut pr) = (vec![0u32; n * GOAL_LEN], vec![0u8; n], vec![0.0f32; n]);
     let mut block = Block::default();
     // Each env contributes its episodes in turn until the quota is met, so
@@ -234,7 +236,7 @@ fn evaluate(cfg: &Config, net: &AgentNet, params: &Params, index: u64, episodes:
         .collect();
     let mut done_count = vec![0usize; n];
     while block.n < episodes {
-        env.write_obs(&mut obs);
+        env.write_obs(Arc::make_mut(&mut obs).data_mut());
         env.write_goals(&mut goals);
         env.write_prev_actions(&mut pa);
         env.write_prev_rewards(&mut pr);
@@ -251,6 +253,7 @@ fn evaluate(cfg: &Config, net: &AgentNet, params: &Params, index: u64, episodes:
             (&h, &c),
             Mode::Eval,
         );
+        tape.clear();
         let actions: Vec<usize> = q.data().chunks_exact(N_ACTIONS).map(argmax).collect();
         h = h2;
         c = c2;
@@ -512,7 +515,8 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
         tape: Tape::no_grad(),
     };
     let ol = env.obs_len();
-    let mut obs = vec![0.0f32; n * ol];
+    // Shared with the acting tape, which is cleared before the next write.
+    let mut obs = Arc::new(Tensor::zeros(&learner.net.obs_shape(n)));
     let mut final_obs = vec![0.0f32; ol];
     let (mut goals, mut pa, mut pr) = (vec![0u32; n * GOAL_LEN], vec![0u8; n], vec![0.0f32; n]);
     let mut block = Block::default();
@@ -576,7 +580,7 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
 
     while state.observations < cfg.budget_obs {
         // Q ← online net (BN train mode) on the current observations.
-        env.write_obs(&mut obs);
+        env.write_obs(Arc::make_mut(&mut obs).data_mut());
         env.write_goals(&mut goals);
         env.write_prev_actions(&mut pa);
         env.write_prev_rewards(&mut pr);
@@ -619,7 +623,7 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
             // Append the transition (with the state used and the extra inputs);
             // `reward` holds the env reward until the episode is rewritten.
             episodes[i].push(Transition {
-                obs: obs[i * ol..(i + 1) * ol]
+                obs: obs.data()[i * ol..(i + 1) * ol]
                     .iter()
                     .map(|&v| (v * 255.0).round() as u8)
                     .collect(),
