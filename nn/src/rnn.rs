@@ -329,39 +329,30 @@ impl Lstm {
         };
         // preᵀ [4H, B] = W_ih · xᵀ + W_hh · hᵀ.
         let mut pre_t = tape.alloc(&[g, b]);
-        let (xs, hs) = (tape.value(x), tape.value(hk));
-        // SAFETY: the packed matrices are [4H, I] and [4H, H]; x is [B, I]
-        // and hk [B, H] (checked above), read transposed with row stride 1
-        // and column stride I or H; `pre_t` holds 4H · B values.
-        unsafe {
-            tensor::sgemm::sgemm_packed(
-                &packed.p_ih,
-                b,
-                1.0,
-                tensor::sgemm::Strided {
-                    ptr: xs.data().as_ptr(),
-                    rs: 1,
-                    cs: i,
-                },
-                pre_t.data_mut().as_mut_ptr(),
-                b,
-                false,
-                threads,
-            );
-            tensor::sgemm::sgemm_packed(
-                &packed.p_hh,
-                b,
-                1.0,
-                tensor::sgemm::Strided {
-                    ptr: hs.data().as_ptr(),
-                    rs: 1,
-                    cs: hd,
-                },
-                pre_t.data_mut().as_mut_ptr(),
-                b,
-                true,
-                threads,
-            );
+        let out = pre_t.data_mut().as_mut_ptr();
+        for (w, v, cols, accumulate) in [
+            (&packed.p_ih, tape.value(x), i, false),
+            (&packed.p_hh, tape.value(hk), hd, true),
+        ] {
+            // SAFETY: the packed matrices are [4H, I] and [4H, H]; x is
+            // [B, I] and hk [B, H] (checked above), read transposed with row
+            // stride 1 and column stride I or H; `pre_t` holds 4H · B values.
+            unsafe {
+                tensor::sgemm::sgemm_packed(
+                    w,
+                    b,
+                    1.0,
+                    tensor::sgemm::Strided {
+                        ptr: v.data().as_ptr(),
+                        rs: 1,
+                        cs: cols,
+                    },
+                    out,
+                    b,
+                    accumulate,
+                    threads,
+                );
+            }
         }
         drop(cache);
         let mut pre = tape.alloc(&[b, g]);
