@@ -9,26 +9,15 @@
 //! ```
 //! Defaults: 32 actors, 30 pairs of 5 steps each.
 
+mod common;
+
 use autodiff::{Params, Tape, Tensor};
+use common::{arg, median};
 use ether::config::Config;
 use ether::r2d2::network::{AgentNet, N_ACTIONS};
 use nn::Mode;
 use rand::{Rng, SeedableRng};
 use std::time::Instant;
-
-fn arg(i: usize, default: usize) -> usize {
-    std::env::args().nth(i).map_or(default, |s| {
-        s.parse().unwrap_or_else(|_| {
-            eprintln!("argument {i} ({s:?}) is not a whole number");
-            std::process::exit(2)
-        })
-    })
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
 
 fn main() {
     ether::alloc::keep_freed_memory();
