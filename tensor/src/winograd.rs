@@ -71,8 +71,12 @@ fn enabled() -> bool {
                     true
                 }
             };
-            SWITCH.store(if on { ON } else { OFF }, Ordering::Relaxed);
-            on
+            // A concurrent `set_enabled` wins over the environment.
+            let read = if on { ON } else { OFF };
+            match SWITCH.compare_exchange(UNSET, read, Ordering::Relaxed, Ordering::Relaxed) {
+                Ok(_) => on,
+                Err(set) => set == ON,
+            }
         }
     }
 }
