@@ -179,6 +179,15 @@ impl Conv2dGeom {
         if self.winograd() {
             return self.wino_scratch();
         }
+        if self.direct() {
+            // The forward's direct kernel, the backward's im2col.
+            return self.direct_scratch().max(self.im2col_len());
+        }
+        self.im2col_len()
+    }
+
+    /// [`Conv2dGeom::col_len`] of the im2col kernels.
+    fn im2col_len(&self) -> usize {
         let gr = self.group();
         let cols = gr * self.hw_out();
         if gr == 1 {
@@ -492,7 +501,7 @@ impl Conv2dGeom {
     /// The encoder's geometry — 3×3, stride 2, pad 1, even width — which has
     /// a direct im2col (no phase planes): each input row is split once into
     /// its three tap rows.
-    fn is_k3s2p1_even(&self) -> bool {
+    pub(crate) fn is_k3s2p1_even(&self) -> bool {
         self.kh == 3
             && self.kw == 3
             && self.stride == 2
@@ -1002,6 +1011,10 @@ pub fn conv2d_forward_pre(
                 crate::winograd::forward_chunk(out, x, w, bias, g, col);
                 return;
             }
+            if g.direct() {
+                crate::direct::forward_chunk(out, x, pre, w, bias, g, col);
+                return;
+            }
             if g.group() > 1 {
                 forward_groups(out, x, pre, w, bias, g, col, stage);
                 return;
@@ -1373,7 +1386,7 @@ mod tests {
     /// (`crate::winograd`): FiLM's 7×7 with one full 8-image group per chunk,
     /// and an odd 5×6 map (a tile past the edge on each axis) with 10-image
     /// chunks (a group of 8 and one of 2) and 17 output channels.
-    const CASES: [([usize; 4], [usize; 4], usize, usize); 20] = [
+    const CASES: [([usize; 4], [usize; 4], usize, usize); 22] = [
         ([2, 3, 9, 8], [4, 3, 3, 3], 2, 1),
         ([2, 2, 8, 10], [3, 2, 3, 3], 2, 1),
         ([2, 2, 7, 9], [3, 2, 3, 3], 2, 1),
@@ -1399,6 +1412,10 @@ mod tests {
         ([12, 2, 6, 6], [3, 2, 3, 3], 2, 1),
         // Winograd on a small batch: chunks of 8, 8 and 4 images.
         ([20, 16, 5, 5], [16, 16, 3, 3], 1, 1),
+        // 3×3/2 with a multiple of 8 output channels: the direct forward on
+        // AVX-512 (crate::direct), several groups and a partial one.
+        ([5, 3, 10, 12], [8, 3, 3, 3], 2, 1),
+        ([13, 4, 8, 8], [16, 4, 3, 3], 2, 1),
     ];
 
     #[test]
@@ -1520,7 +1537,7 @@ mod tests {
             .map(|(xs, ws, s, p)| Conv2dGeom::new(xs, ws, *s, *p).winograd())
             .collect();
         let mut want = vec![false; 13];
-        want.extend([true, true, false, false, false, false, true]);
+        want.extend([true, true, false, false, false, false, true, false, false]);
         assert_eq!(wino, want);
         // Fewer than 16 images stay on im2col; from 16 on, Winograd chunks
         // hold 8 images (acting's 32 actors: 4 chunks), where im2col's would

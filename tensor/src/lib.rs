@@ -24,6 +24,7 @@
 //! asserts and a unit test at the bottom of that file.
 
 pub mod conv;
+pub mod direct;
 pub mod elementwise;
 #[cfg(target_arch = "x86_64")]
 mod lanes;

@@ -83,7 +83,7 @@ fn enabled() -> bool {
 
 /// Turn the Winograd path on or off for the rest of the process, overriding
 /// `ETHER_CONV_WINOGRAD`: for A/B runs that alternate the two paths in one
-/// process (`examples/winograd_ab.rs`). Call it between convolutions only: a
+/// process (`examples/conv_ab.rs`). Call it between convolutions only: a
 /// geometry's scratch sizes and its kernels must see the same setting.
 pub fn set_enabled(on: bool) {
     SWITCH.store(if on { ON } else { OFF }, Ordering::Relaxed);

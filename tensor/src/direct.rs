@@ -1,0 +1,509 @@
+//! Direct (im2col-free) forward of the 3×3, stride-2, pad-1 convolution on
+//! AVX-512: the shared encoder's three convolutions (spec §4.2). [`crate::conv`]
+//! dispatches here when [`Conv2dGeom::direct`] says so; the backward passes
+//! keep im2col.
+//!
+//! Each input channel is split into its four phase planes (even/odd rows ×
+//! even/odd columns) with one zero row on top and one zero column on the
+//! left: plane `(c, py, px)` holds `x[c, 2a + py, 2b + px]` at row `a + 1`,
+//! column `b + 1`, for `a < ho`, `b < wo`. The output is computed on the
+//! same `(ho + 1) × (wo + 1)` grid: output pixel `(oy, ox)` sits at flat
+//! position `q = (oy + 1)·wp + ox + 1`, and kernel tap `(c, i, j)` reads its
+//! plane at `q + da·wp + db`, with `da, db ∈ {−1, 0}` the tap's shift. So
+//! every tap reads one contiguous run of its plane for a whole block of
+//! outputs, and a register tile is a GEMM tile whose columns are read in
+//! place: 48 flat positions (three 16-lane vectors) × 8 output channels, 24
+//! accumulators, per tap three vector loads and eight broadcast weights.
+//!
+//! The planes of a group of images sit back to back per `(c, phase)`, so the
+//! flat positions run on from one image into the next and one run of tiles
+//! covers the group. Positions on the grid's zero row and column (and past
+//! the last image's last output) are computed and thrown away when the
+//! valid outputs are copied out to NCHW: 7 % more multiply-adds at 28×28
+//! outputs, 15 % at 14×14, 31 % at 7×7.
+//!
+//! Every output is summed over the taps in one fixed order, whatever the
+//! group, chunk or thread, so results are bit-identical across thread counts
+//! (they differ from im2col + GEMM in the last bits: another sum order).
+//! `ETHER_CONV_DIRECT=0` (or [`set_enabled`]) turns the path off, for A/B
+//! measurements.
+
+use crate::conv::{Conv2dGeom, InputAffine};
+use std::sync::atomic::{AtomicU8, Ordering};
+use wide::f32x8;
+
+/// Flat output positions per register tile (three 16-lane vectors).
+const PX: usize = 48;
+/// Output channels per register tile.
+pub const OC: usize = 8;
+/// Bytes a group's phase planes and staged outputs aim to stay under: about
+/// half of a 1 MiB L2, so the tiles read the planes from cache.
+const GROUP_BYTES: usize = 448 << 10;
+
+static SWITCH: AtomicU8 = AtomicU8::new(UNSET);
+const UNSET: u8 = 0;
+const OFF: u8 = 1;
+const ON: u8 = 2;
+
+/// Whether the path is allowed: `ETHER_CONV_DIRECT` (`0` turns it off)
+/// unless [`set_enabled`] said otherwise.
+fn enabled() -> bool {
+    match SWITCH.load(Ordering::Relaxed) {
+        ON => true,
+        OFF => false,
+        _ => {
+            let on = match std::env::var("ETHER_CONV_DIRECT") {
+                Err(_) => true,
+                Ok(v) if v == "0" => false,
+                Ok(v) if v == "1" => true,
+                Ok(v) => {
+                    eprintln!("ETHER_CONV_DIRECT={v:?} is neither 0 nor 1; using 1 (on)");
+                    true
+                }
+            };
+            let read = if on { ON } else { OFF };
+            match SWITCH.compare_exchange(UNSET, read, Ordering::Relaxed, Ordering::Relaxed) {
+                Ok(_) => on,
+                Err(set) => set == ON,
+            }
+        }
+    }
+}
+
+/// Turn the direct path on or off for the rest of the process, overriding
+/// `ETHER_CONV_DIRECT` (for A/B runs in one process). Call it between
+/// convolutions only: a geometry's scratch sizes and its kernels must see the
+/// same setting.
+pub fn set_enabled(on: bool) {
+    SWITCH.store(if on { ON } else { OFF }, Ordering::Relaxed);
+}
+
+impl Conv2dGeom {
+    /// Whether the forward runs here: a 3×3 kernel, stride 2, pad 1, even
+    /// input height and width, a multiple of [`OC`] output channels, and an
+    /// AVX-512 CPU, unless `ETHER_CONV_DIRECT=0`.
+    pub fn direct(&self) -> bool {
+        self.is_k3s2p1_even()
+            && self.h.is_multiple_of(2)
+            && self.o.is_multiple_of(OC)
+            && self.o > 0
+            && crate::sgemm::isa() == Some(crate::sgemm::Isa::Avx512)
+            && enabled()
+    }
+
+    /// Rows and columns of one padded phase plane, and its length.
+    fn dgrid(&self) -> (usize, usize, usize) {
+        let (hp, wp) = (self.ho + 1, self.wo + 1);
+        (hp, wp, hp * wp)
+    }
+
+    /// Images whose planes and staged outputs fit [`GROUP_BYTES`] (at least
+    /// 1, at most a chunk).
+    fn dgroup(&self) -> usize {
+        let (_, _, plane) = self.dgrid();
+        let per = 4 * plane * (4 * self.c + self.o);
+        (GROUP_BYTES / per.max(1)).clamp(1, self.chunk_len().max(1))
+    }
+
+    /// First and one-past-last flat position a group of `n` images computes.
+    fn dspan(&self, n: usize) -> (usize, usize) {
+        let (_, wp, plane) = self.dgrid();
+        (wp + 1, (n - 1) * plane + self.ho * wp + self.wo + 1)
+    }
+
+    /// Row length of the staged outputs of a whole group (whole tiles).
+    fn dstage_row(&self) -> usize {
+        let (f0, f1) = self.dspan(self.dgroup());
+        (f1 - f0).div_ceil(PX) * PX
+    }
+
+    /// Scratch elements of one chunk: the planes (plus one tile of slack
+    /// read past the last), the staged outputs and the transposed weights.
+    pub(crate) fn direct_scratch(&self) -> usize {
+        let (_, _, plane) = self.dgrid();
+        4 * self.c * self.dgroup() * plane + PX + self.o * self.dstage_row() + self.ck() * self.o
+    }
+}
+
+/// Tap `t` of a 3×3/2 pad-1 kernel along one axis: its phase and its shift
+/// on the padded grid (input index `2·o + t − 1`).
+fn tap(t: usize) -> (usize, isize) {
+    match t {
+        0 => (1, -1),
+        1 => (0, 0),
+        _ => (1, 0),
+    }
+}
+
+/// The forward of one batch chunk: `out` `[n, o, ho, wo]` (overwritten)
+/// from `x` `[n, c, h, w]` (through `pre` if given), `scratch` at least
+/// [`Conv2dGeom::direct_scratch`] elements (contents ignored).
+pub(crate) fn forward_chunk(
+    out: &mut [f32],
+    x: &[f32],
+    pre: Option<InputAffine<'_>>,
+    w: &[f32],
+    bias: Option<&[f32]>,
+    g: &Conv2dGeom,
+    scratch: &mut [f32],
+) {
+    assert!(
+        g.direct() && scratch.len() >= g.direct_scratch(),
+        "direct conv: {g:?} with scratch {} (needs the direct path and {})",
+        scratch.len(),
+        g.direct_scratch()
+    );
+    let (c, o, ck, hw) = (g.c, g.o, g.ck(), g.hw_out());
+    let (_, wp, plane) = g.dgrid();
+    let gr = g.dgroup();
+    let blk = gr * plane;
+    let ls = g.dstage_row();
+    let (planes, rest) = scratch.split_at_mut(4 * c * blk + PX);
+    let (staged, rest) = rest.split_at_mut(o * ls);
+    let wt = &mut rest[..ck * o];
+    crate::matmul::transpose(wt, w, o, ck);
+    let offs: Vec<isize> = (0..ck)
+        .map(|k| {
+            let (ci, i, j) = (k / 9, k / 3 % 3, k % 3);
+            let ((py, da), (px, db)) = (tap(i), tap(j));
+            ((ci * 4 + py * 2 + px) * blk) as isize + da * wp as isize + db
+        })
+        .collect();
+    // The slack read by the last tile of the last plane.
+    planes[4 * c * blk..].fill(0.0);
+    let (in_img, out_img) = (c * g.h * g.w, o * hw);
+    for (ys, xs) in out.chunks_mut(gr * out_img).zip(x.chunks(gr * in_img)) {
+        let n = xs.len() / in_img;
+        for (j, xi) in xs.chunks_exact(in_img).enumerate() {
+            fill_planes(planes, blk, j * plane, xi, pre, g);
+        }
+        let (f0, f1) = g.dspan(n);
+        for b in 0..(f1 - f0).div_ceil(PX) {
+            for ob in (0..o).step_by(OC) {
+                // SAFETY: the tile reads `planes[f + off + 0..PX]` for every
+                // offset `off`; `f + off ≥ f0 − wp − 1 = 0`, and at most
+                // `(4c − 1)·blk + f1 − 1 + PX − 1 < planes.len()` (the planes
+                // of `n ≤ gr` images and a tile of slack). It reads
+                // `wt[k·o + ob..+OC]` (`ob + OC ≤ o`) and writes
+                // `staged[(ob + r)·ls + b·PX..+PX]`, inside row `ob + r`
+                // (`(b + 1)·PX ≤ ls`).
+                unsafe {
+                    tile(
+                        planes.as_ptr().add(f0 + b * PX),
+                        &offs,
+                        wt.as_ptr().add(ob),
+                        o,
+                        staged.as_mut_ptr().add(ob * ls + b * PX),
+                        ls,
+                    );
+                }
+            }
+        }
+        copy_out(ys, staged, bias, g, ls, f0);
+    }
+}
+
+/// The valid outputs of a group from the staged grid into NCHW `ys`
+/// (`+ bias`), eight values at a time. A row's last vector may run past the
+/// row into outputs written after it (rows go in order), except at the very
+/// end of `ys` or of `staged`, where the tail is copied value by value.
+fn copy_out(
+    ys: &mut [f32],
+    staged: &[f32],
+    bias: Option<&[f32]>,
+    g: &Conv2dGeom,
+    ls: usize,
+    f0: usize,
+) {
+    let (_, wp, plane) = g.dgrid();
+    let wo = g.wo;
+    let whole = wo.div_ceil(8) * 8;
+    let mut d = 0;
+    for jn in 0..ys.len() / (g.o * g.hw_out()) {
+        for oi in 0..g.o {
+            let b = bias.map(|b| b[oi]);
+            let bv = f32x8::splat(b.unwrap_or(0.0));
+            for oy in 0..g.ho {
+                let s = oi * ls + jn * plane + (oy + 1) * wp + 1 - f0;
+                let n = if d + whole <= ys.len() && s + whole <= staged.len() {
+                    whole
+                } else {
+                    wo / 8 * 8
+                };
+                for i in (0..n).step_by(8) {
+                    let v = <[f32; 8]>::try_from(&staged[s + i..s + i + 8]).expect("8 lanes");
+                    let v = if b.is_some() {
+                        f32x8::from(v) + bv
+                    } else {
+                        f32x8::from(v)
+                    };
+                    ys[d + i..d + i + 8].copy_from_slice(&v.to_array());
+                }
+                for i in n..wo {
+                    ys[d + i] = match b {
+                        None => staged[s + i],
+                        Some(b) => staged[s + i] + b,
+                    };
+                }
+                d += wo;
+            }
+        }
+    }
+}
+
+/// The padded phase planes of one image (`x` `[c, h, w]`, through `pre` if
+/// given) at offset `at` of each `(channel, phase)` block of `blk` elements.
+fn fill_planes(
+    planes: &mut [f32],
+    blk: usize,
+    at: usize,
+    x: &[f32],
+    pre: Option<InputAffine<'_>>,
+    g: &Conv2dGeom,
+) {
+    let (_, wp, plane) = g.dgrid();
+    let (h, w, wo) = (g.h, g.w, g.wo);
+    assert!(
+        x.len() == g.c * h * w && planes.len() >= (4 * g.c - 1) * blk + at + plane,
+        "direct conv planes: image {} and planes {} for {g:?}",
+        x.len(),
+        planes.len()
+    );
+    for ci in 0..g.c {
+        let affine = pre.map(|a| (a.scale[ci], a.shift[ci]));
+        let chan = &mut planes[ci * 4 * blk..(ci * 4 + 3) * blk + at + plane];
+        for ph in 0..4 {
+            let p = &mut chan[ph * blk + at..][..plane];
+            p[..wp].fill(0.0);
+            for a in 0..g.ho {
+                p[(a + 1) * wp] = 0.0;
+            }
+        }
+        // Input rows in order (one sequential read stream), each split into
+        // its two column phases.
+        for y in 0..h {
+            let src = &x[(ci * h + y) * w..];
+            let (py, a) = (y % 2, y / 2);
+            let at_e = (py * 2) * blk + at + (a + 1) * wp + 1;
+            let at_o = at_e + blk;
+            assert!(at_o + wo <= chan.len());
+            // SAFETY: `src` holds the rest of the image, at least
+            // `2·wo = w` values; `chan` holds `wo`
+            // values from `at_e` and from `at_o ≥ at_e + wo` (another
+            // plane); the CPU has AVX-512F (`g.direct()`).
+            unsafe {
+                let c = chan.as_mut_ptr();
+                split_row(
+                    c.add(at_e),
+                    c.add(at_o),
+                    src.as_ptr(),
+                    wo,
+                    src.len(),
+                    affine,
+                )
+            };
+        }
+    }
+}
+
+/// `e[b] = f(src[2b])`, `o[b] = f(src[2b + 1])` for `b < wo`, with `f` the
+/// affine + ReLU of [`crate::norm::affine_relu_images`] (the same fused
+/// multiply-add and max, so the same bits) or the identity: sixteen outputs
+/// per two loads and two permutes. The loads are whole vectors while
+/// `avail ≥ 2·wo` values at `src` allow (masked loads cost several times
+/// more on AMD Zen 5), the extra values landing in lanes that are not
+/// stored; the tail's stores are masked.
+///
+/// # Safety
+/// `src..+avail` readable with `avail ≥ 2·wo`, `e..+wo` and `o..+wo`
+/// writable; AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn split_row(
+    e: *mut f32,
+    o: *mut f32,
+    src: *const f32,
+    wo: usize,
+    avail: usize,
+    affine: Option<(f32, f32)>,
+) {
+    use std::arch::x86_64::*;
+    let ie = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+    let io = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+    let lanes = |n: usize| -> __mmask16 { ((1u32 << n.min(16)) - 1) as u16 };
+    let mut b = 0;
+    while b < wo {
+        let n = (wo - b).min(16);
+        let s = src.add(2 * b);
+        let (mut lo, mut hi) = if 2 * b + 32 <= avail {
+            (_mm512_loadu_ps(s), _mm512_loadu_ps(s.add(16)))
+        } else {
+            (
+                _mm512_maskz_loadu_ps(lanes(2 * n), s),
+                _mm512_maskz_loadu_ps(lanes((2 * n).saturating_sub(16)), s.add(16)),
+            )
+        };
+        if let Some((a, t)) = affine {
+            let (av, tv, z) = (_mm512_set1_ps(a), _mm512_set1_ps(t), _mm512_setzero_ps());
+            lo = _mm512_max_ps(_mm512_fmadd_ps(lo, av, tv), z);
+            hi = _mm512_max_ps(_mm512_fmadd_ps(hi, av, tv), z);
+        }
+        let ev = _mm512_permutex2var_ps(lo, ie, hi);
+        let ov = _mm512_permutex2var_ps(lo, io, hi);
+        if n == 16 {
+            _mm512_storeu_ps(e.add(b), ev);
+            _mm512_storeu_ps(o.add(b), ov);
+        } else {
+            _mm512_mask_storeu_ps(e.add(b), lanes(n), ev);
+            _mm512_mask_storeu_ps(o.add(b), lanes(n), ov);
+        }
+        b += 16;
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn split_row(
+    _: *mut f32,
+    _: *mut f32,
+    _: *const f32,
+    _: usize,
+    _: usize,
+    _: Option<(f32, f32)>,
+) {
+    unreachable!("direct conv split_row without x86-64");
+}
+
+/// One register tile: `dst[r·ls + 0..PX] = Σ_k wt[k·o + r] · p[off_k + 0..PX]`
+/// for `r < OC`, the taps `k` in order.
+///
+/// # Safety
+/// The reads `p + off_k + 0..PX` and `wt + k·o + 0..OC` for every `k`, and
+/// the writes `dst + r·ls + 0..PX`, are in bounds; the CPU has AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn tile(p: *const f32, offs: &[isize], wt: *const f32, o: usize, dst: *mut f32, ls: usize) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm512_setzero_ps(); 3]; OC];
+    let mut wk = wt;
+    for &off in offs {
+        let s = p.offset(off);
+        let a0 = _mm512_loadu_ps(s);
+        let a1 = _mm512_loadu_ps(s.add(16));
+        let a2 = _mm512_loadu_ps(s.add(32));
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let b = _mm512_set1_ps(*wk.add(r));
+            acc[0] = _mm512_fmadd_ps(a0, b, acc[0]);
+            acc[1] = _mm512_fmadd_ps(a1, b, acc[1]);
+            acc[2] = _mm512_fmadd_ps(a2, b, acc[2]);
+        }
+        wk = wk.add(o);
+    }
+    for (r, acc) in acc.iter().enumerate() {
+        let d = dst.add(r * ls);
+        _mm512_storeu_ps(d, acc[0]);
+        _mm512_storeu_ps(d.add(16), acc[1]);
+        _mm512_storeu_ps(d.add(32), acc[2]);
+    }
+}
+
+/// Without x86-64 there is no AVX-512, so [`Conv2dGeom::direct`] is false
+/// and this is never reached.
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn tile(_: *const f32, _: &[isize], _: *const f32, _: usize, _: *mut f32, _: usize) {
+    unreachable!("direct conv tile without x86-64");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv::{conv2d_forward, conv2d_forward_pre, conv2d_naive};
+
+    fn rnd(len: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..len)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                (s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// The encoder's three shapes at small batches (one group, several
+    /// groups, a partial last group), and small ones with tails everywhere.
+    const CASES: [([usize; 4], [usize; 4]); 6] = [
+        ([2, 12, 56, 56], [32, 12, 3, 3]),
+        ([3, 32, 28, 28], [32, 32, 3, 3]),
+        ([13, 32, 14, 14], [64, 32, 3, 3]),
+        ([5, 3, 10, 12], [8, 3, 3, 3]),
+        ([7, 4, 4, 6], [16, 4, 3, 3]),
+        ([1, 1, 2, 2], [8, 1, 3, 3]),
+    ];
+
+    #[test]
+    fn direct_forward_matches_the_naive_convolution() {
+        for (k, (xs, ws)) in CASES.into_iter().enumerate() {
+            let g = Conv2dGeom::new(&xs, &ws, 2, 1);
+            if !g.direct() {
+                eprintln!("case {k}: no AVX-512 here (or ETHER_CONV_DIRECT=0); im2col path tested instead");
+            }
+            let x = rnd(xs.iter().product(), 10 + k as u64);
+            let w = rnd(ws.iter().product(), 20 + k as u64);
+            let b = rnd(ws[0], 30 + k as u64);
+            for bias in [None, Some(&b[..])] {
+                let mut out = vec![f32::NAN; g.n * g.o * g.hw_out()];
+                let mut scratch = vec![f32::NAN; g.scratch_len()];
+                conv2d_forward(&mut out, &x, &w, bias, &g, &mut scratch);
+                let want = conv2d_naive(&x, &w, bias, &g);
+                let tol = 1e-6 * g.ck() as f32;
+                for (i, (a, e)) in out.iter().zip(&want).enumerate() {
+                    assert!((a - e).abs() < tol, "case {k} [{i}]: {a} vs {e}");
+                }
+            }
+        }
+    }
+
+    /// The input affine inside the kernel equals `affine_relu_images` then
+    /// the plain convolution.
+    #[test]
+    fn direct_forward_with_input_affine_matches_the_composed_ops() {
+        for (k, (xs, ws)) in CASES.into_iter().enumerate() {
+            let g = Conv2dGeom::new(&xs, &ws, 2, 1);
+            let x = rnd(xs.iter().product(), 40 + k as u64);
+            let w = rnd(ws.iter().product(), 50 + k as u64);
+            let scale = rnd(g.c, 60 + k as u64);
+            let shift = rnd(g.c, 70 + k as u64);
+            let pre = InputAffine {
+                scale: &scale,
+                shift: &shift,
+            };
+            let mut out = vec![f32::NAN; g.n * g.o * g.hw_out()];
+            let mut scratch = vec![f32::NAN; g.scratch_len_pre()];
+            conv2d_forward_pre(&mut out, &x, Some(pre), &w, None, &g, &mut scratch);
+            let mut xa = vec![0.0; x.len()];
+            crate::norm::affine_relu_images(&mut xa, &x, &scale, &shift, g.c, g.h * g.w);
+            let mut want = vec![f32::NAN; out.len()];
+            let mut scratch = vec![f32::NAN; g.scratch_len()];
+            conv2d_forward(&mut want, &xa, &w, None, &g, &mut scratch);
+            assert_eq!(out, want, "case {k}: fused and composed differ");
+        }
+    }
+
+    #[test]
+    fn groups_and_scratch_follow_the_geometry() {
+        for (xs, ws) in CASES {
+            let g = Conv2dGeom::new(&xs, &ws, 2, 1);
+            assert!(g.dgroup() >= 1 && g.dgroup() <= g.chunk_len().max(1));
+            if g.direct() {
+                assert!(g.scratch_len() >= g.chunks() * g.direct_scratch());
+            }
+        }
+        // The encoder's first conv: one 56×56 image per group; its third:
+        // nine 14×14 images (each 32 KiB of planes and 16 KiB of outputs).
+        let g1 = Conv2dGeom::new(&[32, 12, 56, 56], &[32, 12, 3, 3], 2, 1);
+        assert_eq!(g1.dgroup(), 1);
+        let g3 = Conv2dGeom::new(&[1280, 32, 14, 14], &[64, 32, 3, 3], 2, 1);
+        assert_eq!(g3.dgroup(), 9);
+    }
+}
