@@ -23,7 +23,6 @@ pub mod params;
 pub mod tape;
 
 pub use backward::Gradients;
-pub use ops::conv::ByteImages;
 pub use ops::norm::BnMode;
 pub use params::{ParamId, ParamKind, Params};
 pub use tape::{Node, Op, Tape, Var};

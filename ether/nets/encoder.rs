@@ -63,20 +63,6 @@ impl Encoder {
         nn::conv_bn_relu_stack(tape, params, &self.convs, &self.bns, x, mode)
     }
 
-    /// [`Encoder::forward`] of byte frames (`x / 255`, see
-    /// [`autodiff::ByteImages`]): the same bits, without the frames ever
-    /// written out as f32.
-    pub fn forward_u8(
-        &self,
-        tape: &mut Tape,
-        params: &Params,
-        x: &autodiff::ByteImages,
-        mode: Mode,
-    ) -> Var {
-        let h = self.convs[0].forward_u8(tape, params, x);
-        nn::bn_relu_conv_rest(tape, params, &self.convs, &self.bns, h, mode)
-    }
-
     /// [`Encoder::forward`] one op per layer (conv, then BN + ReLU), for
     /// comparison.
     pub fn forward_unfused(&self, tape: &mut Tape, params: &Params, x: Var, mode: Mode) -> Var {

@@ -24,11 +24,11 @@
 //! medians and the training loop logs their means to `timing.jsonl`.
 
 use super::loss::{sequence_loss, LossParams, SequenceBatch};
-use super::network::{distinct_goals, AgentNet, Obs, StepInputs, Unrolled, N_ACTIONS};
+use super::network::{distinct_goals, AgentNet, StepInputs, Unrolled, N_ACTIONS};
 use super::replay::{Replay, SampledBatch, Sequence};
 use crate::config::{R2d2Config, TargetUpdate};
 use autodiff::tape::BnUpdate;
-use autodiff::{ByteImages, Params, Tape, Tensor, Var};
+use autodiff::{Params, Tape, Tensor, Var};
 use nn::{Adam, AdamConfig, Buffers, Mode};
 use rand::Rng;
 use rayon::prelude::*;
@@ -189,23 +189,34 @@ impl Batch {
     }
 }
 
-/// Observations of steps `t0..t1` as `[(t1−t0)·B, C, S, S]` byte images
-/// (`byte / 255`): the replay's bytes gathered in time-major order, a
-/// quarter of the f32 tensor's size. The online and target nets read the
-/// same frames, so [`Learner::forward`] gathers each segment once for both;
-/// the encoder's first convolution reads the bytes
-/// (`autodiff::Tape::conv2d_u8`), the same bits as converting them first.
-fn obs_bytes(net: &AgentNet, seqs: &[&Sequence], t0: usize, t1: usize) -> ByteImages {
+/// Observations of steps `t0..t1` as a `[(t1−t0)·B, C, S, S]` f32 tensor in
+/// [0, 1], in a buffer from `tape`'s pool. The online and target nets read
+/// the same frames, so [`Learner::forward`] converts each segment once and
+/// hands the tensor to both tapes; it is taken from the target tape, which is
+/// cleared last and so gets the buffer back for the next update.
+fn obs_tensor(
+    tape: &mut Tape,
+    net: &AgentNet,
+    seqs: &[&Sequence],
+    t0: usize,
+    t1: usize,
+) -> Arc<Tensor> {
     let ol = net.obs_len();
     let s = net.obs_size;
     let b = seqs.len();
-    let mut o = vec![0u8; (t1 - t0) * b * ol];
-    o.par_chunks_exact_mut(ol)
+    let mut o = tape.alloc(&[(t1 - t0) * b, net.in_channels, s, s]);
+    // One frame per row, rows split over the threads: each element is the
+    // same division whatever the split.
+    o.data_mut()
+        .par_chunks_exact_mut(ol)
         .enumerate()
         .for_each(|(row, dst)| {
-            dst.copy_from_slice(&seqs[row % b].steps[t0 + row / b].obs);
+            let src = &seqs[row % b].steps[t0 + row / b].obs;
+            for (d, &v) in dst.iter_mut().zip(src) {
+                *d = v as f32 / 255.0;
+            }
         });
-    ByteImages::new([(t1 - t0) * b, net.in_channels, s, s], Arc::new(o))
+    Arc::new(o)
 }
 
 /// Run `net` with `params` over steps `t0..t1` of the batch from (h, c).
@@ -215,16 +226,17 @@ fn run_segment(
     net: &AgentNet,
     params: &Params,
     batch: &Batch,
-    obs: &ByteImages,
+    obs: &Arc<Tensor>,
     goal_enc: Var,
     t0: usize,
     t1: usize,
     h: Var,
     c: Var,
 ) -> Unrolled {
+    let obs = tape.input(Arc::clone(obs));
     let e = tape.index_select(goal_enc, 0, &batch.goal_idx[t0 * batch.b..t1 * batch.b]);
     let inp = batch.segment(t0, t1);
-    net.unroll(tape, params, &inp, Obs::U8(obs), e, h, c, Mode::Train)
+    net.unroll(tape, params, &inp, obs, e, h, c, Mode::Train)
 }
 
 /// `[T·B, A]` time-major rows → `[B, T, A]`, or back with `to_time_major`.
@@ -308,10 +320,10 @@ impl Learner {
         let e_tg = net.encode_goals(&mut self.target_tape, &self.target, &batch.goal_list);
         self.phases.goal_enc = lap(&mut clock);
 
-        // The frames of both segments, gathered once and shared by the
-        // online and target tapes (the gathering counts under burn_in).
-        let obs_burn = (burn > 0).then(|| obs_bytes(net, &seqs, 0, burn));
-        let obs_win = obs_bytes(net, &seqs, burn, len);
+        // The frames of both segments, converted once and shared by the
+        // online and target tapes (the conversion counts under burn_in).
+        let obs_burn = (burn > 0).then(|| obs_tensor(&mut self.target_tape, net, &seqs, 0, burn));
+        let obs_win = obs_tensor(&mut self.target_tape, net, &seqs, burn, len);
 
         // Online burn-in without gradient from the stored state.
         let (mut h_on, mut c_on) = (batch.h0.clone(), batch.c0.clone());

@@ -123,27 +123,6 @@ pub struct StepInputs {
     pub reset: Vec<bool>,
 }
 
-/// The frames a forward reads ([`AgentNet::unroll`], [`AgentNet::features`]):
-/// an f32 tensor `[N, C, S, S]` in [0, 1] on the tape, or the bytes of the
-/// frames (`byte / 255`, see [`autodiff::ByteImages`]), which the learner
-/// passes so that its 1 920 frames per update are never written out as f32.
-/// Both give the same bits.
-#[derive(Clone, Copy, Debug)]
-pub enum Obs<'a> {
-    F32(Var),
-    U8(&'a autodiff::ByteImages),
-}
-
-impl Obs<'_> {
-    /// Frames (rows) held.
-    pub fn rows(&self, tape: &Tape) -> usize {
-        match self {
-            Obs::F32(v) => tape.shape(*v)[0],
-            Obs::U8(b) => b.shape()[0],
-        }
-    }
-}
-
 /// Output of [`AgentNet::unroll`].
 #[derive(Clone, Copy, Debug)]
 pub struct Unrolled {
@@ -328,20 +307,10 @@ impl AgentNet {
     }
 
     /// obs `[N, C, S, S]`, goal encodings e `[N, goal_out]` → m `[N, mlp_out]`.
-    pub fn features(
-        &self,
-        tape: &mut Tape,
-        params: &Params,
-        obs: Obs<'_>,
-        e: Var,
-        mode: Mode,
-    ) -> Var {
-        let n = obs.rows(tape);
+    pub fn features(&self, tape: &mut Tape, params: &Params, obs: Var, e: Var, mode: Mode) -> Var {
+        let n = tape.shape(obs)[0];
         let s = self.feat_side;
-        let mut x = match obs {
-            Obs::F32(v) => self.encoder.forward(tape, params, v, mode),
-            Obs::U8(b) => self.encoder.forward_u8(tape, params, b, mode),
-        };
+        let mut x = self.encoder.forward(tape, params, obs, mode);
         // The coordinate maps repeated over the batch: a constant input.
         let mut coords = tape.alloc(&[n, 4, s, s]);
         for chunk in coords.data_mut().chunks_exact_mut(4 * s * s) {
@@ -405,7 +374,7 @@ impl AgentNet {
         tape: &mut Tape,
         params: &Params,
         inp: &StepInputs,
-        obs: Obs<'_>,
+        obs: Var,
         e: Var,
         h0: Var,
         c0: Var,
@@ -414,13 +383,13 @@ impl AgentNet {
         let (t_len, b) = (inp.steps, inp.batch);
         let rows = t_len * b;
         assert!(
-            obs.rows(tape) == rows
+            tape.shape(obs)[0] == rows
                 && tape.shape(e)[0] == rows
                 && inp.prev_actions.len() == rows
                 && inp.prev_rewards.len() == rows
                 && inp.reset.len() == rows,
-            "AgentNet::unroll: obs of {} rows, e {:?}, {} prev actions, {} prev rewards, {} resets for [T {t_len} · B {b}] rows",
-            obs.rows(tape),
+            "AgentNet::unroll: obs {:?}, e {:?}, {} prev actions, {} prev rewards, {} resets for [T {t_len} · B {b}] rows",
+            tape.shape(obs),
             tape.shape(e),
             inp.prev_actions.len(),
             inp.prev_rewards.len(),
@@ -490,7 +459,7 @@ impl AgentNet {
             prev_rewards: prev_rewards.to_vec(),
             reset: vec![false; n],
         };
-        let u = self.unroll(tape, params, &inp, Obs::F32(o), e, h0, c0, mode);
+        let u = self.unroll(tape, params, &inp, o, e, h0, c0, mode);
         (
             tape.value(u.q).clone(),
             tape.value(u.h).clone(),
@@ -610,16 +579,7 @@ pub(crate) mod tests {
         };
         let mut t = Tape::no_grad();
         let vs = [obs.clone(), e.clone(), h0.clone(), c0.clone()].map(|x| t.input(x));
-        let u = net.unroll(
-            &mut t,
-            &p,
-            &inp,
-            Obs::F32(vs[0]),
-            vs[1],
-            vs[2],
-            vs[3],
-            Mode::Eval,
-        );
+        let u = net.unroll(&mut t, &p, &inp, vs[0], vs[1], vs[2], vs[3], Mode::Eval);
         let q_all = t.value(u.q).clone();
         let (mut h, mut c) = (h0, c0);
         let ol = 3 * 16 * 16;
@@ -692,7 +652,7 @@ pub(crate) mod tests {
         let f = |tape: &mut Tape, p: &Params, v: &[Var]| {
             let g = net.encode_goals(tape, p, &goals);
             let e = tape.index_select(g, 0, &goal_of_row);
-            let u = net.unroll(tape, p, &inp, Obs::F32(v[0]), e, v[1], v[2], Mode::Eval);
+            let u = net.unroll(tape, p, &inp, v[0], e, v[1], v[2], Mode::Eval);
             let q = tape.reshape(u.q, &[rows * 7]);
             let c = tape.reshape(u.c, &[b * 6]);
             tape.concat(&[q, c], 0)

@@ -220,30 +220,7 @@ pub fn conv_bn_relu_stack(
         convs.len(),
         bns.len()
     );
-    let h = convs[0].forward(tape, params, x);
-    bn_relu_conv_rest(tape, params, convs, bns, h, mode)
-}
-
-/// [`conv_bn_relu_stack`] from the first convolution's output `h` on (for a
-/// first convolution run another way, e.g. on byte images).
-///
-/// # Panics
-/// As [`conv_bn_relu_stack`].
-#[track_caller]
-pub fn bn_relu_conv_rest(
-    tape: &mut Tape,
-    params: &Params,
-    convs: &[crate::Conv2d],
-    bns: &[BatchNorm],
-    mut h: Var,
-    mode: Mode,
-) -> Var {
-    assert!(
-        !convs.is_empty() && convs.len() == bns.len(),
-        "bn_relu_conv_rest: {} convolutions and {} batch norms",
-        convs.len(),
-        bns.len()
-    );
+    let mut h = convs[0].forward(tape, params, x);
     for (bn, conv) in bns.iter().zip(&convs[1..]) {
         h = bn.forward_relu_conv(tape, params, h, mode, conv);
     }

@@ -120,12 +120,4 @@ impl Conv2d {
         let b = self.bias.map(|b| tape.param(params, b));
         tape.conv2d(x, w, b, self.cfg.stride, self.cfg.padding)
     }
-
-    /// [`Conv2d::forward`] of byte images (`x / 255`; `Tape::conv2d_u8`).
-    #[track_caller]
-    pub fn forward_u8(&self, tape: &mut Tape, params: &Params, x: &autodiff::ByteImages) -> Var {
-        let w = tape.param(params, self.weight);
-        let b = self.bias.map(|b| tape.param(params, b));
-        tape.conv2d_u8(x, w, b, self.cfg.stride, self.cfg.padding)
-    }
 }

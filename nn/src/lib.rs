@@ -30,8 +30,8 @@ pub mod rnn;
 pub mod target;
 
 pub use batch_norm::{
-    bn_relu_conv_rest, conv_bn_relu_stack, fold_bn_updates, BatchNorm, BatchNorm1d, BatchNorm2d,
-    BatchNormConfig, BN_EPS, BN_MOMENTUM,
+    conv_bn_relu_stack, fold_bn_updates, BatchNorm, BatchNorm1d, BatchNorm2d, BatchNormConfig,
+    BN_EPS, BN_MOMENTUM,
 };
 pub use checkpoint::CheckpointError;
 pub use conv::{Conv2d, Conv2dConfig};

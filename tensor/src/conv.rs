@@ -1006,196 +1006,41 @@ pub fn conv2d_forward_pre(
         .zip(scratch.par_chunks_mut(piece))
         .for_each(|((out, x), col)| {
             let (col, stage) = col.split_at_mut(g.col_len());
-            forward_chunk(out, x, pre, w, bias, g, col, stage);
-        });
-}
-
-/// The forward of one batch chunk; `col` holds [`Conv2dGeom::col_len`]
-/// elements, `stage` (with `pre`) [`Conv2dGeom::stage_len`].
-#[allow(clippy::too_many_arguments)]
-fn forward_chunk(
-    out: &mut [f32],
-    x: &[f32],
-    pre: Option<InputAffine<'_>>,
-    w: &[f32],
-    bias: Option<&[f32]>,
-    g: &Conv2dGeom,
-    col: &mut [f32],
-    stage: &mut [f32],
-) {
-    let (in_img, out_img) = (g.c * g.h * g.w, g.o * g.hw_out());
-    if g.winograd() {
-        let x = staged(x, stage, pre, g);
-        crate::winograd::forward_chunk(out, x, w, bias, g, col);
-        return;
-    }
-    if g.direct() {
-        crate::direct::forward_chunk(out, crate::direct::Src::F32(x, pre), w, bias, g, col);
-        return;
-    }
-    if g.group() > 1 {
-        forward_groups(out, x, pre, w, bias, g, col, stage);
-        return;
-    }
-    for (y, xi) in out.chunks_exact_mut(out_img).zip(x.chunks_exact(in_img)) {
-        let xi = staged(xi, stage, pre, g);
-        let cols: &[f32] = if g.pointwise() {
-            xi
-        } else {
-            let (c, ph) = col.split_at_mut(g.ck() * g.hw_out());
-            im2col(c, xi, ph, g);
-            c
-        };
-        let acc = match bias {
-            Some(b) => {
-                for (row, &bv) in y.chunks_exact_mut(g.hw_out()).zip(b) {
-                    row.fill(bv);
-                }
-                Acc::Add
-            }
-            None => Acc::Replace,
-        };
-        let (m, k, n) = (g.o, g.ck(), g.hw_out());
-        gemm(y, acc, w, false, cols, false, m, k, n, 1.0, faer::Par::Seq);
-    }
-}
-
-/// `dst[i] = src[i] / 255`: camera bytes as the values in [0, 1] the
-/// networks read. The `_u8` kernels below convert with exactly this
-/// division, so they give the same bits as converting first.
-pub fn bytes_to_unit(dst: &mut [f32], src: &[u8]) {
-    assert_eq!(dst.len(), src.len(), "bytes_to_unit: lengths");
-    for (d, &v) in dst.iter_mut().zip(src) {
-        *d = v as f32 / 255.0;
-    }
-}
-
-impl Conv2dGeom {
-    /// Scratch elements of [`conv2d_forward_u8`] and
-    /// [`conv2d_backward_u8`]: [`Conv2dGeom::scratch_len`] plus, per chunk,
-    /// its images converted to f32 (used where the kernels read f32: every
-    /// path but the direct forward).
-    pub fn scratch_len_u8(&self) -> usize {
-        self.chunks() * (self.col_len() + self.chunk_len() * self.c * self.h * self.w)
-    }
-}
-
-/// [`conv2d_forward`] of images stored as bytes, each value `byte / 255`
-/// ([`bytes_to_unit`]): camera frames kept as `u8` until the first
-/// convolution, so the batch is never written out as f32. The direct 3×3/2
-/// forward reads the bytes; the other paths convert one chunk at a time into
-/// the scratch. The same bits as converting the batch first.
-///
-/// `scratch` needs [`Conv2dGeom::scratch_len_u8`] elements.
-///
-/// # Panics
-/// If a slice length does not match `g`.
-#[track_caller]
-pub fn conv2d_forward_u8(
-    out: &mut [f32],
-    x: &[u8],
-    w: &[f32],
-    bias: Option<&[f32]>,
-    g: &Conv2dGeom,
-    scratch: &mut [f32],
-) {
-    check_lengths(g, x.len(), w.len(), out.len(), scratch.len());
-    assert!(
-        scratch.len() >= g.scratch_len_u8(),
-        "conv2d_forward_u8: scratch of {} elements, {} needed",
-        scratch.len(),
-        g.scratch_len_u8()
-    );
-    if let Some(b) = bias {
-        assert_eq!(
-            b.len(),
-            g.o,
-            "conv2d: bias has {} entries for {g:?}",
-            b.len()
-        );
-    }
-    if g.n == 0 {
-        return;
-    }
-    let (cl, in_img, out_img) = (g.chunk_len(), g.c * g.h * g.w, g.o * g.hw_out());
-    let piece = g.col_len() + cl * in_img;
-    out.par_chunks_mut(cl * out_img)
-        .zip(x.par_chunks(cl * in_img))
-        .zip(scratch.par_chunks_mut(piece))
-        .for_each(|((out, x), sc)| {
-            let (col, xf) = sc.split_at_mut(g.col_len());
-            if g.direct() {
-                crate::direct::forward_chunk(out, crate::direct::Src::Bytes(x), w, bias, g, col);
+            if g.winograd() {
+                let x = staged(x, stage, pre, g);
+                crate::winograd::forward_chunk(out, x, w, bias, g, col);
                 return;
             }
-            let xf = &mut xf[..x.len()];
-            bytes_to_unit(xf, x);
-            forward_chunk(out, xf, None, w, bias, g, col, &mut []);
+            if g.direct() {
+                crate::direct::forward_chunk(out, x, pre, w, bias, g, col);
+                return;
+            }
+            if g.group() > 1 {
+                forward_groups(out, x, pre, w, bias, g, col, stage);
+                return;
+            }
+            for (y, xi) in out.chunks_exact_mut(out_img).zip(x.chunks_exact(in_img)) {
+                let xi = staged(xi, stage, pre, g);
+                let cols: &[f32] = if g.pointwise() {
+                    xi
+                } else {
+                    let (c, ph) = col.split_at_mut(g.ck() * g.hw_out());
+                    im2col(c, xi, ph, g);
+                    c
+                };
+                let acc = match bias {
+                    Some(b) => {
+                        for (row, &bv) in y.chunks_exact_mut(g.hw_out()).zip(b) {
+                            row.fill(bv);
+                        }
+                        Acc::Add
+                    }
+                    None => Acc::Replace,
+                };
+                let (m, k, n) = (g.o, g.ck(), g.hw_out());
+                gemm(y, acc, w, false, cols, false, m, k, n, 1.0, faer::Par::Seq);
+            }
         });
-}
-
-/// The weight gradient of [`conv2d_forward_u8`]: `dw += ∂L/∂w` from `dy`
-/// (the bytes need no gradient), through the same kernels and sum order as
-/// [`conv2d_backward`] on the converted images, so the same bits.
-///
-/// `scratch` needs [`Conv2dGeom::scratch_len_u8`] and `partials`
-/// [`Conv2dGeom::partials_len`] elements (contents ignored).
-///
-/// # Panics
-/// If a slice length does not match `g`.
-#[allow(clippy::too_many_arguments)]
-#[track_caller]
-pub fn conv2d_backward_u8(
-    dw: &mut [f32],
-    dy: &[f32],
-    x: &[u8],
-    w: &[f32],
-    g: &Conv2dGeom,
-    scratch: &mut [f32],
-    partials: &mut [f32],
-) {
-    check_lengths(g, x.len(), w.len(), dy.len(), scratch.len());
-    assert!(
-        dw.len() == w.len()
-            && scratch.len() >= g.scratch_len_u8()
-            && partials.len() >= g.partials_len(),
-        "conv2d_backward_u8: dw {} for weight {}, scratch {} of {}, partials {} of {}",
-        dw.len(),
-        w.len(),
-        scratch.len(),
-        g.scratch_len_u8(),
-        partials.len(),
-        g.partials_len()
-    );
-    if g.n == 0 {
-        return;
-    }
-    let (cl, in_img, out_img) = (g.chunk_len(), g.c * g.h * g.w, g.o * g.hw_out());
-    let piece = g.col_len() + cl * in_img;
-    dy.par_chunks(cl * out_img)
-        .zip(x.par_chunks(cl * in_img))
-        .zip(scratch.par_chunks_mut(piece))
-        .zip(partials[..g.partials_len()].par_chunks_mut(g.partial_len()))
-        .for_each(|(((dy, x), sc), part)| {
-            let (col, xf) = sc.split_at_mut(g.col_len());
-            let xf = &mut xf[..x.len()];
-            bytes_to_unit(xf, x);
-            backward_chunk(dy, xf, None, w, col, &mut [], None, Some(part), g);
-        });
-    finish_weight_grad(dw, partials, g);
-}
-
-/// `dw += Σ` of the chunks' weight-gradient partials, in chunk order.
-fn finish_weight_grad(dw: &mut [f32], partials: &[f32], g: &Conv2dGeom) {
-    if g.winograd() {
-        crate::winograd::finish_weight_grad(dw, &partials[..g.partials_len()], g);
-        return;
-    }
-    for p in partials[..g.partials_len()].chunks_exact(dw.len()) {
-        for (a, b) in dw.iter_mut().zip(p) {
-            *a += b;
-        }
-    }
 }
 
 /// The forward of one chunk, [`Conv2dGeom::group`] images per GEMM.
@@ -1306,7 +1151,7 @@ pub fn conv2d_backward_pre(
     if g.n == 0 || (dx.is_none() && dw.is_none()) {
         return;
     }
-    let (cl, in_img, out_img) = (g.chunk_len(), g.c * g.h * g.w, g.o * g.hw_out());
+    let (cl, in_img, out_img, wlen) = (g.chunk_len(), g.c * g.h * g.w, g.o * g.hw_out(), w.len());
     let want_dw = dw.is_some();
     // One job per chunk; built sequentially (at most MAX_CHUNKS entries).
     let dx_acc = dx.as_ref().map_or(Acc::Add, |d| d.1);
@@ -1332,7 +1177,15 @@ pub fn conv2d_backward_pre(
         backward_chunk(dy, x, pre, w, col, stage, dxc, part, g)
     });
     if let Some(dw) = dw {
-        finish_weight_grad(dw, partials, g);
+        if g.winograd() {
+            crate::winograd::finish_weight_grad(dw, &partials[..g.partials_len()], g);
+            return;
+        }
+        for p in partials[..g.partials_len()].chunks_exact(wlen) {
+            for (a, b) in dw.iter_mut().zip(p) {
+                *a += b;
+            }
+        }
     }
 }
 
@@ -1844,47 +1697,6 @@ mod tests {
                     );
                 }
             }
-        }
-    }
-
-    /// Byte images: the forward and the weight gradient equal the f32
-    /// kernels on the converted images bit for bit, on every path.
-    #[test]
-    fn byte_images_give_the_bits_of_converted_ones() {
-        for (k, (xs, ws, s, p)) in CASES.into_iter().enumerate() {
-            let g = Conv2dGeom::new(&xs, &ws, s, p);
-            let bytes: Vec<u8> = rnd(xs.iter().product(), 150 + k as u64)
-                .iter()
-                .map(|v| ((v + 1.0) * 127.9) as u8)
-                .collect();
-            let mut x = vec![0.0; bytes.len()];
-            bytes_to_unit(&mut x, &bytes);
-            let w = rnd(ws.iter().product(), 160 + k as u64);
-            let b = rnd(ws[0], 170 + k as u64);
-            let dy = rnd(g.n * g.o * g.hw_out(), 180 + k as u64);
-            for bias in [None, Some(&b[..])] {
-                let mut got = vec![f32::NAN; g.n * g.o * g.hw_out()];
-                let mut scratch = vec![f32::NAN; g.scratch_len_u8()];
-                conv2d_forward_u8(&mut got, &bytes, &w, bias, &g, &mut scratch);
-                assert_eq!(got, forward(&x, &w, bias, &g), "case {k} forward");
-            }
-            let mut want = vec![0.5; w.len()];
-            let mut scratch = vec![f32::NAN; g.scratch_len()];
-            let mut partials = vec![f32::NAN; g.partials_len()];
-            conv2d_backward(
-                None,
-                Some(&mut want),
-                &dy,
-                &x,
-                &w,
-                &g,
-                &mut scratch,
-                &mut partials,
-            );
-            let mut got = vec![0.5; w.len()];
-            let mut scratch = vec![f32::NAN; g.scratch_len_u8()];
-            conv2d_backward_u8(&mut got, &dy, &bytes, &w, &g, &mut scratch, &mut partials);
-            assert_eq!(got, want, "case {k} weight gradient");
         }
     }
 

@@ -135,29 +135,13 @@ fn tap(t: usize) -> (usize, isize) {
     }
 }
 
-/// The images a chunk reads: f32 (through an [`InputAffine`] if given), or
-/// bytes whose values are `byte / 255` ([`crate::conv::conv2d_forward_u8`]).
-#[derive(Clone, Copy)]
-pub(crate) enum Src<'a> {
-    F32(&'a [f32], Option<InputAffine<'a>>),
-    Bytes(&'a [u8]),
-}
-
-impl Src<'_> {
-    fn len(&self) -> usize {
-        match self {
-            Src::F32(x, _) => x.len(),
-            Src::Bytes(x) => x.len(),
-        }
-    }
-}
-
 /// The forward of one batch chunk: `out` `[n, o, ho, wo]` (overwritten)
-/// from the images `x` `[n, c, h, w]`, `scratch` at least
+/// from `x` `[n, c, h, w]` (through `pre` if given), `scratch` at least
 /// [`Conv2dGeom::direct_scratch`] elements (contents ignored).
 pub(crate) fn forward_chunk(
     out: &mut [f32],
-    x: Src<'_>,
+    x: &[f32],
+    pre: Option<InputAffine<'_>>,
     w: &[f32],
     bias: Option<&[f32]>,
     g: &Conv2dGeom,
@@ -188,20 +172,10 @@ pub(crate) fn forward_chunk(
     // The slack read by the last tile of the last plane.
     planes[4 * c * blk..].fill(0.0);
     let (in_img, out_img) = (c * g.h * g.w, o * hw);
-    assert_eq!(
-        x.len() * out_img,
-        out.len() * in_img,
-        "direct conv: images for {g:?}"
-    );
-    for (q, ys) in out.chunks_mut(gr * out_img).enumerate() {
-        let n = ys.len() / out_img;
-        for j in 0..n {
-            let at = (q * gr + j) * in_img..(q * gr + j + 1) * in_img;
-            let xi = match x {
-                Src::F32(x, pre) => Src::F32(&x[at], pre),
-                Src::Bytes(x) => Src::Bytes(&x[at]),
-            };
-            fill_planes(planes, blk, j * plane, xi, g);
+    for (ys, xs) in out.chunks_mut(gr * out_img).zip(x.chunks(gr * in_img)) {
+        let n = xs.len() / in_img;
+        for (j, xi) in xs.chunks_exact(in_img).enumerate() {
+            fill_planes(planes, blk, j * plane, xi, pre, g);
         }
         let (f0, f1) = g.dspan(n);
         for b in 0..(f1 - f0).div_ceil(PX) {
@@ -279,7 +253,14 @@ fn copy_out(
 
 /// The padded phase planes of one image (`x` `[c, h, w]`, through `pre` if
 /// given) at offset `at` of each `(channel, phase)` block of `blk` elements.
-fn fill_planes(planes: &mut [f32], blk: usize, at: usize, x: Src<'_>, g: &Conv2dGeom) {
+fn fill_planes(
+    planes: &mut [f32],
+    blk: usize,
+    at: usize,
+    x: &[f32],
+    pre: Option<InputAffine<'_>>,
+    g: &Conv2dGeom,
+) {
     let (_, wp, plane) = g.dgrid();
     let (h, w, wo) = (g.h, g.w, g.wo);
     assert!(
@@ -289,10 +270,7 @@ fn fill_planes(planes: &mut [f32], blk: usize, at: usize, x: Src<'_>, g: &Conv2d
         planes.len()
     );
     for ci in 0..g.c {
-        let affine = match x {
-            Src::F32(_, pre) => pre.map(|a| (a.scale[ci], a.shift[ci])),
-            Src::Bytes(_) => None,
-        };
+        let affine = pre.map(|a| (a.scale[ci], a.shift[ci]));
         let chan = &mut planes[ci * 4 * blk..(ci * 4 + 3) * blk + at + plane];
         for ph in 0..4 {
             let p = &mut chan[ph * blk + at..][..plane];
@@ -304,25 +282,25 @@ fn fill_planes(planes: &mut [f32], blk: usize, at: usize, x: Src<'_>, g: &Conv2d
         // Input rows in order (one sequential read stream), each split into
         // its two column phases.
         for y in 0..h {
+            let src = &x[(ci * h + y) * w..];
             let (py, a) = (y % 2, y / 2);
             let at_e = (py * 2) * blk + at + (a + 1) * wp + 1;
             let at_o = at_e + blk;
             assert!(at_o + wo <= chan.len());
-            let row = (ci * h + y) * w;
-            // SAFETY: the source row's rest of the image holds at least
-            // `2·wo = w` values; `chan` holds `wo` values from `at_e` and
-            // from `at_o ≥ at_e + wo` (another plane); the CPU has AVX-512F
-            // (`g.direct()`).
+            // SAFETY: `src` holds the rest of the image, at least
+            // `2·wo = w` values; `chan` holds `wo`
+            // values from `at_e` and from `at_o ≥ at_e + wo` (another
+            // plane); the CPU has AVX-512F (`g.direct()`).
             unsafe {
                 let c = chan.as_mut_ptr();
-                let (e, o) = (c.add(at_e), c.add(at_o));
-                match x {
-                    Src::F32(x, _) => {
-                        let src = &x[row..];
-                        split_row(e, o, src.as_ptr(), wo, src.len(), affine)
-                    }
-                    Src::Bytes(x) => split_row_bytes(e, o, &x[row..row + w]),
-                }
+                split_row(
+                    c.add(at_e),
+                    c.add(at_o),
+                    src.as_ptr(),
+                    wo,
+                    src.len(),
+                    affine,
+                )
             };
         }
     }
@@ -350,6 +328,8 @@ unsafe fn split_row(
     affine: Option<(f32, f32)>,
 ) {
     use std::arch::x86_64::*;
+    let ie = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+    let io = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
     let lanes = |n: usize| -> __mmask16 { ((1u32 << n.min(16)) - 1) as u16 };
     let mut b = 0;
     while b < wo {
@@ -368,79 +348,17 @@ unsafe fn split_row(
             lo = _mm512_max_ps(_mm512_fmadd_ps(lo, av, tv), z);
             hi = _mm512_max_ps(_mm512_fmadd_ps(hi, av, tv), z);
         }
-        split_store(e.add(b), o.add(b), lo, hi, n);
-        b += 16;
-    }
-}
-
-/// The even and odd lanes of `lo:hi` (32 values) to `e` and `o`, `n ≤ 16`
-/// of each (masked below 16).
-///
-/// # Safety
-/// `e..+n` and `o..+n` writable; AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[inline]
-unsafe fn split_store(
-    e: *mut f32,
-    o: *mut f32,
-    lo: std::arch::x86_64::__m512,
-    hi: std::arch::x86_64::__m512,
-    n: usize,
-) {
-    use std::arch::x86_64::*;
-    let ie = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
-    let io = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
-    let ev = _mm512_permutex2var_ps(lo, ie, hi);
-    let ov = _mm512_permutex2var_ps(lo, io, hi);
-    if n == 16 {
-        _mm512_storeu_ps(e, ev);
-        _mm512_storeu_ps(o, ov);
-    } else {
-        let m = ((1u32 << n) - 1) as u16;
-        _mm512_mask_storeu_ps(e, m, ev);
-        _mm512_mask_storeu_ps(o, m, ov);
-    }
-}
-
-/// [`split_row`] of a row of bytes, each read as `byte / 255` (the same
-/// division as [`crate::conv::bytes_to_unit`], so the same bits): 16 bytes
-/// per load, widened to f32; the row's last 32 or fewer go through a
-/// zero-padded copy.
-///
-/// # Safety
-/// `e..+src.len()/2` and `o..+src.len()/2` writable; AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn split_row_bytes(e: *mut f32, o: *mut f32, src: &[u8]) {
-    use std::arch::x86_64::*;
-    let wo = src.len() / 2;
-    let k = _mm512_set1_ps(255.0);
-    let unit = |p: *const u8| {
-        _mm512_div_ps(
-            _mm512_cvtepi32_ps(_mm512_cvtepu8_epi32(_mm_loadu_si128(p as *const __m128i))),
-            k,
-        )
-    };
-    let mut b = 0;
-    while b < wo {
-        let n = (wo - b).min(16);
-        let (lo, hi) = if 2 * b + 32 <= src.len() {
-            let s = src.as_ptr().add(2 * b);
-            (unit(s), unit(s.add(16)))
+        let ev = _mm512_permutex2var_ps(lo, ie, hi);
+        let ov = _mm512_permutex2var_ps(lo, io, hi);
+        if n == 16 {
+            _mm512_storeu_ps(e.add(b), ev);
+            _mm512_storeu_ps(o.add(b), ov);
         } else {
-            let mut tail = [0u8; 32];
-            tail[..2 * n].copy_from_slice(&src[2 * b..2 * b + 2 * n]);
-            (unit(tail.as_ptr()), unit(tail.as_ptr().add(16)))
-        };
-        split_store(e.add(b), o.add(b), lo, hi, n);
+            _mm512_mask_storeu_ps(e.add(b), lanes(n), ev);
+            _mm512_mask_storeu_ps(o.add(b), lanes(n), ov);
+        }
         b += 16;
     }
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn split_row_bytes(_: *mut f32, _: *mut f32, _: &[u8]) {
-    unreachable!("direct conv split_row_bytes without x86-64");
 }
 
 #[cfg(not(target_arch = "x86_64"))]
@@ -569,29 +487,6 @@ mod tests {
             let mut scratch = vec![f32::NAN; g.scratch_len()];
             conv2d_forward(&mut want, &xa, &w, None, &g, &mut scratch);
             assert_eq!(out, want, "case {k}: fused and composed differ");
-        }
-    }
-
-    /// Byte images through the direct kernel: the bits of converting first
-    /// (rows of 28, 14 and 7 outputs: whole loads and the padded tail).
-    #[test]
-    fn byte_images_match_converted_ones_bit_for_bit() {
-        use crate::conv::{bytes_to_unit, conv2d_forward_u8};
-        for (k, (xs, ws)) in CASES.into_iter().enumerate() {
-            let g = Conv2dGeom::new(&xs, &ws, 2, 1);
-            let bytes: Vec<u8> = (0..xs.iter().product::<usize>())
-                .map(|i| (i * 37 + k * 11) as u8)
-                .collect();
-            let mut x = vec![0.0; bytes.len()];
-            bytes_to_unit(&mut x, &bytes);
-            let w = rnd(ws.iter().product(), 80 + k as u64);
-            let mut want = vec![f32::NAN; g.n * g.o * g.hw_out()];
-            let mut scratch = vec![f32::NAN; g.scratch_len()];
-            conv2d_forward(&mut want, &x, &w, None, &g, &mut scratch);
-            let mut got = vec![f32::NAN; want.len()];
-            let mut scratch = vec![f32::NAN; g.scratch_len_u8()];
-            conv2d_forward_u8(&mut got, &bytes, &w, None, &g, &mut scratch);
-            assert_eq!(got, want, "case {k}");
         }
     }
 

@@ -13,54 +13,12 @@
 use crate::backward::BackwardCtx;
 use crate::ops::norm::{backward_batch_norm, bn_stat_parents, saved_affine, BnMode, BnSaved};
 use crate::tape::{Op, Tape, Var};
-use std::sync::Arc;
 use tensor::conv::{
-    conv2d_backward_pre, conv2d_backward_u8, conv2d_bias_grad, conv2d_forward, conv2d_forward_pre,
-    conv2d_forward_u8, Conv2dGeom, InputAffine,
+    conv2d_backward_pre, conv2d_bias_grad, conv2d_forward, conv2d_forward_pre, Conv2dGeom,
+    InputAffine,
 };
 use tensor::matmul::Acc;
 use tensor::Tensor;
-
-/// Images stored as bytes `[N, C, H, W]`, each value `byte / 255`
-/// ([`tensor::conv::bytes_to_unit`]): camera frames that stay `u8` until
-/// the first convolution ([`Tape::conv2d_u8`]), shared, not copied, with
-/// the op that reads them.
-#[derive(Clone)]
-pub struct ByteImages {
-    shape: [usize; 4],
-    data: Arc<Vec<u8>>,
-}
-
-impl ByteImages {
-    /// Images of `shape` from their bytes.
-    ///
-    /// # Panics
-    /// If `data` does not hold `shape`'s element count.
-    #[track_caller]
-    pub fn new(shape: [usize; 4], data: Arc<Vec<u8>>) -> Self {
-        assert_eq!(
-            data.len(),
-            shape.iter().product::<usize>(),
-            "ByteImages: {} bytes for shape {shape:?}",
-            data.len()
-        );
-        Self { shape, data }
-    }
-
-    pub fn shape(&self) -> &[usize; 4] {
-        &self.shape
-    }
-
-    pub fn data(&self) -> &[u8] {
-        &self.data
-    }
-}
-
-impl std::fmt::Debug for ByteImages {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "ByteImages {:?}", self.shape)
-    }
-}
 
 /// Recorded ops of this family.
 #[derive(Debug, Clone)]
@@ -68,14 +26,6 @@ pub enum ConvOp {
     /// out = conv2d(x, w) (+ bias); the geometry is recomputed from the shapes.
     Conv2d {
         x: Var,
-        w: Var,
-        bias: Option<Var>,
-        stride: usize,
-        padding: usize,
-    },
-    /// out = conv2d(x / 255, w) (+ bias) of byte images (no input gradient).
-    Conv2dU8 {
-        x: ByteImages,
         w: Var,
         bias: Option<Var>,
         stride: usize,
@@ -141,56 +91,6 @@ impl Tape {
             padding,
         };
         let mut parents = vec![x, w];
-        parents.extend(bias);
-        self.push(out, Op::Conv(op), &parents)
-    }
-}
-
-impl Tape {
-    /// [`Tape::conv2d`] of byte images (`x / 255`, see [`ByteImages`]): the
-    /// same bits as `conv2d` on the converted images, without writing them
-    /// out as f32. The images get no gradient.
-    ///
-    /// # Panics
-    /// As [`Tape::conv2d`].
-    #[track_caller]
-    pub fn conv2d_u8(
-        &mut self,
-        x: &ByteImages,
-        w: Var,
-        bias: Option<Var>,
-        stride: usize,
-        padding: usize,
-    ) -> Var {
-        let g = Conv2dGeom::new(x.shape(), self.shape(w), stride, padding);
-        if let Some(b) = bias {
-            assert_eq!(
-                self.shape(b),
-                &[g.o],
-                "conv2d_u8: bias {:?} for weight {:?}",
-                self.shape(b),
-                self.shape(w)
-            );
-        }
-        let mut out = self.alloc(&g.out_shape());
-        let mut scratch = self.pool.take_uninit(g.scratch_len_u8());
-        conv2d_forward_u8(
-            out.data_mut(),
-            x.data(),
-            self.value(w).data(),
-            bias.map(|b| self.value(b).data()),
-            &g,
-            &mut scratch,
-        );
-        self.pool.put(scratch);
-        let op = ConvOp::Conv2dU8 {
-            x: x.clone(),
-            w,
-            bias,
-            stride,
-            padding,
-        };
-        let mut parents = vec![w];
         parents.extend(bias);
         self.push(out, Op::Conv(op), &parents)
     }
@@ -264,13 +164,6 @@ pub(crate) fn backward(ctx: &mut BackwardCtx, _out: Var, op: &ConvOp, g: &Tensor
             stride,
             padding,
         } => backward_conv2d(ctx, g, *x, *w, *bias, *stride, *padding),
-        ConvOp::Conv2dU8 {
-            x,
-            w,
-            bias,
-            stride,
-            padding,
-        } => backward_conv2d_u8(ctx, g, x, *w, *bias, *stride, *padding),
         ConvOp::BnReluConv2d {
             x,
             gamma,
@@ -399,96 +292,9 @@ fn backward_conv2d(
     conv_grads(ctx, dy, xv, w, &g, None, to);
 }
 
-fn backward_conv2d_u8(
-    ctx: &mut BackwardCtx,
-    dy: &Tensor,
-    x: &ByteImages,
-    w: Var,
-    bias: Option<Var>,
-    stride: usize,
-    padding: usize,
-) {
-    let wv = ctx.value(w);
-    let g = Conv2dGeom::new(x.shape(), wv.shape(), stride, padding);
-    if let Some(b) = bias {
-        if let Some(db) = ctx.grad_mut(b) {
-            conv2d_bias_grad(db, dy.data(), &g);
-        }
-    }
-    if !ctx.needs(w) {
-        return;
-    }
-    let mut dw = ctx.alloc_zeroed(wv.shape());
-    let mut scratch = ctx.alloc(&[g.scratch_len_u8()]);
-    let mut partials = ctx.alloc(&[g.partials_len()]);
-    conv2d_backward_u8(
-        dw.data_mut(),
-        dy.data(),
-        x.data(),
-        wv.data(),
-        &g,
-        scratch.data_mut(),
-        partials.data_mut(),
-    );
-    ctx.recycle(scratch);
-    ctx.recycle(partials);
-    ctx.accumulate(w, dw);
-}
-
 #[cfg(test)]
 mod tests {
     use crate::{BnMode, Params, Tape, Tensor};
-
-    /// `conv2d_u8` gives the bits of `conv2d` on the converted images: the
-    /// output, and the weight and bias gradients.
-    #[test]
-    fn byte_images_match_converted_images() {
-        use super::ByteImages;
-        use std::sync::Arc;
-        let shape = [5, 3, 12, 10];
-        let bytes: Vec<u8> = (0..shape.iter().product::<usize>())
-            .map(|i| (i * 53 % 256) as u8)
-            .collect();
-        let mut xf = vec![0.0; bytes.len()];
-        tensor::conv::bytes_to_unit(&mut xf, &bytes);
-        let imgs = ByteImages::new(shape, Arc::new(bytes));
-        let mut p = Params::new();
-        let w = p.add(
-            "w",
-            Tensor::from_vec(
-                &[8, 3, 3, 3],
-                (0..216)
-                    .map(|i| ((i * 7 % 13) as f32 - 6.0) / 9.0)
-                    .collect(),
-            ),
-        );
-        let b = p.add(
-            "b",
-            Tensor::from_vec(&[8], (0..8).map(|i| i as f32 / 8.0).collect()),
-        );
-        let run = |u8_path: bool| {
-            let mut t = Tape::new();
-            let (wv, bv) = (t.param(&p, w), t.param(&p, b));
-            let y = if u8_path {
-                t.conv2d_u8(&imgs, wv, Some(bv), 2, 1)
-            } else {
-                let x = t.input(Tensor::from_vec(&shape, xf.clone()));
-                t.conv2d(x, wv, Some(bv), 2, 1)
-            };
-            let out = t.value(y).clone();
-            let mut seed = t.alloc(out.shape());
-            for (i, s) in seed.data_mut().iter_mut().enumerate() {
-                *s = (i % 5) as f32 - 2.0;
-            }
-            let g = t.backward_with(y, seed);
-            (
-                out,
-                g.param(w).unwrap().clone(),
-                g.param(b).unwrap().clone(),
-            )
-        };
-        assert_eq!(run(true), run(false));
-    }
 
     /// After one step a reused tape serves conv/BN outputs, scratch and
     /// gradient slots from its pool: the pool stops growing.
