@@ -29,7 +29,7 @@
 //! measurements.
 
 use crate::conv::{Conv2dGeom, InputAffine};
-use std::sync::atomic::{AtomicU8, Ordering};
+use crate::switch::Switch;
 use wide::f32x8;
 
 /// Flat output positions per register tile (three 16-lane vectors).
@@ -40,34 +40,13 @@ pub const OC: usize = 8;
 /// half of a 1 MiB L2, so the tiles read the planes from cache.
 const GROUP_BYTES: usize = 448 << 10;
 
-static SWITCH: AtomicU8 = AtomicU8::new(UNSET);
-const UNSET: u8 = 0;
-const OFF: u8 = 1;
-const ON: u8 = 2;
+/// The path's switch (see [`Switch`]).
+static SWITCH: Switch = Switch::new("ETHER_CONV_DIRECT");
 
 /// Whether the path is allowed: `ETHER_CONV_DIRECT` (`0` turns it off)
 /// unless [`set_enabled`] said otherwise.
 fn enabled() -> bool {
-    match SWITCH.load(Ordering::Relaxed) {
-        ON => true,
-        OFF => false,
-        _ => {
-            let on = match std::env::var("ETHER_CONV_DIRECT") {
-                Err(_) => true,
-                Ok(v) if v == "0" => false,
-                Ok(v) if v == "1" => true,
-                Ok(v) => {
-                    eprintln!("ETHER_CONV_DIRECT={v:?} is neither 0 nor 1; using 1 (on)");
-                    true
-                }
-            };
-            let read = if on { ON } else { OFF };
-            match SWITCH.compare_exchange(UNSET, read, Ordering::Relaxed, Ordering::Relaxed) {
-                Ok(_) => on,
-                Err(set) => set == ON,
-            }
-        }
-    }
+    SWITCH.on()
 }
 
 /// Turn the direct path on or off for the rest of the process, overriding
@@ -75,7 +54,7 @@ fn enabled() -> bool {
 /// convolutions only: a geometry's scratch sizes and its kernels must see the
 /// same setting.
 pub fn set_enabled(on: bool) {
-    SWITCH.store(if on { ON } else { OFF }, Ordering::Relaxed);
+    SWITCH.set(on);
 }
 
 impl Conv2dGeom {

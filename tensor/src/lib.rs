@@ -36,6 +36,7 @@ pub mod pool;
 pub mod reduce;
 pub mod rnn;
 pub mod sgemm;
+mod switch;
 #[allow(clippy::module_inception)]
 pub mod tensor;
 pub mod winograd;

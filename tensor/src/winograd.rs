@@ -33,7 +33,7 @@
 
 use crate::conv::Conv2dGeom;
 use crate::matmul::{gemm, Acc};
-use std::sync::atomic::{AtomicU8, Ordering};
+use crate::switch::Switch;
 use wide::f32x8;
 
 /// Images per group: the lanes of the transforms' vectors.
@@ -48,37 +48,14 @@ pub const MIN_CHANNELS: usize = 16;
 /// [`LANES`], one per core. Acting's 32 actors run as four chunks of 8.
 pub const MIN_BATCH: usize = 2 * LANES;
 
-/// The path's switch: unset until first read, then on or off.
-static SWITCH: AtomicU8 = AtomicU8::new(UNSET);
-const UNSET: u8 = 0;
-const OFF: u8 = 1;
-const ON: u8 = 2;
+/// The path's switch (see [`Switch`]).
+static SWITCH: Switch = Switch::new("ETHER_CONV_WINOGRAD");
 
 /// Whether the Winograd path is allowed: `ETHER_CONV_WINOGRAD` (`0` turns it
 /// off, for A/B measurements against im2col) unless [`set_enabled`] said
 /// otherwise.
 fn enabled() -> bool {
-    match SWITCH.load(Ordering::Relaxed) {
-        ON => true,
-        OFF => false,
-        _ => {
-            let on = match std::env::var("ETHER_CONV_WINOGRAD") {
-                Err(_) => true,
-                Ok(v) if v == "0" => false,
-                Ok(v) if v == "1" => true,
-                Ok(v) => {
-                    eprintln!("ETHER_CONV_WINOGRAD={v:?} is neither 0 nor 1; using 1 (on)");
-                    true
-                }
-            };
-            // A concurrent `set_enabled` wins over the environment.
-            let read = if on { ON } else { OFF };
-            match SWITCH.compare_exchange(UNSET, read, Ordering::Relaxed, Ordering::Relaxed) {
-                Ok(_) => on,
-                Err(set) => set == ON,
-            }
-        }
-    }
+    SWITCH.on()
 }
 
 /// Turn the Winograd path on or off for the rest of the process, overriding
@@ -86,7 +63,7 @@ fn enabled() -> bool {
 /// process (`examples/conv_ab.rs`). Call it between convolutions only: a
 /// geometry's scratch sizes and its kernels must see the same setting.
 pub fn set_enabled(on: bool) {
-    SWITCH.store(if on { ON } else { OFF }, Ordering::Relaxed);
+    SWITCH.set(on);
 }
 
 impl Conv2dGeom {
