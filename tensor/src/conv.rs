@@ -30,6 +30,9 @@
 //! 3×3 stride-1 pad-1 convolutions with enough channels and images (FiLM's
 //! 64 → 64 at 7×7) run as Winograd F(2×2, 3×3) instead, in
 //! [`crate::winograd`], with the same chunks and the same fixed sum order.
+//! On AVX-512 the forward of a 3×3 stride-2 pad-1 convolution (the
+//! encoder's) skips im2col: [`crate::direct`] reads the input's phase
+//! planes in place ([`Conv2dGeom::direct`]); its backward stays here.
 //!
 //! To add a variant (e.g. a direct SIMD kernel for a hot shape): keep the
 //! signatures (destination first, scratch passed in), dispatch on
