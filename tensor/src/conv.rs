@@ -1373,11 +1373,12 @@ pub fn conv2d_naive(x: &[f32], w: &[f32], bias: Option<&[f32]>, g: &Conv2dGeom) 
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
-    fn rnd(len: usize, seed: u64) -> Vec<f32> {
+    /// `len` values uniform in [-1, 1) from `seed` (also the direct path's tests).
+    pub(crate) fn rnd(len: usize, seed: u64) -> Vec<f32> {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         (0..len).map(|_| rng.random_range(-1.0..1.0)).collect()
     }

@@ -395,19 +395,8 @@ unsafe fn tile(_: *const f32, _: &[isize], _: *const f32, _: usize, _: *mut f32,
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::conv::tests::rnd;
     use crate::conv::{conv2d_forward, conv2d_forward_pre, conv2d_naive};
-
-    fn rnd(len: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        (0..len)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                (s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-            })
-            .collect()
-    }
 
     /// The encoder's three shapes at small batches (one group, several
     /// groups, a partial last group), and small ones with tails everywhere.
