@@ -1,6 +1,7 @@
 //! The `ether env ...` subcommands: `replay` checks a fixture directory,
-//! `show` draws one episode as a GIF or a PNG grid, `bench` measures the
-//! vectorised env's steps per second.
+//! `show` draws one episode as a GIF or a PNG grid, `baseline` measures a
+//! fixed policy's success, wrong-pickup and timeout ratios, `bench` measures
+//! the vectorised env's steps per second.
 //!
 //! `main.rs` holds the top-level command enum and routes `ether env` here;
 //! to add an env subcommand, add a variant to [`EnvCmd`] and a function
@@ -11,7 +12,7 @@ use super::fixtures::FixtureSet;
 use super::render::TileAtlas;
 use super::vec_env::{stream_seed, VecEnv};
 use super::world::Action;
-use super::wrappers::{PaperConfig, PaperEnv, Shared};
+use super::wrappers::{Outcome, PaperConfig, PaperEnv, Shared};
 use anyhow::{bail, Context, Result};
 use clap::{Subcommand, ValueEnum};
 use rand::{Rng, SeedableRng};
@@ -19,7 +20,7 @@ use rand_chacha::ChaCha8Rng;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// Who acts in `ether env show`.
+/// Who acts in `ether env show` and `ether env baseline`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum Policy {
     /// The privileged BFS expert.
@@ -53,6 +54,20 @@ pub enum EnvCmd {
         #[arg(long, default_value_t = 32)]
         tile_size: usize,
     },
+    /// Success, wrong-pickup and timeout ratios of a fixed policy over fresh
+    /// episodes with the paper's wrappers (one pickup, 40-step limit): the
+    /// floor (random) and ceiling (expert) for a trained agent's ratios.
+    Baseline {
+        /// Who acts.
+        #[arg(long, value_enum, default_value_t = Policy::Random)]
+        policy: Policy,
+        /// Number of episodes.
+        #[arg(long, default_value_t = 10_000)]
+        episodes: usize,
+        /// Seed of the generated layouts (and of the random policy).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Steps per second of the vectorised env (RGB frames, frame stack,
     /// one-pickup and 40-step wrappers), on 1 and 2 threads.
     Bench {
@@ -81,6 +96,15 @@ pub fn run(cmd: EnvCmd) -> Result<()> {
             out,
             tile_size,
         } => show(seed, policy, &out, tile_size),
+        EnvCmd::Baseline {
+            policy,
+            episodes,
+            seed,
+        } => {
+            let b = baseline(policy, episodes, seed)?;
+            print!("{}", b.report());
+            Ok(())
+        }
         EnvCmd::Bench {
             envs,
             steps,
@@ -170,6 +194,117 @@ fn show(seed: u64, policy: Policy, out: &Path, tile_size: usize) -> Result<()> {
     }
     println!("wrote {} frames to {}", frames.len(), out.display());
     Ok(())
+}
+
+/// Outcome counts of one policy over fresh episodes ([`baseline`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Baseline {
+    /// Who acted.
+    pub policy: Policy,
+    /// The seed the episodes (and random actions) came from.
+    pub seed: u64,
+    /// Rows: type only, colour only, colour and type (the mission's
+    /// description). Columns: success, wrong pickup, timeout.
+    pub counts: [[usize; 3]; 3],
+    /// Steps summed over all episodes.
+    pub steps: u64,
+}
+
+/// Row names of [`Baseline::counts`].
+const BY_DESCRIPTION: [&str; 3] = ["type only", "colour only", "colour and type"];
+
+impl Baseline {
+    /// Episodes played.
+    pub fn episodes(&self) -> usize {
+        self.counts.iter().flatten().sum()
+    }
+
+    /// Success, wrong-pickup and timeout ratios over all episodes.
+    pub fn ratios(&self) -> [f64; 3] {
+        let n = self.episodes().max(1) as f64;
+        std::array::from_fn(|j| self.counts.iter().map(|r| r[j]).sum::<usize>() as f64 / n)
+    }
+
+    /// The table `ether env baseline` prints: each ratio with its binomial
+    /// standard error, then the success ratio per kind of description.
+    pub fn report(&self) -> String {
+        let n = self.episodes();
+        let mut s = format!(
+            "{:?} policy, {n} episodes (seed {}), paper wrappers (one pickup, 40-step limit)\n",
+            self.policy, self.seed
+        );
+        let se = |p: f64, n: usize| (p * (1.0 - p) / n.max(1) as f64).sqrt();
+        for (name, p) in ["success", "wrong pickup", "timeout"]
+            .iter()
+            .zip(self.ratios())
+        {
+            s += &format!("{name:<13} {p:.4} ± {:.4}\n", se(p, n));
+        }
+        s += &format!(
+            "mean episode length {:.2} steps\n",
+            self.steps as f64 / n.max(1) as f64
+        );
+        s += "success by description:\n";
+        for (name, r) in BY_DESCRIPTION.iter().zip(&self.counts) {
+            let m: usize = r.iter().sum();
+            let p = r[0] as f64 / m.max(1) as f64;
+            s += &format!("  {name:<16} {p:.4} ± {:.4} ({m} episodes)\n", se(p, m));
+        }
+        s
+    }
+}
+
+/// Plays `episodes` fresh episodes (the default paper wrappers, one env)
+/// under `policy` and counts their outcomes. Deterministic in `seed`.
+///
+/// # Errors
+/// `episodes` is 0.
+pub fn baseline(policy: Policy, episodes: usize, seed: u64) -> Result<Baseline> {
+    if episodes == 0 {
+        bail!("--episodes 0: play at least one episode");
+    }
+    let mut env = PaperEnv::new(
+        Shared::new(PaperConfig::default()),
+        ChaCha8Rng::seed_from_u64(stream_seed(seed, "baseline", 0)),
+    );
+    let mut actions = ChaCha8Rng::seed_from_u64(stream_seed(seed, "baseline-policy", 0));
+    let mut expert = Expert::new();
+    let mut b = Baseline {
+        policy,
+        seed,
+        counts: [[0; 3]; 3],
+        steps: 0,
+    };
+    for _ in 0..episodes {
+        let desc = env.level().mission.desc;
+        let row = match (desc.kind, desc.color) {
+            (Some(_), None) => 0,
+            (None, Some(_)) => 1,
+            _ => 2,
+        };
+        let t = loop {
+            let a = match policy {
+                Policy::Expert => expert.act(env.level()),
+                Policy::Random => {
+                    Action::from_id(actions.random_range(0..Action::COUNT)).expect("id < 7")
+                }
+            };
+            let t = env.step(a);
+            if t.outcome.is_some() {
+                break t;
+            }
+        };
+        let col = match t.outcome.expect("the loop ends on an outcome") {
+            Outcome::Success => 0,
+            Outcome::WrongPickup => 1,
+            Outcome::Timeout => 2,
+        };
+        b.counts[row][col] += 1;
+        b.steps += u64::from(t.episode_step);
+        env.reset();
+        expert.reset();
+    }
+    Ok(b)
 }
 
 /// Gap in pixels between the room and the agent's view.
@@ -291,4 +426,44 @@ fn bench(envs: usize, steps: usize, threads: &[usize]) -> Result<()> {
         });
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn baseline_counts_every_episode_once_and_is_seeded() {
+        let a = baseline(Policy::Random, 400, 3).expect("runs");
+        assert_eq!(a.episodes(), 400);
+        let r = a.ratios();
+        assert!((r.iter().sum::<f64>() - 1.0).abs() < 1e-12, "{r:?}");
+        // random play: at most 40 steps, and a pickup ends the episode
+        assert!(a.steps <= 400 * 40 && a.steps >= 400, "{}", a.steps);
+        assert!((0.03..0.35).contains(&r[0]), "random success {r:?}");
+        assert_eq!(a, baseline(Policy::Random, 400, 3).expect("runs"));
+        assert_ne!(
+            a.counts,
+            baseline(Policy::Random, 400, 4).expect("runs").counts
+        );
+        assert!(
+            a.report().contains("400 episodes (seed 3)"),
+            "{}",
+            a.report()
+        );
+    }
+
+    #[test]
+    fn the_expert_sits_far_above_random_play() {
+        let e = baseline(Policy::Expert, 200, 0).expect("runs");
+        let r = baseline(Policy::Random, 200, 0).expect("runs");
+        assert!(e.ratios()[0] > 0.9, "expert {:?}", e.ratios());
+        assert!(e.ratios()[0] > r.ratios()[0] + 0.5);
+    }
+
+    #[test]
+    fn baseline_refuses_zero_episodes() {
+        let e = baseline(Policy::Random, 0, 0).expect_err("0 episodes");
+        assert!(e.to_string().contains("--episodes 0"), "{e}");
+    }
 }

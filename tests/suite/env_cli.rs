@@ -1,7 +1,8 @@
 //! The `ether env` command line: `replay` passes on the shared fixtures and
 //! fails (non-zero, file and line named) on a broken copy; `show` writes a
-//! PNG and a GIF a person can open; plain `ether` lists the subcommands and
-//! says honestly what is not implemented.
+//! PNG and a GIF a person can open; `baseline` prints a policy's ratios;
+//! plain `ether` lists the subcommands and says honestly what is not
+//! implemented.
 
 use crate::common::{ether, TmpDir};
 use std::path::PathBuf;
@@ -104,4 +105,30 @@ fn bare_ether_lists_subcommands_and_status() {
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success());
     assert!(text.contains("env") && text.contains("train"), "{text}");
+}
+
+#[test]
+fn baseline_prints_the_ratios_and_refuses_zero_episodes() {
+    let out = ether()
+        .args(["env", "baseline", "--policy", "expert", "--episodes", "50"])
+        .output()
+        .expect("runs");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}");
+    for key in [
+        "Expert policy, 50 episodes",
+        "success ",
+        "wrong pickup ",
+        "timeout ",
+    ] {
+        assert!(text.contains(key), "no `{key}` in\n{text}");
+    }
+    let out = ether()
+        .args(["env", "baseline", "--episodes", "0"])
+        .output()
+        .expect("runs");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("--episodes 0"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
 }
