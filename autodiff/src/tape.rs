@@ -127,6 +127,7 @@ impl Tape {
         self.param_leaves.clear();
         self.grad_leaves.clear();
         self.bn_updates.clear();
+        self.pool.end_cycle();
     }
 
     /// Keep the buffers of a backward pass's gradients for reuse, once they

@@ -374,12 +374,21 @@ mod tests {
         let z = tape.mul(y, x);
         let ptrs = [tape.value(y).data().as_ptr(), tape.value(z).data().as_ptr()];
         tape.clear();
-        // The input's buffer and both op outputs are back in the pool.
-        assert_eq!(tape.pool.held_elements(), 3 * 64);
+        // Both op outputs are back in the pool. The input's buffer did not
+        // come from it and is freed: kept, one would pile up every cycle.
+        assert_eq!(tape.pool.held_elements(), 2 * 64);
         let x = tape.input(Tensor::ones(&[64]));
         let y = tape.sigmoid(x);
         let z = tape.mul(y, x);
-        assert_eq!(tape.pool.held_elements(), 64);
+        assert_eq!(tape.pool.held_elements(), 0);
+        // Cycle after cycle, the pool holds the same two buffers.
+        for _ in 0..3 {
+            tape.clear();
+            assert_eq!(tape.pool.held_elements(), 2 * 64);
+            let x = tape.input(Tensor::ones(&[64]));
+            let y = tape.sigmoid(x);
+            tape.mul(y, x);
+        }
         for v in [y, z] {
             assert!(
                 ptrs.contains(&tape.value(v).data().as_ptr()),
