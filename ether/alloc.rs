@@ -32,3 +32,35 @@ pub fn keep_freed_memory() {
         }
     }
 }
+
+/// This process's resident memory in MiB (`VmRSS` of `/proc/self/status`),
+/// or `None` where that file does not exist or cannot be read. Long runs
+/// log it per block (`time/rss_mib`), so a leak shows up in the run folder.
+pub fn resident_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kib: f64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))?
+        .trim()
+        .strip_suffix("kB")?
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kib / 1024.0)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn resident_memory_is_read_on_linux() {
+        if !cfg!(target_os = "linux") {
+            return;
+        }
+        let before = super::resident_mib().expect("VmRSS in /proc/self/status");
+        // touch 64 MiB: the reading must grow by about that much
+        let big = vec![1u8; 64 << 20];
+        let after = super::resident_mib().expect("VmRSS");
+        assert!(after - before > 48.0, "{before} -> {after} MiB");
+        assert_eq!(big.iter().map(|&b| b as usize).sum::<usize>(), 64 << 20);
+    }
+}

@@ -745,6 +745,9 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
             log.record("train/episodes", state.episodes as f64);
             let secs = start.elapsed().as_secs_f64().max(1e-9);
             log.record("time/sps", (state.observations - start_obs) as f64 / secs);
+            if let Some(mib) = crate::alloc::resident_mib() {
+                log.record("time/rss_mib", mib);
+            }
             log.dump(state.observations)?;
             // Flushed per block so a killed run keeps its curve.
             log.flush()?;

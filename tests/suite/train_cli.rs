@@ -105,6 +105,10 @@ fn smoke_run_writes_the_run_folder_and_is_reproducible() {
         .starts_with("events.out.tfevents")));
     let cfg = std::fs::read_to_string(a.join("config.toml")).unwrap();
     assert!(cfg.starts_with("# git commit "), "{cfg}");
+    if cfg!(target_os = "linux") {
+        let timing = std::fs::read_to_string(a.join("timing.jsonl")).unwrap();
+        assert!(timing.contains("\"time/rss_mib\":"), "{timing}");
+    }
 
     let b = tmp("b");
     let o = smoke(&b, &tb);
