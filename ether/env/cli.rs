@@ -208,6 +208,9 @@ pub struct Baseline {
     pub counts: [[usize; 3]; 3],
     /// Steps summed over all episodes.
     pub steps: u64,
+    /// The wrappers' step limit and one-pickup rule the episodes ran under.
+    pub time_limit: Option<u32>,
+    pub one_pickup: bool,
 }
 
 /// Row names of [`Baseline::counts`].
@@ -229,8 +232,16 @@ impl Baseline {
     /// standard error, then the success ratio per kind of description.
     pub fn report(&self) -> String {
         let n = self.episodes();
+        let limit = self
+            .time_limit
+            .map_or("no step limit".to_string(), |t| format!("{t}-step limit"));
+        let pickup = if self.one_pickup {
+            "one pickup"
+        } else {
+            "pickups until the goal"
+        };
         let mut s = format!(
-            "{:?} policy, {n} episodes (seed {}), paper wrappers (one pickup, 40-step limit)\n",
+            "{:?} policy, {n} episodes (seed {}), wrappers: {pickup}, {limit}; ± one binomial standard error\n",
             self.policy, self.seed
         );
         let se = |p: f64, n: usize| (p * (1.0 - p) / n.max(1) as f64).sqrt();
@@ -263,8 +274,10 @@ pub fn baseline(policy: Policy, episodes: usize, seed: u64) -> Result<Baseline> 
     if episodes == 0 {
         bail!("--episodes 0: play at least one episode");
     }
+    let cfg = PaperConfig::default();
+    let (time_limit, one_pickup) = (cfg.time_limit, cfg.one_pickup);
     let mut env = PaperEnv::new(
-        Shared::new(PaperConfig::default()),
+        Shared::new(cfg),
         ChaCha8Rng::seed_from_u64(stream_seed(seed, "baseline", 0)),
     );
     let mut actions = ChaCha8Rng::seed_from_u64(stream_seed(seed, "baseline-policy", 0));
@@ -274,6 +287,8 @@ pub fn baseline(policy: Policy, episodes: usize, seed: u64) -> Result<Baseline> 
         seed,
         counts: [[0; 3]; 3],
         steps: 0,
+        time_limit,
+        one_pickup,
     };
     for _ in 0..episodes {
         let desc = env.level().mission.desc;
