@@ -9,6 +9,7 @@
 
 use super::expert::Expert;
 use super::fixtures::FixtureSet;
+use super::level::PickupDist;
 use super::render::TileAtlas;
 use super::vec_env::{stream_seed, VecEnv};
 use super::world::Action;
@@ -27,6 +28,16 @@ pub enum Policy {
     Expert,
     /// Uniformly random actions.
     Random,
+}
+
+impl Policy {
+    /// The next action: the expert's plan, or a uniform draw from `rng`.
+    fn act(self, expert: &mut Expert, rng: &mut ChaCha8Rng, level: &PickupDist) -> Action {
+        match self {
+            Policy::Expert => expert.act(level),
+            Policy::Random => Action::from_id(rng.random_range(0..Action::COUNT)).expect("id < 7"),
+        }
+    }
 }
 
 /// Subcommands of `ether env`.
@@ -165,12 +176,7 @@ fn show(seed: u64, policy: Policy, out: &Path, tile_size: usize) -> Result<()> {
     let mut frames = vec![picture(&env, &atlas)];
     println!("mission: {}", env.level().mission.text);
     let outcome = loop {
-        let a = match policy {
-            Policy::Expert => expert.act(env.level()),
-            Policy::Random => {
-                Action::from_id(actions.random_range(0..Action::COUNT)).expect("id < 7")
-            }
-        };
+        let a = policy.act(&mut expert, &mut actions, env.level());
         let t = env.step(a);
         frames.push(picture(&env, &atlas));
         println!("step {:2}: {:?} -> reward {}", t.episode_step, a, t.reward);
@@ -298,13 +304,7 @@ pub fn baseline(policy: Policy, episodes: usize, seed: u64) -> Result<Baseline> 
             _ => 2,
         };
         let t = loop {
-            let a = match policy {
-                Policy::Expert => expert.act(env.level()),
-                Policy::Random => {
-                    Action::from_id(actions.random_range(0..Action::COUNT)).expect("id < 7")
-                }
-            };
-            let t = env.step(a);
+            let t = env.step(policy.act(&mut expert, &mut actions, env.level()));
             if t.outcome.is_some() {
                 break t;
             }
