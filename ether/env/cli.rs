@@ -303,19 +303,19 @@ pub fn baseline(policy: Policy, episodes: usize, seed: u64) -> Result<Baseline> 
             (None, Some(_)) => 1,
             _ => 2,
         };
-        let t = loop {
+        let (outcome, len) = loop {
             let t = env.step(policy.act(&mut expert, &mut actions, env.level()));
-            if t.outcome.is_some() {
-                break t;
+            if let Some(o) = t.outcome {
+                break (o, t.episode_step);
             }
         };
-        let col = match t.outcome.expect("the loop ends on an outcome") {
+        let col = match outcome {
             Outcome::Success => 0,
             Outcome::WrongPickup => 1,
             Outcome::Timeout => 2,
         };
         b.counts[row][col] += 1;
-        b.steps += u64::from(t.episode_step);
+        b.steps += u64::from(len);
         env.reset();
         expert.reset();
     }
