@@ -1,5 +1,5 @@
 //! Direct (im2col-free) forward of the 3×3, stride-2, pad-1 convolution on
-//! AVX-512 or AVX2: the shared encoder's three convolutions (spec §4.2). [`crate::conv`]
+//! AVX-512: the shared encoder's three convolutions (spec §4.2). [`crate::conv`]
 //! dispatches here when [`Conv2dGeom::direct`] says so; the backward passes
 //! keep im2col.
 //!
@@ -13,10 +13,7 @@
 //! every tap reads one contiguous run of its plane for a whole block of
 //! outputs, and a register tile is a GEMM tile whose columns are read in
 //! place: 48 flat positions (three 16-lane vectors) × 8 output channels, 24
-//! accumulators, per tap three vector loads and eight broadcast weights. On
-//! AVX2 (16 registers of 8 lanes) the same tile runs as four 24 × 4
-//! sub-tiles of 12 accumulators; each output gets the same multiply-adds in
-//! the same order, so both ISAs give the same bits.
+//! accumulators, per tap three vector loads and eight broadcast weights.
 //!
 //! The planes of a group of images sit back to back per `(c, phase)`, so the
 //! flat positions run on from one image into the next and one run of tiles
@@ -39,19 +36,9 @@ use wide::f32x8;
 const PX: usize = 48;
 /// Output channels per register tile.
 pub const OC: usize = 8;
-/// Elements after each `(channel, phase)` block that the AVX2 row split may
-/// write past the block's last row (a whole 8-lane vector at a row's end).
-const SLACK: usize = 8;
 /// Bytes a group's phase planes and staged outputs aim to stay under: about
-/// half of the L2 of the CPUs each kernel was tuned on (1 MiB on the Zen 5
-/// and Xeon with AVX-512, 512 KiB on the Zen 2 and Zen 3 with AVX2), so the
-/// tiles read the planes from cache.
-fn group_bytes() -> usize {
-    match crate::sgemm::isa() {
-        Some(crate::sgemm::Isa::Avx512) => 448 << 10,
-        _ => 224 << 10,
-    }
-}
+/// half of a 1 MiB L2, so the tiles read the planes from cache.
+const GROUP_BYTES: usize = 448 << 10;
 
 /// The path's switch (see [`Switch`]).
 static SWITCH: Switch = Switch::new("ETHER_CONV_DIRECT");
@@ -72,15 +59,14 @@ pub fn set_enabled(on: bool) {
 
 impl Conv2dGeom {
     /// Whether the forward runs here: a 3×3 kernel, stride 2, pad 1, even
-    /// input height and width, a multiple of [`OC`] output channels, and a
-    /// CPU with AVX-512 or AVX2 + FMA (our SGEMM's [`crate::sgemm::isa`]),
-    /// unless `ETHER_CONV_DIRECT=0`.
+    /// input height and width, a multiple of [`OC`] output channels, and an
+    /// AVX-512 CPU, unless `ETHER_CONV_DIRECT=0`.
     pub fn direct(&self) -> bool {
         self.is_k3s2p1_even()
             && self.h.is_multiple_of(2)
             && self.o.is_multiple_of(OC)
             && self.o > 0
-            && crate::sgemm::isa().is_some()
+            && crate::sgemm::isa() == Some(crate::sgemm::Isa::Avx512)
             && enabled()
     }
 
@@ -90,12 +76,12 @@ impl Conv2dGeom {
         (hp, wp, hp * wp)
     }
 
-    /// Images whose planes and staged outputs fit [`group_bytes`] (at least
+    /// Images whose planes and staged outputs fit [`GROUP_BYTES`] (at least
     /// 1, at most a chunk).
     fn dgroup(&self) -> usize {
         let (_, _, plane) = self.dgrid();
         let per = 4 * plane * (4 * self.c + self.o);
-        (group_bytes() / per.max(1)).clamp(1, self.chunk_len().max(1))
+        (GROUP_BYTES / per.max(1)).clamp(1, self.chunk_len().max(1))
     }
 
     /// First and one-past-last flat position a group of `n` images computes.
@@ -113,14 +99,8 @@ impl Conv2dGeom {
     /// Scratch elements of one chunk: the planes (plus one tile of slack
     /// read past the last), the staged outputs and the transposed weights.
     pub(crate) fn direct_scratch(&self) -> usize {
-        4 * self.c * self.dblk() + PX + self.o * self.dstage_row() + self.ck() * self.o
-    }
-
-    /// Elements of one `(channel, phase)` block: a group's planes and
-    /// [`SLACK`] for the last row's whole-vector store.
-    fn dblk(&self) -> usize {
         let (_, _, plane) = self.dgrid();
-        self.dgroup() * plane + SLACK
+        4 * self.c * self.dgroup() * plane + PX + self.o * self.dstage_row() + self.ck() * self.o
     }
 }
 
@@ -155,7 +135,7 @@ pub(crate) fn forward_chunk(
     let (c, o, ck, hw) = (g.c, g.o, g.ck(), g.hw_out());
     let (_, wp, plane) = g.dgrid();
     let gr = g.dgroup();
-    let blk = g.dblk();
+    let blk = gr * plane;
     let ls = g.dstage_row();
     let (planes, rest) = scratch.split_at_mut(4 * c * blk + PX);
     let (staged, rest) = rest.split_at_mut(o * ls);
@@ -170,12 +150,11 @@ pub(crate) fn forward_chunk(
         .collect();
     // The slack read by the last tile of the last plane.
     planes[4 * c * blk..].fill(0.0);
-    let avx512 = crate::sgemm::isa() == Some(crate::sgemm::Isa::Avx512);
     let (in_img, out_img) = (c * g.h * g.w, o * hw);
     for (ys, xs) in out.chunks_mut(gr * out_img).zip(x.chunks(gr * in_img)) {
         let n = xs.len() / in_img;
         for (j, xi) in xs.chunks_exact(in_img).enumerate() {
-            fill_planes(planes, blk, j * plane, xi, pre, g, avx512);
+            fill_planes(planes, blk, j * plane, xi, pre, g);
         }
         let (f0, f1) = g.dspan(n);
         for b in 0..(f1 - f0).div_ceil(PX) {
@@ -186,21 +165,16 @@ pub(crate) fn forward_chunk(
                 // of `n ≤ gr` images and a tile of slack). It reads
                 // `wt[k·o + ob..+OC]` (`ob + OC ≤ o`) and writes
                 // `staged[(ob + r)·ls + b·PX..+PX]`, inside row `ob + r`
-                // (`(b + 1)·PX ≤ ls`). `g.direct()` checked the ISA.
+                // (`(b + 1)·PX ≤ ls`).
                 unsafe {
-                    let args = (
+                    tile(
                         planes.as_ptr().add(f0 + b * PX),
-                        &offs[..],
+                        &offs,
                         wt.as_ptr().add(ob),
                         o,
                         staged.as_mut_ptr().add(ob * ls + b * PX),
                         ls,
                     );
-                    if avx512 {
-                        tile(args.0, args.1, args.2, args.3, args.4, args.5);
-                    } else {
-                        tile_avx2(args.0, args.1, args.2, args.3, args.4, args.5);
-                    }
                 }
             }
         }
@@ -212,7 +186,6 @@ pub(crate) fn forward_chunk(
 /// (`+ bias`), eight values at a time. A row's last vector may run past the
 /// row into outputs written after it (rows go in order), except at the very
 /// end of `ys` or of `staged`, where the tail is copied value by value.
-#[inline(never)]
 fn copy_out(
     ys: &mut [f32],
     staged: &[f32],
@@ -258,9 +231,7 @@ fn copy_out(
 }
 
 /// The padded phase planes of one image (`x` `[c, h, w]`, through `pre` if
-/// given) at offset `at` of each `(channel, phase)` block of `blk` elements,
-/// with the AVX-512 row split or (`avx512` false) the AVX2 one.
-#[inline(never)]
+/// given) at offset `at` of each `(channel, phase)` block of `blk` elements.
 fn fill_planes(
     planes: &mut [f32],
     blk: usize,
@@ -268,53 +239,48 @@ fn fill_planes(
     x: &[f32],
     pre: Option<InputAffine<'_>>,
     g: &Conv2dGeom,
-    avx512: bool,
 ) {
     let (_, wp, plane) = g.dgrid();
     let (h, w, wo) = (g.h, g.w, g.wo);
     assert!(
-        x.len() == g.c * h * w && planes.len() >= (4 * g.c - 1) * blk + at + plane + SLACK,
+        x.len() == g.c * h * w && planes.len() >= (4 * g.c - 1) * blk + at + plane,
         "direct conv planes: image {} and planes {} for {g:?}",
         x.len(),
         planes.len()
     );
     for ci in 0..g.c {
         let affine = pre.map(|a| (a.scale[ci], a.shift[ci]));
-        let chan = &mut planes[ci * 4 * blk..(ci * 4 + 3) * blk + at + plane + SLACK];
-        // Input rows in order (one sequential read stream), each split into
-        // its two column phases. The AVX2 split stores whole vectors, up to
-        // 7 values past a row's end: into the next row (written after it)
-        // and the next row's zero column, or past the plane into the next
-        // image's zero row or the block's slack. So the zero row and column
-        // are written after the rows (and the next image's zero row when
-        // that image is filled).
-        for y in 0..h {
-            let src = &x[(ci * h + y) * w..];
-            let (py, a) = (y % 2, y / 2);
-            let at_e = (py * 2) * blk + at + (a + 1) * wp + 1;
-            let at_o = at_e + blk;
-            assert!(at_o + wo.next_multiple_of(8) <= chan.len());
-            // SAFETY: `src` holds the rest of the image, at least
-            // `2·wo = w` values; `chan` holds `wo` rounded up to 8
-            // values from `at_e` and from `at_o ≥ at_e + wo` (another
-            // plane); the CPU has AVX-512F, or AVX2 + FMA where `avx512` is
-            // false (`g.direct()`).
-            unsafe {
-                let c = chan.as_mut_ptr();
-                let (e, o, s, n) = (c.add(at_e), c.add(at_o), src.as_ptr(), src.len());
-                if avx512 {
-                    split_row(e, o, s, wo, n, affine)
-                } else {
-                    split_row_avx2(e, o, s, wo, n, affine)
-                }
-            };
-        }
+        let chan = &mut planes[ci * 4 * blk..(ci * 4 + 3) * blk + at + plane];
         for ph in 0..4 {
             let p = &mut chan[ph * blk + at..][..plane];
             p[..wp].fill(0.0);
             for a in 0..g.ho {
                 p[(a + 1) * wp] = 0.0;
             }
+        }
+        // Input rows in order (one sequential read stream), each split into
+        // its two column phases.
+        for y in 0..h {
+            let src = &x[(ci * h + y) * w..];
+            let (py, a) = (y % 2, y / 2);
+            let at_e = (py * 2) * blk + at + (a + 1) * wp + 1;
+            let at_o = at_e + blk;
+            assert!(at_o + wo <= chan.len());
+            // SAFETY: `src` holds the rest of the image, at least
+            // `2·wo = w` values; `chan` holds `wo`
+            // values from `at_e` and from `at_o ≥ at_e + wo` (another
+            // plane); the CPU has AVX-512F (`g.direct()`).
+            unsafe {
+                let c = chan.as_mut_ptr();
+                split_row(
+                    c.add(at_e),
+                    c.add(at_o),
+                    src.as_ptr(),
+                    wo,
+                    src.len(),
+                    affine,
+                )
+            };
         }
     }
 }
@@ -374,81 +340,6 @@ unsafe fn split_row(
     }
 }
 
-/// [`split_row`] on AVX2: eight outputs per two loads, two in-lane shuffles
-/// and two cross-lane permutes, with the same fused multiply-add and max, so
-/// the same bits. Whole-vector loads while `avail` allows, masked ones after.
-/// The stores are whole vectors, so up to 7 values past `wo` are written
-/// (`vmaskmovps` stores cost several times a plain store on Zen 2).
-///
-/// # Safety
-/// As [`split_row`], with AVX2 + FMA in place of AVX-512F, and `e` and `o`
-/// writable for `wo` rounded up to a multiple of 8.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline(never)]
-unsafe fn split_row_avx2(
-    e: *mut f32,
-    o: *mut f32,
-    src: *const f32,
-    wo: usize,
-    avail: usize,
-    affine: Option<(f32, f32)>,
-) {
-    use std::arch::x86_64::*;
-    let mut b = 0;
-    while b < wo {
-        let n = (wo - b).min(8);
-        let s = src.add(2 * b);
-        let (mut lo, mut hi) = if 2 * b + 16 <= avail {
-            (_mm256_loadu_ps(s), _mm256_loadu_ps(s.add(8)))
-        } else {
-            (
-                _mm256_maskload_ps(s, mask(2 * n)),
-                _mm256_maskload_ps(s.add(8), mask((2 * n).saturating_sub(8))),
-            )
-        };
-        if let Some((a, t)) = affine {
-            let (av, tv, z) = (_mm256_set1_ps(a), _mm256_set1_ps(t), _mm256_setzero_ps());
-            lo = _mm256_max_ps(_mm256_fmadd_ps(lo, av, tv), z);
-            hi = _mm256_max_ps(_mm256_fmadd_ps(hi, av, tv), z);
-        }
-        // Per 128-bit lane: [lo0 lo2 hi0 hi2 | lo4 lo6 hi4 hi6], then the
-        // 64-bit pairs reordered 0, 2, 1, 3 into [x0 x2 x4 … x14].
-        let ev = _mm256_shuffle_ps::<0b10_00_10_00>(lo, hi);
-        let ov = _mm256_shuffle_ps::<0b11_01_11_01>(lo, hi);
-        let ev = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(ev)));
-        let ov = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(ov)));
-        _mm256_storeu_ps(e.add(b), ev);
-        _mm256_storeu_ps(o.add(b), ov);
-        b += 8;
-    }
-}
-
-/// A mask whose lanes `i < n` are on (sign bit set), for AVX masked loads
-/// and stores.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn mask(n: usize) -> std::arch::x86_64::__m256i {
-    use std::arch::x86_64::*;
-    let n = n.min(8) as i32;
-    _mm256_cmpgt_epi32(
-        _mm256_set1_epi32(n),
-        _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
-    )
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn split_row_avx2(
-    _: *mut f32,
-    _: *mut f32,
-    _: *const f32,
-    _: usize,
-    _: usize,
-    _: Option<(f32, f32)>,
-) {
-    unreachable!("direct conv split_row_avx2 without x86-64");
-}
-
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn split_row(
     _: *mut f32,
@@ -494,65 +385,11 @@ unsafe fn tile(p: *const f32, offs: &[isize], wt: *const f32, o: usize, dst: *mu
     }
 }
 
-/// Without x86-64 there is no AVX-512 or AVX2, so [`Conv2dGeom::direct`] is
-/// false and this is never reached.
+/// Without x86-64 there is no AVX-512, so [`Conv2dGeom::direct`] is false
+/// and this is never reached.
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn tile(_: *const f32, _: &[isize], _: *const f32, _: usize, _: *mut f32, _: usize) {
     unreachable!("direct conv tile without x86-64");
-}
-
-/// [`tile`] on AVX2 (16 registers): the 48 × 8 tile as four 24 × 4
-/// sub-tiles, each with 12 accumulators and, per tap, three loads, four
-/// broadcast weights and 12 FMAs. Every output gets the same multiply-adds
-/// in the same tap order as on AVX-512, so the two give the same bits.
-///
-/// # Safety
-/// As [`tile`], with AVX2 + FMA in place of AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline(never)]
-unsafe fn tile_avx2(
-    p: *const f32,
-    offs: &[isize],
-    wt: *const f32,
-    o: usize,
-    dst: *mut f32,
-    ls: usize,
-) {
-    use std::arch::x86_64::*;
-    const H: usize = PX / 2;
-    const Q: usize = OC / 2;
-    for half in 0..2 {
-        for quad in 0..2 {
-            let mut acc = [[_mm256_setzero_ps(); 3]; Q];
-            let mut wk = wt.add(quad * Q);
-            let p = p.add(half * H);
-            for &off in offs {
-                let s = p.offset(off);
-                let a0 = _mm256_loadu_ps(s);
-                let a1 = _mm256_loadu_ps(s.add(8));
-                let a2 = _mm256_loadu_ps(s.add(16));
-                for (r, acc) in acc.iter_mut().enumerate() {
-                    let b = _mm256_broadcast_ss(&*wk.add(r));
-                    acc[0] = _mm256_fmadd_ps(a0, b, acc[0]);
-                    acc[1] = _mm256_fmadd_ps(a1, b, acc[1]);
-                    acc[2] = _mm256_fmadd_ps(a2, b, acc[2]);
-                }
-                wk = wk.add(o);
-            }
-            for (r, acc) in acc.iter().enumerate() {
-                let d = dst.add((quad * Q + r) * ls + half * H);
-                _mm256_storeu_ps(d, acc[0]);
-                _mm256_storeu_ps(d.add(8), acc[1]);
-                _mm256_storeu_ps(d.add(16), acc[2]);
-            }
-        }
-    }
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn tile_avx2(_: *const f32, _: &[isize], _: *const f32, _: usize, _: *mut f32, _: usize) {
-    unreachable!("direct conv tile_avx2 without x86-64");
 }
 
 #[cfg(test)]
@@ -577,9 +414,7 @@ mod tests {
         for (k, (xs, ws)) in CASES.into_iter().enumerate() {
             let g = Conv2dGeom::new(&xs, &ws, 2, 1);
             if !g.direct() {
-                eprintln!(
-                    "case {k}: no AVX2 here (or ETHER_CONV_DIRECT=0); im2col path tested instead"
-                );
+                eprintln!("case {k}: no AVX-512 here (or ETHER_CONV_DIRECT=0); im2col path tested instead");
             }
             let x = rnd(xs.iter().product(), 10 + k as u64);
             let w = rnd(ws.iter().product(), 20 + k as u64);
@@ -633,15 +468,10 @@ mod tests {
             }
         }
         // The encoder's first conv: one 56×56 image per group; its third:
+        // nine 14×14 images (each 32 KiB of planes and 16 KiB of outputs).
         let g1 = Conv2dGeom::new(&[32, 12, 56, 56], &[32, 12, 3, 3], 2, 1);
         assert_eq!(g1.dgroup(), 1);
-        // nine 14×14 images (each 32 KiB of planes and 16 KiB of outputs)
-        // under AVX-512's 448 KiB, four under AVX2's 224 KiB.
         let g3 = Conv2dGeom::new(&[1280, 32, 14, 14], &[64, 32, 3, 3], 2, 1);
-        let want = match crate::sgemm::isa() {
-            Some(crate::sgemm::Isa::Avx512) => 9,
-            _ => 4,
-        };
-        assert_eq!(g3.dgroup(), want);
+        assert_eq!(g3.dgroup(), 9);
     }
 }
