@@ -800,6 +800,9 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
             state.metrics_bytes = std::fs::metadata(dir.join("metrics.jsonl"))
                 .map(|m| m.len())
                 .unwrap_or(0);
+            // The curve so far, so that a long run's folder shows it before
+            // the end (and after a kill, from its last checkpoint).
+            write_plot(dir, cfg.agent)?;
             save_checkpoint(
                 dir,
                 &learner,
@@ -850,7 +853,9 @@ fn progress(
 }
 
 /// The learning curve (training and greedy success ratios against
-/// observations) from `metrics.jsonl`, as `learning_curve.svg`.
+/// observations) from `metrics.jsonl`, as `learning_curve.svg`: at every
+/// checkpoint and at the end. It goes to a temporary file that is then
+/// renamed, so a viewer never reads half a plot.
 fn write_plot(dir: &Path, agent: AgentKind) -> Result<()> {
     let text = std::fs::read_to_string(dir.join("metrics.jsonl"))?;
     let (mut train, mut eval) = (Vec::new(), Vec::new());
@@ -883,7 +888,12 @@ fn write_plot(dir: &Path, agent: AgentKind) -> Result<()> {
             },
         ],
     );
-    std::fs::write(dir.join("learning_curve.svg"), svg)?;
+    let (tmp, path) = (
+        dir.join("learning_curve.svg.tmp"),
+        dir.join("learning_curve.svg"),
+    );
+    std::fs::write(&tmp, svg).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, &path).with_context(|| format!("cannot write {}", path.display()))?;
     Ok(())
 }
 

@@ -120,6 +120,13 @@ pub fn kill_after_first_checkpoint_and_resume(
     child.kill().expect("kill");
     let finished = child.wait().expect("wait").success();
     eprintln!("{agent}: SIGKILL {delay_ms} ms after the first checkpoint; finished before the kill: {finished}");
+    // The curve so far is written (whole) before each checkpoint.
+    let svg = std::fs::read_to_string(out.join("learning_curve.svg"))
+        .expect("learning_curve.svg written before the first checkpoint");
+    assert!(
+        svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"),
+        "{agent}: learning_curve.svg is not a whole SVG: {svg}"
+    );
     if !finished {
         let o = resume_train(out, &[]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
