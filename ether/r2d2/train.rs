@@ -857,10 +857,13 @@ fn progress(
 /// checkpoint and at the end. It goes to a temporary file that is then
 /// renamed, so a viewer never reads half a plot.
 fn write_plot(dir: &Path, agent: AgentKind) -> Result<()> {
-    let text = std::fs::read_to_string(dir.join("metrics.jsonl"))?;
+    let mp = dir.join("metrics.jsonl");
+    let text =
+        std::fs::read_to_string(&mp).with_context(|| format!("cannot read {}", mp.display()))?;
     let (mut train, mut eval) = (Vec::new(), Vec::new());
-    for line in text.lines() {
-        let v: serde_json::Value = serde_json::from_str(line)?;
+    for (i, line) in text.lines().enumerate() {
+        let v: serde_json::Value = serde_json::from_str(line)
+            .with_context(|| format!("{} line {}: not JSON", mp.display(), i + 1))?;
         let step = v["step"].as_f64().unwrap_or(0.0);
         if let Some(s) = v["train/success_ratio"].as_f64() {
             train.push((step, s));
