@@ -854,8 +854,8 @@ fn progress(
 
 /// The learning curve (training and greedy success ratios against
 /// observations) from `metrics.jsonl`, as `learning_curve.svg`: at every
-/// checkpoint and at the end. It goes to a temporary file that is then
-/// renamed, so a viewer never reads half a plot.
+/// checkpoint and at the end, through [`write_atomic`], so a viewer never
+/// reads half a plot.
 fn write_plot(dir: &Path, agent: AgentKind) -> Result<()> {
     let mp = dir.join("metrics.jsonl");
     let text =
@@ -891,13 +891,7 @@ fn write_plot(dir: &Path, agent: AgentKind) -> Result<()> {
             },
         ],
     );
-    let (tmp, path) = (
-        dir.join("learning_curve.svg.tmp"),
-        dir.join("learning_curve.svg"),
-    );
-    std::fs::write(&tmp, svg).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, &path).with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(())
+    write_atomic(&dir.join("learning_curve.svg"), svg.as_bytes())
 }
 
 #[cfg(test)]
