@@ -269,8 +269,8 @@ impl Learner {
     pub fn new(net: AgentNet, online: Params, cfg: &R2d2Config) -> Self {
         let adam = Adam::new(AdamConfig {
             lr: cfg.learning_rate as f32,
-            beta1: cfg.adam_beta1 as f32,
-            beta2: cfg.adam_beta2 as f32,
+            beta1: cfg.adam_beta1,
+            beta2: cfg.adam_beta2,
             eps: cfg.adam_eps as f32,
         });
         Self {

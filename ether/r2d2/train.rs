@@ -693,8 +693,10 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
         }
 
         // Learning cycle.
+        // Episodes past the cycle's 16 that ended on the same step count
+        // towards the next cycle (one cycle per loop iteration).
         if since_cycle >= r.episodes_per_cycle {
-            since_cycle = 0;
+            since_cycle -= r.episodes_per_cycle;
             let warm = state.observations as usize > r.min_replay_obs && stored > r.min_replay_obs;
             if warm && !replay.is_empty() {
                 let t0 = Instant::now();

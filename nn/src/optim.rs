@@ -18,22 +18,24 @@ use tensor::par::{CHUNK, ELEMENTWISE_MIN};
 pub struct AdamConfig {
     /// Learning rate.
     pub lr: f32,
-    /// Decay of the first-moment estimate (β₁).
+    /// Decay of the first-moment estimate (β₁), kept in f64 like PyTorch's
+    /// Python float, so that 1 − β₁ is formed before the cast to f32.
     #[serde(default = "default_beta1")]
-    pub beta1: f32,
-    /// Decay of the second-moment estimate (β₂).
+    pub beta1: f64,
+    /// Decay of the second-moment estimate (β₂); f64 for the same reason:
+    /// `1.0 - 0.999f32` is 9.99987e-4, 1.3e-5 below PyTorch's `(float)(1 - 0.999)`.
     #[serde(default = "default_beta2")]
-    pub beta2: f32,
+    pub beta2: f64,
     /// Added to √v̂ (after the square root, as PyTorch does); 1e-12 and 1e-16
     /// are the reference values, so it must not be absorbed into v.
     #[serde(default = "default_eps")]
     pub eps: f32,
 }
 
-fn default_beta1() -> f32 {
+fn default_beta1() -> f64 {
     0.9
 }
-fn default_beta2() -> f32 {
+fn default_beta2() -> f64 {
     0.999
 }
 fn default_eps() -> f32 {
@@ -154,13 +156,13 @@ impl Adam {
             // Bias corrections in f64: 1 − β₂ᵗ is ~1e-3 at t = 1 and loses
             // digits in f32 exactly when it matters most.
             let t = st.step as i32;
-            let bc1 = 1.0 - (c.beta1 as f64).powi(t);
-            let bc2_sqrt = (1.0 - (c.beta2 as f64).powi(t)).sqrt();
+            let bc1 = 1.0 - c.beta1.powi(t);
+            let bc2_sqrt = (1.0 - c.beta2.powi(t)).sqrt();
             let step_size = (c.lr as f64 / bc1) as f32;
             let inv_bc2_sqrt = (1.0 / bc2_sqrt) as f32;
             let theta = params.get_mut(id).data_mut();
             // Each element on its own: any split gives the same bits.
-            let k = [c.beta1, c.beta2, c.eps, step_size, inv_bc2_sqrt];
+            let k = AdamFactors::new(&c, step_size, inv_bc2_sqrt);
             if theta.len() >= ELEMENTWISE_MIN {
                 theta
                     .par_chunks_mut(CHUNK)
@@ -175,12 +177,47 @@ impl Adam {
     }
 }
 
-/// One piece of an Adam step: `k` = (β₁, β₂, eps, step size, 1/√(1 − β₂ᵗ)).
-fn adam_piece(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: [f32; 5]) {
-    let [b1, b2, eps, step_size, inv_bc2_sqrt] = k;
+/// The per-element factors of one Adam step, each formed in f64 and then
+/// cast to f32 once, as PyTorch casts its Python-float scalars.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct AdamFactors {
+    b1: f32,
+    one_minus_b1: f32,
+    b2: f32,
+    one_minus_b2: f32,
+    eps: f32,
+    step_size: f32,
+    inv_bc2_sqrt: f32,
+}
+
+impl AdamFactors {
+    fn new(c: &AdamConfig, step_size: f32, inv_bc2_sqrt: f32) -> Self {
+        Self {
+            b1: c.beta1 as f32,
+            one_minus_b1: (1.0 - c.beta1) as f32,
+            b2: c.beta2 as f32,
+            one_minus_b2: (1.0 - c.beta2) as f32,
+            eps: c.eps,
+            step_size,
+            inv_bc2_sqrt,
+        }
+    }
+}
+
+/// One piece of an Adam step with the factors `k`.
+fn adam_piece(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: AdamFactors) {
+    let AdamFactors {
+        b1,
+        one_minus_b1,
+        b2,
+        one_minus_b2,
+        eps,
+        step_size,
+        inv_bc2_sqrt,
+    } = k;
     for (((p, &gi), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-        *m = b1 * *m + (1.0 - b1) * gi;
-        *v = b2 * *v + (1.0 - b2) * gi * gi;
+        *m = b1 * *m + one_minus_b1 * gi;
+        *v = b2 * *v + one_minus_b2 * gi * gi;
         let denom = v.sqrt() * inv_bc2_sqrt + eps;
         *p -= step_size * *m / denom;
     }
@@ -268,6 +305,29 @@ mod tests {
         assert_eq!(c, AdamConfig::new(1e-3).with_eps(1e-16));
     }
 
+    /// The moment factors are PyTorch's: `1 − β` formed in f64 from the
+    /// decimal β and then cast (0.001f32 for β₂ = 0.999), not `1 − 0.999f32`
+    /// (9.99987e-4), which stores a second moment 1.3e-5 low in relative terms.
+    #[test]
+    fn moment_factors_are_formed_in_f64_then_cast() {
+        let mut p = Params::new();
+        let w = p.add("w", Tensor::from_vec(&[2], vec![0.0, 0.0]));
+        let gv = [3.0f32, -0.5];
+        let mut g = Gradients::default();
+        g.params.insert(w, Tensor::from_vec(&[2], gv.to_vec()));
+        let mut opt = Adam::new(AdamConfig::new(1e-3));
+        opt.step(&mut p, &g);
+        let st = opt.state(w).unwrap();
+        for (i, &gi) in gv.iter().enumerate() {
+            // Hand-computed: (1 − 0.9) = 0.1 and (1 − 0.999) = 0.001 in f64.
+            assert_eq!(st.m[i], 0.1f32 * gi, "m[{i}]");
+            assert_eq!(st.v[i], 0.001f32 * gi * gi, "v[{i}]");
+            let f32_way = (1.0f32 - 0.999f32) * gi * gi;
+            assert_ne!(st.v[i], f32_way, "v[{i}] is the f32 1 − β₂");
+        }
+        assert!(((1.0f32 - 0.999f32) / 0.001 - 1.0).abs() > 1e-5);
+    }
+
     #[test]
     fn first_step_moves_by_lr_times_sign() {
         // At t = 1, m̂ = g and √v̂ = |g|, so every coordinate moves by lr·sign(g)
@@ -325,13 +385,15 @@ mod tests {
         let coef = (0.5 / (norm + 1e-6)) as f32;
         let (mut want, mut m, mut v) = (w0.clone(), vec![0f32; n], vec![0f32; n]);
         for t in 1..=2 {
-            let bc1 = 1.0 - (cfg.beta1 as f64).powi(t);
+            let bc1 = 1.0 - cfg.beta1.powi(t);
             let step_size = (cfg.lr as f64 / bc1) as f32;
-            let inv = (1.0 / (1.0 - (cfg.beta2 as f64).powi(t)).sqrt()) as f32;
+            let inv = (1.0 / (1.0 - cfg.beta2.powi(t)).sqrt()) as f32;
+            let (b1, b2) = (cfg.beta1 as f32, cfg.beta2 as f32);
+            let (c1, c2) = ((1.0 - cfg.beta1) as f32, (1.0 - cfg.beta2) as f32);
             for i in 0..n {
                 let gi = g0[i] * coef;
-                m[i] = cfg.beta1 * m[i] + (1.0 - cfg.beta1) * gi;
-                v[i] = cfg.beta2 * v[i] + (1.0 - cfg.beta2) * gi * gi;
+                m[i] = b1 * m[i] + c1 * gi;
+                v[i] = b2 * v[i] + c2 * gi * gi;
                 want[i] -= step_size * m[i] / (v[i].sqrt() * inv + cfg.eps);
             }
         }

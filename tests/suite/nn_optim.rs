@@ -25,7 +25,7 @@ struct RefAdam {
 impl RefAdam {
     fn step(&mut self, theta: &mut [f64], g: &[f32], c: &AdamConfig) {
         self.t += 1;
-        let (b1, b2) = (c.beta1 as f64, c.beta2 as f64);
+        let (b1, b2) = (c.beta1, c.beta2);
         for i in 0..theta.len() {
             let gi = g[i] as f64;
             self.m[i] = b1 * self.m[i] + (1.0 - b1) * gi;
