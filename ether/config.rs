@@ -165,6 +165,9 @@ pub struct LogConfig {
     pub eval_episodes: usize,
     /// Observations between checkpoints (0 = only at the end).
     pub checkpoint_every_obs: u64,
+    /// Minutes of wall clock between checkpoints as well (0 = off): whichever
+    /// of the two comes first, so a killed run loses at most this much [O].
+    pub checkpoint_every_min: f64,
     /// Write a TensorBoard event file.
     pub tensorboard: bool,
 }
@@ -261,6 +264,7 @@ impl Default for LogConfig {
             eval_every_obs: 50_000,
             eval_episodes: 256,
             checkpoint_every_obs: 50_000,
+            checkpoint_every_min: 15.0,
             tensorboard: true,
         }
     }
@@ -454,6 +458,10 @@ impl Config {
             (
                 self.log.eval_episodes > 0,
                 "log.eval_episodes must be > 0".into(),
+            ),
+            (
+                self.log.checkpoint_every_min.is_finite() && self.log.checkpoint_every_min >= 0.0,
+                "log.checkpoint_every_min must be a number of minutes >= 0 (0 = off)".into(),
             ),
         ];
         for (ok, msg) in checks {

@@ -687,6 +687,16 @@ impl Hindsight {
         log.record("time/sup_seconds", self.sup_seconds);
     }
 
+    /// Whether [`Self::after_step`] from `before` to `after` transitions
+    /// will run (supervised training, an RG round).
+    pub fn due(&self, before: u64, after: u64) -> (bool, bool) {
+        let crossed = |p: u64| p > 0 && after / p > before / p;
+        let sup_due = crossed(self.cfg.sup_period) && self.dsup.len() >= self.cfg.sup_min_pairs;
+        let rg_due =
+            self.drg.as_ref().is_some_and(|d| d.len() == d.capacity) && crossed(self.cfg.rg_period);
+        (sup_due, rg_due)
+    }
+
     /// AFTER_TRANSITION hooks, once per loop iteration that took the env
     /// transition count from `before` to `after`: supervised training when
     /// a multiple of `sup_period` was crossed, RG training when D_RG is
@@ -702,10 +712,7 @@ impl Hindsight {
         online: &mut Params,
         log: &mut Logger,
     ) -> Result<()> {
-        let crossed = |p: u64| p > 0 && after / p > before / p;
-        let sup_due = crossed(self.cfg.sup_period) && self.dsup.len() >= self.cfg.sup_min_pairs;
-        let rg_due =
-            self.drg.as_ref().is_some_and(|d| d.len() == d.capacity) && crossed(self.cfg.rg_period);
+        let (sup_due, rg_due) = self.due(before, after);
         if !sup_due && !rg_due {
             return Ok(());
         }

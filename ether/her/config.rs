@@ -92,6 +92,14 @@ pub enum Preset {
 }
 
 impl Preset {
+    /// The `--preset` value naming this preset.
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Paper => "paper",
+            Preset::Repro => "repro",
+        }
+    }
+
     /// Parse a `--preset` value.
     ///
     /// # Errors

@@ -32,8 +32,10 @@ use super::epsilon::epsilon;
 use super::feedback::feedbacks;
 use super::learner::Learner;
 use super::network::{distinct_goals, AgentNet, GOAL_LEN, N_ACTIONS};
+use super::progress::Progress;
 use super::replay::{Replay, SequenceDeque, Transition};
 use super::snapshot::{read_snapshot, write_snapshot};
+use super::summary::{RunFacts, WallTimes};
 use crate::config::Config;
 use crate::env::vec_env::{stream_seed, VecEnv};
 use crate::env::wrappers::{Outcome, PaperConfig};
@@ -72,6 +74,9 @@ pub struct TrainArgs {
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Override a config key, e.g. `--set r2d2.batch_size=32` (repeatable).
+    /// With `--resume`, only `budget_obs` and `log.*` keys (to extend a run,
+    /// or change how often it checkpoints), which are written back to the
+    /// run's config.toml.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
     /// Master seed (overrides the config's `seed`).
@@ -84,7 +89,7 @@ pub struct TrainArgs {
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Continue the run in this folder from its last checkpoint.
-    #[arg(long, conflicts_with_all = ["config", "sets", "seed", "out"])]
+    #[arg(long, conflicts_with_all = ["config", "seed", "out"])]
     pub resume: Option<PathBuf>,
     /// No progress line on stderr.
     #[arg(long)]
@@ -112,6 +117,7 @@ impl TrainArgs {
 
 /// Counters and RNG positions saved with each checkpoint.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
 struct RunState {
     observations: u64,
     episodes: u64,
@@ -134,6 +140,27 @@ struct RunState {
     /// Env steps in `actions.bin` and bytes of `metrics.jsonl` at the checkpoint.
     action_steps: u64,
     metrics_bytes: u64,
+    /// `config=F` and the `--set` pairs the run was created with (for
+    /// summary.json; absent from checkpoints of older binaries).
+    overrides: Vec<String>,
+    /// Wall-clock seconds by phase, summed over the run's processes up to
+    /// the checkpoint.
+    wall: WallTimes,
+}
+
+/// Keys that `--resume --set` may change: the budget and logging, never the
+/// algorithm.
+fn resumable_key(key: &str) -> bool {
+    key == "budget_obs" || key.starts_with("log.")
+}
+
+/// Why the loop writes a checkpoint now.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum CheckpointWhy {
+    Observations,
+    Minutes,
+    Signal(&'static str),
+    End,
 }
 
 /// Success / wrong-pickup / timeout counts and lengths of a block of episodes.
@@ -390,7 +417,17 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let preset = Preset::parse(&args.preset)?;
     if let Some(dir) = &args.resume {
         let cp = dir.join("config.toml");
-        let mut cfg = Config::load(Some(&cp), &[])
+        if let Some(bad) = args.sets.iter().find(|kv| {
+            let key = kv.split_once('=').map_or(kv.as_str(), |(k, _)| k).trim();
+            !resumable_key(key)
+        }) {
+            bail!(
+                "--resume with --set {bad}: only budget_obs and log.* keys may change when a \
+                 run is resumed (any other key would change the algorithm mid-run); start a \
+                 new run with --out for that"
+            );
+        }
+        let mut cfg = Config::load(Some(&cp), &args.sets)
             .with_context(|| format!("--resume: cannot use {}", cp.display()))?;
         if given.is_some_and(|a| a != cfg.agent) {
             bail!(
@@ -402,12 +439,23 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         }
         if let Some(b) = args.budget {
             cfg.budget_obs = b;
-            cfg.validate()?;
         }
-        if let Some(w) = commit_mismatch(&std::fs::read_to_string(&cp).unwrap_or_default()) {
+        cfg.validate()?;
+        let text = std::fs::read_to_string(&cp).unwrap_or_default();
+        if let Some(w) = commit_mismatch(&text) {
             eprintln!("warning: {w}");
         }
-        return train(&cfg, dir, true, args.quiet);
+        if args.budget.is_some() || !args.sets.is_empty() {
+            // Written back, so that a later plain `--resume` keeps the new
+            // budget; the first line still names the commit that made the run.
+            let first = text
+                .lines()
+                .next()
+                .filter(|l| l.starts_with("# git commit"));
+            let head = first.map_or_else(|| format!("# git commit {}", git_commit()), String::from);
+            write_atomic(&cp, format!("{head}\n{}", cfg.to_toml()).as_bytes())?;
+        }
+        return train(&cfg, dir, true, args.quiet, &[]);
     }
     let pre = preset_sets(agent, preset, args.n_neg)?;
     let mut cfg = Config::load_with_preset(&pre, args.config.as_deref(), &args.sets)?;
@@ -446,14 +494,33 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let text = format!("# git commit {}\n{}", git_commit(), cfg.to_toml());
     std::fs::write(out.join("config.toml"), text)
         .with_context(|| format!("cannot write {}", out.join("config.toml").display()))?;
-    train(&cfg, &out, false, args.quiet)
+    let mut overrides: Vec<String> = args
+        .config
+        .iter()
+        .map(|c| format!("config={}", c.display()))
+        .collect();
+    overrides.extend(args.sets.iter().cloned());
+    train(&cfg, &out, false, args.quiet, &overrides)
 }
 
-/// The actor loop of spec §7.1 for `cfg.agent`, writing into `dir`.
+/// The actor loop of spec §7.1 for `cfg.agent`, writing into `dir`;
+/// `overrides` (`config=F` and `--set` pairs) go into summary.json.
+///
+/// Checkpoints every `log.checkpoint_every_obs` observations or
+/// `log.checkpoint_every_min` minutes, whichever comes first, and at the end.
+/// SIGINT or SIGTERM stops the loop at the end of its current step with a
+/// checkpoint (a second signal exits at once, see [`crate::signals`]).
 ///
 /// # Errors
 /// A corrupt checkpoint on resume, or an I/O failure.
-pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> {
+pub fn train(
+    cfg: &Config,
+    dir: &Path,
+    resume: bool,
+    quiet: bool,
+    overrides: &[String],
+) -> Result<()> {
+    crate::signals::install();
     let r = &cfg.r2d2;
     let n = cfg.env.num_actors;
     let pcfg = paper_config(cfg);
@@ -479,6 +546,7 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
         replay_rng: rng_state(&ChaCha8Rng::seed_from_u64(stream_seed(
             cfg.seed, "replay", 0,
         ))),
+        overrides: overrides.to_vec(),
         ..RunState::default()
     };
     if resume {
@@ -575,8 +643,17 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
     let (mut phase_sum, mut phase_n) = ([0.0f64; 9], 0usize);
     let start = Instant::now();
     let start_obs = state.observations;
-    let mut last_print = Instant::now();
     let mut last_success = f64::NAN;
+    let mut shown = Progress::new(quiet, cfg.budget_obs, state.observations);
+    if !quiet {
+        shown.say(&preamble(cfg, dir, resume, state.observations));
+    }
+    // Wall time up to the last checkpoint (earlier processes included), and
+    // this process's learner seconds since that checkpoint.
+    let wall_base = state.wall.clone();
+    let mut learner_secs = 0.0f64;
+    let mut last_checkpoint = Instant::now();
+    let mut stopped_by = None;
 
     while state.observations < cfg.budget_obs {
         // Q ← online net (BN train mode) on the current observations.
@@ -681,6 +758,12 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
         // (once per loop iteration, on the env transition count).
         if let Some(hs) = &mut her {
             let before = state.observations - n as u64;
+            let long = match hs.due(before, state.observations) {
+                (_, true) => Some("referential-game round (minutes at paper sizes)"),
+                (true, false) => Some("supervised instruction-generator training"),
+                _ => None,
+            };
+            shown.phase(long);
             hs.after_step(before, state.observations, &mut learner.online, &mut log)?;
         }
         h = h2;
@@ -712,7 +795,9 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
                     phase_n += 1;
                 }
                 cache.map.clear();
-                update_secs += t0.elapsed().as_secs_f64();
+                let dt = t0.elapsed().as_secs_f64();
+                update_secs += dt;
+                learner_secs += dt;
             }
         }
 
@@ -760,18 +845,12 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
             update_secs = 0.0;
         }
 
-        // Progress after every block, and at least every 10 s.
-        if !quiet && (block_done || last_print.elapsed().as_secs() >= 10) {
-            progress(
-                &state,
-                cfg.budget_obs,
-                learner.updates,
-                last_success,
-                start,
-                start_obs,
-            );
-            last_print = Instant::now();
-        }
+        shown.update(
+            state.observations,
+            learner.updates,
+            last_success,
+            block_done,
+        );
         let end = state.observations >= cfg.budget_obs;
         if (cfg.log.eval_every_obs > 0 && state.observations >= state.next_eval_obs) || end {
             let b = evaluate(
@@ -787,10 +866,29 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
             log.dump(state.observations)?;
             log.flush()?;
         }
-        if (cfg.log.checkpoint_every_obs > 0 && state.observations >= state.next_checkpoint_obs)
-            || end
+        let why = if end {
+            Some(CheckpointWhy::End)
+        } else if cfg.log.checkpoint_every_obs > 0
+            && state.observations >= state.next_checkpoint_obs
         {
-            state.next_checkpoint_obs += cfg.log.checkpoint_every_obs.max(1);
+            Some(CheckpointWhy::Observations)
+        } else if let Some(sig) = crate::signals::stop_requested() {
+            Some(CheckpointWhy::Signal(sig))
+        } else if cfg.log.checkpoint_every_min > 0.0
+            && last_checkpoint.elapsed().as_secs_f64() >= cfg.log.checkpoint_every_min * 60.0
+        {
+            Some(CheckpointWhy::Minutes)
+        } else {
+            None
+        };
+        if let Some(why) = why {
+            // Only the observation schedule moves its own mark: a checkpoint
+            // by the clock or a signal changes nothing the run computes.
+            while cfg.log.checkpoint_every_obs > 0
+                && state.observations >= state.next_checkpoint_obs
+            {
+                state.next_checkpoint_obs += cfg.log.checkpoint_every_obs;
+            }
             state.updates = learner.updates;
             state.checkpoints += 1;
             state.act_rng = rng_state(&act_rng);
@@ -802,6 +900,15 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
             state.metrics_bytes = std::fs::metadata(dir.join("metrics.jsonl"))
                 .map(|m| m.len())
                 .unwrap_or(0);
+            let (sup, rg) = her
+                .as_ref()
+                .map_or((0.0, 0.0), |hs| (hs.sup_seconds, hs.rg_seconds));
+            state.wall = WallTimes {
+                total: wall_base.total + start.elapsed().as_secs_f64(),
+                learner: wall_base.learner + learner_secs,
+                supervised: wall_base.supervised + sup,
+                rg: wall_base.rg + rg,
+            };
             // The curve so far, so that a long run's folder shows it before
             // the end (and after a kill, from its last checkpoint).
             write_plot(dir, cfg.agent)?;
@@ -813,45 +920,124 @@ pub fn train(cfg: &Config, dir: &Path, resume: bool, quiet: bool) -> Result<()> 
                 &action_log,
                 her.as_ref(),
             )?;
+            super::summary::write(dir, &run_facts(cfg, &state))?;
+            last_checkpoint = Instant::now();
+            if let CheckpointWhy::Signal(sig) = why {
+                stopped_by = Some(sig);
+                break;
+            }
         }
     }
     log.flush()?;
     write_plot(dir, cfg.agent)?;
-    if !quiet {
+    shown.finish();
+    if let Some(sig) = stopped_by {
+        // One line, also with --quiet: where the run stopped and how to go on.
         eprintln!(
-            "done: {} observations, {} updates; run folder {}",
+            "{sig}: stopped at {} of {} observations with a checkpoint; continue with: {}",
+            state.observations,
+            cfg.budget_obs,
+            resume_command(dir)
+        );
+    } else if !quiet {
+        let greedy = last_eval_success(dir).map_or_else(String::new, |(s, at)| {
+            format!("final greedy success {s:.3} (at {at} observations); ")
+        });
+        eprintln!(
+            "done: {} observations, {} updates in {}; {greedy}run folder {}",
             state.observations,
             learner.updates,
+            super::progress::human(state.wall.total),
             dir.display()
         );
     }
     Ok(())
 }
 
-/// One progress line on stderr: observations, updates, the last block's
-/// success ratio, observations per second since (re)start, ETA.
-fn progress(
-    state: &RunState,
-    budget: u64,
-    updates: u64,
-    success: f64,
-    start: Instant,
-    start_obs: u64,
-) {
-    let secs = start.elapsed().as_secs_f64().max(1e-9);
-    let sps = (state.observations - start_obs) as f64 / secs;
-    let left = budget.saturating_sub(state.observations) as f64 / sps.max(1e-9);
-    // NaN until a 256-episode block has finished since this (re)start
-    let success = if success.is_nan() {
-        "- (no block finished since start)".to_string()
-    } else {
-        format!("{success:.3} (last block)")
-    };
-    eprintln!(
-        "obs {}/{budget} | updates {updates} | success {success} | {sps:.0} obs/s | ETA {:.0} min",
-        state.observations,
-        left / 60.0
+/// `<this binary> train --resume DIR`, as the user can paste it.
+fn resume_command(dir: &Path) -> String {
+    let exe = std::env::args().next().unwrap_or_else(|| "ether".into());
+    format!("{exe} train --resume {}", dir.display())
+}
+
+/// What the run is about to do, before it starts.
+fn preamble(cfg: &Config, dir: &Path, resume: bool, obs: u64) -> String {
+    let what = format!(
+        "{} ({} preset), seed {}",
+        cfg.agent.name(),
+        cfg.preset.name(),
+        cfg.seed
     );
+    let start = if resume {
+        format!("resuming {what} at {obs} observations in {}", dir.display())
+    } else {
+        format!("training {what} into {}", dir.display())
+    };
+    let mut every = Vec::new();
+    if cfg.log.checkpoint_every_obs > 0 {
+        every.push(format!("{} observations", cfg.log.checkpoint_every_obs));
+    }
+    if cfg.log.checkpoint_every_min > 0.0 {
+        every.push(format!("{} min", cfg.log.checkpoint_every_min));
+    }
+    let every = if every.is_empty() {
+        "at the end".to_string()
+    } else {
+        format!("every {}, whichever comes first", every.join(" or "))
+    };
+    let cost = if cfg.budget_obs >= 20_000 {
+        match cfg.agent {
+            AgentKind::R2d2 => "a long job: R2D2 has taken 3.5-11 h per 200 000 observations on 2 cores",
+            _ => "a long job: the hindsight agents have taken several times R2D2's 3.5-11 h per 200 000 observations on 2 cores",
+        }
+    } else {
+        "a short run"
+    };
+    format!(
+        "ether: {start}\n  budget {} observations; {cost}; the ETA below is measured on this machine once learning starts\n  \
+         checkpoints {every}, and on Ctrl-C / SIGTERM (a second one exits at once)\n  \
+         continue an interrupted run with: {}\n  \
+         to see something in a minute instead: ether train --agent r2d2 --config configs/smoke.toml --out /tmp/smoke",
+        cfg.budget_obs,
+        resume_command(dir)
+    )
+}
+
+/// The last greedy evaluation's success ratio and its step, from metrics.jsonl.
+fn last_eval_success(dir: &Path) -> Option<(f64, u64)> {
+    let text = std::fs::read_to_string(dir.join("metrics.jsonl")).ok()?;
+    text.lines().rev().find_map(|l| {
+        let v: serde_json::Value = serde_json::from_str(l).ok()?;
+        Some((
+            v.get("eval/success_ratio")?.as_f64()?,
+            v.get("step")?.as_u64()?,
+        ))
+    })
+}
+
+/// The summary's facts from the config and the state at a checkpoint.
+fn run_facts<'a>(cfg: &'a Config, state: &'a RunState) -> RunFacts<'a> {
+    RunFacts {
+        agent: cfg.agent.name(),
+        preset: cfg.preset.name(),
+        n_neg: (cfg.agent == AgentKind::HigherPlusPlus).then_some(cfg.her.n_neg),
+        seed: cfg.seed,
+        overrides: &state.overrides,
+        commit: git_commit(),
+        kernels: kernels_line(),
+        budget_obs: cfg.budget_obs,
+        observations: state.observations,
+        updates: state.updates,
+        episodes: state.episodes,
+        block_episodes: cfg.log.block_episodes,
+        eval_episodes: cfg.log.eval_episodes,
+        wall: &state.wall,
+    }
+}
+
+/// The kernels this process runs, in one line.
+fn kernels_line() -> String {
+    format!("gemm {:?}", tensor::sgemm::isa())
 }
 
 /// The learning curve (training and greedy success ratios against

@@ -39,3 +39,4 @@ mod rg_cli;
 mod rg_game;
 mod rg_models;
 mod train_cli;
+mod train_stop;

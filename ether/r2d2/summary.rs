@@ -1,0 +1,278 @@
+//! `summary.json`: one file per run folder that says what the run is and
+//! where it stands, for `ether report`, `ether sweep` and a person.
+//!
+//! [`write`] is called by the training loop after every checkpoint and at the
+//! end (`"finished": true` once the budget is reached). What the loop knows
+//! (identity, counters, wall time by phase) comes in [`RunFacts`]; the
+//! learning figures are read back from the folder's `metrics.jsonl`, so the
+//! summary never disagrees with the curve: the last complete training block,
+//! the last greedy evaluation, and for the hindsight agents the relabelling
+//! figures over all blocks and the last RG validation pass.
+
+use crate::run_folder::write_atomic;
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+use std::path::Path;
+
+/// Wall-clock seconds by phase, summed over every process of the run
+/// (resumes included). `acting` is everything that is not one of the three
+/// training phases: acting, env steps, greedy evaluations, logging and
+/// checkpoints.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct WallTimes {
+    pub total: f64,
+    pub learner: f64,
+    pub supervised: f64,
+    pub rg: f64,
+}
+
+impl WallTimes {
+    /// Everything outside the learner, supervised and RG phases.
+    pub fn acting(&self) -> f64 {
+        (self.total - self.learner - self.supervised - self.rg).max(0.0)
+    }
+}
+
+/// What the training loop knows about a run when it writes the summary.
+pub struct RunFacts<'a> {
+    pub agent: &'a str,
+    pub preset: &'a str,
+    /// HIGhER++'s n (None for the other agents).
+    pub n_neg: Option<usize>,
+    pub seed: u64,
+    /// `--config F` (as `config=F`) and the `--set` pairs, as given.
+    pub overrides: &'a [String],
+    pub commit: &'a str,
+    pub kernels: String,
+    pub budget_obs: u64,
+    pub observations: u64,
+    pub updates: u64,
+    pub episodes: u64,
+    pub block_episodes: usize,
+    pub eval_episodes: usize,
+    pub wall: &'a WallTimes,
+}
+
+/// The CPU's model name from /proc/cpuinfo ("unknown" elsewhere).
+pub fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".into())
+}
+
+/// Figures read from `metrics.jsonl`.
+#[derive(Default)]
+struct Read {
+    last_block: Option<Value>,
+    last_eval: Option<Value>,
+    relabelled: Mean,
+    eligible: Mean,
+    gate_open: Mean,
+    correct: Mean,
+    rg_val: Option<(f64, Option<f64>, Option<f64>)>,
+    her_rows: usize,
+}
+
+#[derive(Default)]
+struct Mean {
+    sum: f64,
+    n: usize,
+}
+
+impl Mean {
+    fn add(&mut self, v: Option<f64>) {
+        if let Some(v) = v.filter(|v| v.is_finite()) {
+            self.sum += v;
+            self.n += 1;
+        }
+    }
+    fn get(&self) -> Option<f64> {
+        (self.n > 0).then(|| self.sum / self.n as f64)
+    }
+}
+
+fn read_metrics(path: &Path, f: &RunFacts) -> Result<Read> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
+        Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
+    };
+    let mut r = Read::default();
+    for (i, line) in text.lines().enumerate() {
+        let v: Value = serde_json::from_str(line)
+            .with_context(|| format!("{} line {}: not JSON", path.display(), i + 1))?;
+        let num = |k: &str| v.get(k).and_then(Value::as_f64);
+        let step = num("step").unwrap_or(0.0);
+        if let Some(s) = num("train/success_ratio") {
+            r.last_block = Some(json!({
+                "observations": step as u64,
+                "episodes": f.block_episodes,
+                "success": s,
+                "wrong_pickup": num("train/wrong_pickup_ratio"),
+                "timeout": num("train/timeout_ratio"),
+            }));
+            if num("her/relabelled_frac").is_some() {
+                r.her_rows += 1;
+                r.relabelled.add(num("her/relabelled_frac"));
+                r.eligible.add(num("her/eligible_frac"));
+                r.gate_open.add(num("her/gate_open"));
+                r.correct.add(num("her/relabel_correct"));
+            }
+        }
+        if let Some(s) = num("eval/success_ratio") {
+            r.last_eval = Some(json!({
+                "observations": step as u64,
+                "episodes": f.eval_episodes,
+                "success": s,
+                "wrong_pickup": num("eval/wrong_pickup_ratio"),
+                "timeout": num("eval/timeout_ratio"),
+                "mean_length": num("eval/episode_length"),
+            }));
+        }
+        if let Some(a) = num("rg_val/accuracy") {
+            r.rg_val = Some((a, num("rg_val/any_colour"), num("rg_val/any_shape")));
+        }
+    }
+    Ok(r)
+}
+
+/// The summary as JSON (schema 1; see the module doc), from the facts and
+/// the folder's `metrics.jsonl`.
+///
+/// # Errors
+/// If `metrics.jsonl` exists but cannot be read or holds a line that is not
+/// JSON (named with its line number).
+pub fn build(dir: &Path, f: &RunFacts) -> Result<Value> {
+    let r = read_metrics(&dir.join("metrics.jsonl"), f)?;
+    let hindsight = (f.agent != "r2d2").then(|| {
+        let of_eligible = match (r.relabelled.get(), r.eligible.get()) {
+            (Some(a), Some(b)) if b > 0.0 => Some(a / b),
+            _ => None,
+        };
+        json!({
+            "blocks": r.her_rows,
+            "relabelled_frac": r.relabelled.get(),
+            "eligible_frac": r.eligible.get(),
+            "relabelled_of_eligible": of_eligible,
+            "gate_open_frac": r.gate_open.get(),
+            "relabel_correct": r.correct.get(),
+            "rg_val_acc": r.rg_val.map(|v| v.0),
+            "any_colour": r.rg_val.and_then(|v| v.1),
+            "any_shape": r.rg_val.and_then(|v| v.2),
+        })
+    });
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    Ok(json!({
+        "schema": 1,
+        "name": name,
+        "agent": f.agent,
+        "preset": f.preset,
+        "n_neg": f.n_neg,
+        "seed": f.seed,
+        "overrides": f.overrides,
+        "commit": f.commit,
+        "cpu": cpu_model(),
+        "kernels": f.kernels,
+        "threads": rayon::current_num_threads(),
+        "finished": f.observations >= f.budget_obs,
+        "budget_obs": f.budget_obs,
+        "observations": f.observations,
+        "updates": f.updates,
+        "episodes": f.episodes,
+        "wall_seconds": {
+            "total": f.wall.total,
+            "learner": f.wall.learner,
+            "acting": f.wall.acting(),
+            "supervised": f.wall.supervised,
+            "rg": f.wall.rg,
+        },
+        "last_block": r.last_block,
+        "final_eval": r.last_eval,
+        "hindsight": hindsight,
+    }))
+}
+
+/// Write `summary.json` into `dir` (atomically: a reader never sees half).
+///
+/// # Errors
+/// As [`build`], or if the file cannot be written.
+pub fn write(dir: &Path, f: &RunFacts) -> Result<()> {
+    let v = build(dir, f)?;
+    let text = serde_json::to_string_pretty(&v).expect("a JSON value serialises");
+    write_atomic(&dir.join("summary.json"), format!("{text}\n").as_bytes())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn facts<'a>(agent: &'a str, wall: &'a WallTimes, obs: u64) -> RunFacts<'a> {
+        RunFacts {
+            agent,
+            preset: "paper",
+            n_neg: None,
+            seed: 3,
+            overrides: &[],
+            commit: "abc",
+            kernels: "k".into(),
+            budget_obs: 100,
+            observations: obs,
+            updates: 7,
+            episodes: 9,
+            block_episodes: 8,
+            eval_episodes: 4,
+            wall,
+        }
+    }
+
+    #[test]
+    fn reads_the_last_block_eval_and_relabelling_means() {
+        let dir = std::env::temp_dir().join(format!("ether-summary-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let rows = [
+            r#"{"step":10,"train/success_ratio":0.25,"train/wrong_pickup_ratio":0.5,"train/timeout_ratio":0.25,"her/relabelled_frac":0.2,"her/eligible_frac":0.4,"her/gate_open":0.0}"#,
+            r#"{"step":15,"rg_val/accuracy":0.5,"rg_val/any_colour":12.5,"rg_val/any_shape":0.0}"#,
+            r#"{"step":20,"train/success_ratio":0.5,"train/wrong_pickup_ratio":0.25,"train/timeout_ratio":0.25,"her/relabelled_frac":0.4,"her/eligible_frac":0.4,"her/gate_open":1.0,"her/relabel_correct":0.75}"#,
+            r#"{"step":20,"eval/success_ratio":0.75,"eval/wrong_pickup_ratio":0.0,"eval/timeout_ratio":0.25,"eval/episode_length":12.0}"#,
+        ];
+        std::fs::write(dir.join("metrics.jsonl"), rows.join("\n") + "\n").unwrap();
+        let wall = WallTimes {
+            total: 10.0,
+            learner: 4.0,
+            supervised: 1.0,
+            rg: 2.0,
+        };
+        let v = build(&dir, &facts("ether+", &wall, 100)).unwrap();
+        assert_eq!(v["finished"], true);
+        assert_eq!(v["last_block"]["observations"], 20);
+        assert_eq!(v["last_block"]["success"], 0.5);
+        assert_eq!(v["final_eval"]["success"], 0.75);
+        assert_eq!(v["final_eval"]["mean_length"], 12.0);
+        assert_eq!(v["wall_seconds"]["acting"], 3.0);
+        let h = &v["hindsight"];
+        assert!((h["relabelled_frac"].as_f64().unwrap() - 0.3).abs() < 1e-12);
+        assert!((h["relabelled_of_eligible"].as_f64().unwrap() - 0.75).abs() < 1e-12);
+        assert_eq!(h["gate_open_frac"], 0.5);
+        assert_eq!(h["relabel_correct"], 0.75);
+        assert_eq!(h["rg_val_acc"], 0.5);
+        assert_eq!(h["any_colour"], 12.5);
+        assert_eq!(h["blocks"], 2);
+        let r = build(&dir, &facts("r2d2", &wall, 99)).unwrap();
+        assert_eq!(r["finished"], false);
+        assert!(r["hindsight"].is_null());
+        std::fs::write(dir.join("metrics.jsonl"), "{\"step\":1}\nnot json\n").unwrap();
+        let e = build(&dir, &facts("r2d2", &wall, 1)).unwrap_err();
+        assert!(format!("{e:#}").contains("line 2"), "{e:#}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
