@@ -39,4 +39,5 @@ mod rg_cli;
 mod rg_game;
 mod rg_models;
 mod train_cli;
+mod train_cycles;
 mod train_stop;
