@@ -5,11 +5,26 @@
 //! checked at once. Two modes:
 //! - [`check`]: per element of every input and every trainable parameter
 //!   (a seeded random subset of at most `max_elems` elements per tensor);
-//! - [`check_directional`]: one random direction over all inputs and
-//!   parameters together (for whole modules).
+//! - [`check_directional`]: one random direction per input tensor and per
+//!   trainable parameter tensor (for whole modules: a wrong gradient of a
+//!   small tensor — a bias, a BatchNorm β, an embedding — is not diluted by
+//!   the big ones).
 //!
-//! Error measure: `|a − n| / max(1, |a|, |n|)`. The closure must be a pure
-//! function of its inputs and parameters (pass fixed noise in).
+//! Numeric derivatives are Richardson-extrapolated central differences,
+//! `(4·D(h) − D(2h)) / 3` with `D(h) = (L(x+h) − L(x−h)) / 2h`: the h²
+//! error cancels, so the step can be 1e-2 (the f32 rounding noise of
+//! the outputs, ~1e-7·|y| / h, drops 10× against h = 1e-3) while staying
+//! 2h clear of the kinks the tests keep their inputs away from.
+//!
+//! Error measure: `|a − n| / max(|a|, |n|, 1e-3 · s)`, where `s` is the
+//! largest |analytic| or |numeric| value of the tensor (per-element mode) or
+//! of all directional derivatives of the check (directional mode), so a small
+//! gradient is judged relative to its tensor, not against an absolute 1
+//! (a test may add an explicit absolute floor, [`CheckOptions::abs_floor`]). A
+//! non-finite analytic or numeric value is an error of +∞, a trainable
+//! parameter without a gradient and a check that compared nothing fail too.
+//! The closure must be a pure function of its inputs and parameters (pass
+//! fixed noise in).
 
 use crate::params::{ParamId, Params};
 use crate::tape::{Tape, Var};
@@ -17,10 +32,14 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tensor::Tensor;
 
+/// The floor of the error measure is this fraction of the tensor's largest
+/// gradient.
+pub const SCALE_FLOOR: f64 = 1e-3;
+
 /// Settings of a gradient check.
 #[derive(Clone, Debug)]
 pub struct CheckOptions {
-    /// Finite-difference step.
+    /// Finite-difference step h (the stencil reaches ±2h).
     pub eps: f32,
     /// Largest accepted relative error.
     pub tol: f64,
@@ -28,15 +47,21 @@ pub struct CheckOptions {
     pub max_elems: usize,
     /// Seed of the projection, the element subset and the direction.
     pub seed: u64,
+    /// An absolute floor of the error measure, 0 by default. A test whose
+    /// numeric slopes carry a known absolute noise (a scalar loss whose f32
+    /// rounding over the step exceeds its smallest gradients) sets it, and
+    /// says why.
+    pub abs_floor: f64,
 }
 
 impl Default for CheckOptions {
     fn default() -> Self {
         Self {
-            eps: 1e-3,
-            tol: 1e-2,
+            eps: 1e-2,
+            tol: 1e-3,
             max_elems: 64,
             seed: 0x5eed,
+            abs_floor: 0.0,
         }
     }
 }
@@ -44,7 +69,8 @@ impl Default for CheckOptions {
 /// Outcome of a check.
 #[derive(Clone, Debug)]
 pub struct CheckReport {
-    /// Worst relative error over everything checked.
+    /// Worst relative error over everything checked (+∞ if any analytic or
+    /// numeric value was not finite).
     pub max_rel_err: f64,
     /// Where the worst error was, e.g. `input 1 [17]: analytic .. numeric ..`.
     pub worst: String,
@@ -52,12 +78,37 @@ pub struct CheckReport {
     pub per_tensor: Vec<(String, f64)>,
     /// Number of scalar comparisons made.
     pub comparisons: usize,
+    /// Trainable parameters the backward gave no gradient at all.
+    pub missing: Vec<String>,
     pub tol: f64,
 }
 
 impl CheckReport {
+    fn new(tol: f64) -> Self {
+        Self {
+            max_rel_err: 0.0,
+            worst: "nothing checked".into(),
+            per_tensor: vec![],
+            comparisons: 0,
+            missing: vec![],
+            tol,
+        }
+    }
+
+    /// Every comparison below `tol` (NaN is not), at least one comparison,
+    /// and a gradient for every trainable parameter.
     pub fn passed(&self) -> bool {
-        self.max_rel_err < self.tol
+        self.max_rel_err < self.tol && self.comparisons > 0 && self.missing.is_empty()
+    }
+
+    /// Keep `e` if it is the worst so far; NaN counts as +∞.
+    fn record(&mut self, e: f64, at: impl FnOnce() -> String) {
+        let e = if e.is_nan() { f64::INFINITY } else { e };
+        self.comparisons += 1;
+        if e >= self.max_rel_err {
+            self.max_rel_err = e;
+            self.worst = at();
+        }
     }
 
     /// Print `GRADCHECK <what> <max rel err>` to stderr (collected for the
@@ -70,6 +121,15 @@ impl CheckReport {
             self.max_rel_err, self.comparisons
         );
         assert!(
+            self.comparisons > 0,
+            "gradcheck `{what}` compared nothing (no inputs, no trainable parameters)"
+        );
+        assert!(
+            self.missing.is_empty(),
+            "gradcheck `{what}` failed: no gradient for trainable parameter(s) {:?}",
+            self.missing
+        );
+        assert!(
             self.passed(),
             "gradcheck `{what}` failed: max rel err {:.3e} >= {:.1e} at {}; per tensor {:?}",
             self.max_rel_err,
@@ -80,8 +140,42 @@ impl CheckReport {
     }
 }
 
-fn rel_err(a: f64, n: f64) -> f64 {
-    (a - n).abs() / 1f64.max(a.abs()).max(n.abs())
+/// `|a − n| / max(|a|, |n|, floor)`; +∞ when either value is not finite,
+/// 0 when they are equal (including both 0).
+pub fn rel_err(a: f64, n: f64, floor: f64) -> f64 {
+    if !a.is_finite() || !n.is_finite() {
+        return f64::INFINITY;
+    }
+    let d = (a - n).abs();
+    if d == 0.0 {
+        return 0.0;
+    }
+    d / a.abs().max(n.abs()).max(floor)
+}
+
+/// The larger of two errors with NaN counted as +∞ (`f64::max` drops NaN).
+pub fn worst_of(acc: f64, e: f64) -> f64 {
+    if e.is_nan() || acc.is_nan() {
+        f64::INFINITY
+    } else {
+        acc.max(e)
+    }
+}
+
+/// Largest finite |v| over `vs` (non-finite values are caught separately).
+fn max_abs(vs: impl IntoIterator<Item = f64>) -> f64 {
+    vs.into_iter()
+        .filter(|v| v.is_finite())
+        .fold(0.0, |m, v| m.max(v.abs()))
+}
+
+/// Index and value of the first non-finite element of `g`, if any.
+fn first_non_finite(g: &Tensor) -> Option<(usize, f32)> {
+    g.data()
+        .iter()
+        .enumerate()
+        .find(|(_, v)| !v.is_finite())
+        .map(|(j, &v)| (j, v))
 }
 
 /// Evaluate `L = Σ w·y` in f64 on a fresh no-grad tape.
@@ -152,80 +246,71 @@ where
     let (w, gi, gp) = analytic(&f, params, inputs, opts.seed);
     let mut w = Some(w);
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
-    let mut rep = CheckReport {
-        max_rel_err: 0.0,
-        worst: "nothing checked".into(),
-        per_tensor: vec![],
-        comparisons: 0,
-        tol: opts.tol,
+    let mut rep = CheckReport::new(opts.tol);
+    let abs_floor = opts.abs_floor;
+    // Analytic and numeric values of one tensor's checked elements, judged
+    // together so the floor scales with the tensor.
+    let judge = |rep: &mut CheckReport, label: String, g: &Tensor, pairs: Vec<(usize, f64)>| {
+        let mut worst_t = 0.0;
+        if let Some((j, v)) = first_non_finite(g) {
+            worst_t = f64::INFINITY;
+            rep.record(f64::INFINITY, || {
+                format!("{label} [{j}]: analytic {v} (not finite)")
+            });
+        }
+        let scale =
+            max_abs(g.data().iter().map(|&v| v as f64)).max(max_abs(pairs.iter().map(|p| p.1)));
+        let floor = (SCALE_FLOOR * scale).max(abs_floor);
+        for (j, n) in pairs {
+            let a = g.data()[j] as f64;
+            let e = rel_err(a, n, floor);
+            worst_t = worst_of(worst_t, e);
+            rep.record(e, || {
+                format!("{label} [{j}]: analytic {a:.6e}, numeric {n:.6e} (floor {floor:.1e})")
+            });
+        }
+        rep.per_tensor.push((label, worst_t));
     };
-    let eps = opts.eps as f64;
-    let record =
-        |rep: &mut CheckReport, label: String, j: usize, a: f64, n: f64, worst_t: &mut f64| {
-            let e = rel_err(a, n);
-            rep.comparisons += 1;
-            *worst_t = worst_t.max(e);
-            if e >= rep.max_rel_err {
-                rep.max_rel_err = e;
-                rep.worst = format!("{label} [{j}]: analytic {a:.6e}, numeric {n:.6e}");
-            }
-        };
     for (i, input) in inputs.iter().enumerate() {
         let zeros = Tensor::zeros(input.shape());
         let g = gi[i].as_ref().unwrap_or(&zeros);
-        let mut worst_t = 0.0;
+        let mut pairs = vec![];
         for j in pick(input.numel(), opts.max_elems, &mut rng) {
             let mut xs = inputs.to_vec();
             let x0 = xs[i].data()[j];
-            xs[i].data_mut()[j] = x0 + opts.eps;
-            let lp = loss(&f, params, &xs, &mut w, opts.seed);
-            xs[i].data_mut()[j] = x0 - opts.eps;
-            let lm = loss(&f, params, &xs, &mut w, opts.seed);
-            // The actual step in f32 may differ from eps; use it.
-            let h = (x0 + opts.eps) as f64 - (x0 - opts.eps) as f64;
-            let n = (lp - lm) / if h != 0.0 { h } else { 2.0 * eps };
-            record(
-                &mut rep,
-                format!("input {i}"),
-                j,
-                g.data()[j] as f64,
-                n,
-                &mut worst_t,
-            );
+            let n = richardson(x0, opts.eps, |x| {
+                xs[i].data_mut()[j] = x;
+                loss(&f, params, &xs, &mut w, opts.seed)
+            });
+            pairs.push((j, n));
         }
-        rep.per_tensor.push((format!("input {i}"), worst_t));
+        judge(&mut rep, format!("input {i}"), g, pairs);
     }
     for (id, g) in gp {
         let name = params.name(id).to_string();
-        let shape = params.get(id).shape().to_vec();
-        let zeros = Tensor::zeros(&shape);
-        let g = g.unwrap_or(zeros);
-        let mut worst_t = 0.0;
+        let Some(g) = g else {
+            rep.missing.push(name);
+            continue;
+        };
         let mut p = params.clone();
+        let mut pairs = vec![];
         for j in pick(g.numel(), opts.max_elems, &mut rng) {
             let x0 = params.get(id).data()[j];
-            p.get_mut(id).data_mut()[j] = x0 + opts.eps;
-            let lp = loss(&f, &p, inputs, &mut w, opts.seed);
-            p.get_mut(id).data_mut()[j] = x0 - opts.eps;
-            let lm = loss(&f, &p, inputs, &mut w, opts.seed);
+            let n = richardson(x0, opts.eps, |x| {
+                p.get_mut(id).data_mut()[j] = x;
+                loss(&f, &p, inputs, &mut w, opts.seed)
+            });
             p.get_mut(id).data_mut()[j] = x0;
-            let h = (x0 + opts.eps) as f64 - (x0 - opts.eps) as f64;
-            let n = (lp - lm) / h;
-            record(
-                &mut rep,
-                format!("param {name}"),
-                j,
-                g.data()[j] as f64,
-                n,
-                &mut worst_t,
-            );
+            pairs.push((j, n));
         }
-        rep.per_tensor.push((format!("param {name}"), worst_t));
+        judge(&mut rep, format!("param {name}"), &g, pairs);
     }
     rep
 }
 
-/// Directional-derivative check over all inputs and trainable parameters at once.
+/// Directional-derivative check: one random direction per input tensor and
+/// per trainable parameter tensor, each compared on its own against the
+/// central difference along it.
 pub fn check_directional<F>(
     params: &Params,
     inputs: &[Tensor],
@@ -238,51 +323,70 @@ where
     let (w, gi, gp) = analytic(&f, params, inputs, opts.seed);
     let mut w = Some(w);
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed ^ 0xd1ec);
-    let dir_in: Vec<Tensor> = inputs
-        .iter()
-        .map(|t| Tensor::uniform(t.shape(), -1.0, 1.0, &mut rng))
-        .collect();
-    let dir_p: Vec<Tensor> = gp
-        .iter()
-        .map(|(id, _)| Tensor::uniform(params.get(*id).shape(), -1.0, 1.0, &mut rng))
-        .collect();
-    let mut analytic_dd = 0.0f64;
-    for (g, d) in gi.iter().zip(&dir_in) {
-        if let Some(g) = g {
-            analytic_dd += dot(g, d);
-        }
+    let mut rep = CheckReport::new(opts.tol);
+    // (label, analytic, numeric) per tensor.
+    let mut dds: Vec<(String, f64, f64)> = vec![];
+    for (i, x) in inputs.iter().enumerate() {
+        let d = Tensor::uniform(x.shape(), -1.0, 1.0, &mut rng);
+        let label = format!("input {i}");
+        let a = match &gi[i] {
+            Some(g) => {
+                if let Some((j, v)) = first_non_finite(g) {
+                    rep.record(f64::INFINITY, || format!("{label} [{j}]: analytic {v}"));
+                }
+                dot(g, &d)
+            }
+            None => 0.0,
+        };
+        let mut xs = inputs.to_vec();
+        let n = richardson(0.0, opts.eps, |s| {
+            xs[i] = axpy(x, &d, s);
+            loss(&f, params, &xs, &mut w, opts.seed)
+        });
+        dds.push((label, a, n));
     }
-    for ((_, g), d) in gp.iter().zip(&dir_p) {
-        if let Some(g) = g {
-            analytic_dd += dot(g, d);
+    for (id, g) in &gp {
+        let name = params.name(*id).to_string();
+        let d = Tensor::uniform(params.get(*id).shape(), -1.0, 1.0, &mut rng);
+        let Some(g) = g else {
+            rep.missing.push(name);
+            continue;
+        };
+        let label = format!("param {name}");
+        if let Some((j, v)) = first_non_finite(g) {
+            rep.record(f64::INFINITY, || format!("{label} [{j}]: analytic {v}"));
         }
-    }
-    let shifted = |s: f32| {
-        let xs: Vec<Tensor> = inputs
-            .iter()
-            .zip(&dir_in)
-            .map(|(x, d)| axpy(x, d, s))
-            .collect();
         let mut p = params.clone();
-        for ((id, _), d) in gp.iter().zip(&dir_p) {
-            let v = axpy(params.get(*id), d, s);
-            p.set(*id, v);
-        }
-        (xs, p)
-    };
-    let (xp, pp) = shifted(opts.eps);
-    let lp = loss(&f, &pp, &xp, &mut w, opts.seed);
-    let (xm, pm) = shifted(-opts.eps);
-    let lm = loss(&f, &pm, &xm, &mut w, opts.seed);
-    let numeric = (lp - lm) / (2.0 * opts.eps as f64);
-    let e = rel_err(analytic_dd, numeric);
-    CheckReport {
-        max_rel_err: e,
-        worst: format!("direction: analytic {analytic_dd:.6e}, numeric {numeric:.6e}"),
-        per_tensor: vec![("direction".into(), e)],
-        comparisons: 1,
-        tol: opts.tol,
+        let n = richardson(0.0, opts.eps, |s| {
+            p.set(*id, axpy(params.get(*id), &d, s));
+            loss(&f, &p, inputs, &mut w, opts.seed)
+        });
+        dds.push((label, dot(g, &d), n));
     }
+    let scale = max_abs(dds.iter().flat_map(|(_, a, n)| [*a, *n]));
+    let floor = (SCALE_FLOOR * scale).max(opts.abs_floor);
+    for (label, a, n) in dds {
+        let e = rel_err(a, n, floor);
+        rep.record(e, || {
+            format!("{label} direction: analytic {a:.6e}, numeric {n:.6e} (floor {floor:.1e})")
+        });
+        rep.per_tensor
+            .push((label, if e.is_nan() { f64::INFINITY } else { e }));
+    }
+    rep
+}
+
+/// `(4·D(h) − D(2h)) / 3` of `l` at `x0`, each central difference over the
+/// step actually taken in f32.
+fn richardson(x0: f32, h: f32, mut l: impl FnMut(f32) -> f64) -> f64 {
+    let mut central = |h: f32| {
+        let (xp, xm) = (x0 + h, x0 - h);
+        let step = xp as f64 - xm as f64;
+        let step = if step != 0.0 { step } else { 2.0 * h as f64 };
+        (l(xp) - l(xm)) / step
+    };
+    let (d1, d2) = (central(h), central(2.0 * h));
+    (4.0 * d1 - d2) / 3.0
 }
 
 fn dot(a: &Tensor, b: &Tensor) -> f64 {

@@ -290,19 +290,27 @@ mod tests {
         let s = read_snapshot(&p).unwrap();
         let mut back = Replay::new(3, 0.6, IsWeights::Original);
         back.restore(s.replay_slots, &s.priorities, s.replay_next, s.max_priority);
+        // Everything comes back: every slot with every field of every step
+        // (the derived Debug prints each field, floats to the last bit),
+        // the write position, the running max, every priority.
+        let all = |x: &dyn std::fmt::Debug| format!("{x:?}");
+        assert_eq!(all(&back.parts()), all(&replay.parts()), "replay slots");
+        assert!(replay.parts().0.iter().all(Option::is_some));
         for i in 0..3 {
-            assert_eq!(back.priority(i), replay.priority(i));
-            assert_eq!(back.get(i).steps.len(), replay.get(i).steps.len());
-            assert_eq!(back.get(i).steps[1].obs, replay.get(i).steps[1].obs);
+            assert_eq!(
+                back.priority(i).to_bits(),
+                replay.priority(i).to_bits(),
+                "slot {i}"
+            );
         }
-        assert_eq!(back.parts().1, replay.parts().1);
         assert_eq!(
             back.sample(&[0.3, 0.9]).slots,
             replay.sample(&[0.3, 0.9]).slots
         );
         let (buf, since, once) = &s.deques[0];
-        assert_eq!((buf.len(), *since, *once), (4, d.parts().1, true));
-        assert_eq!(s.episodes[0][1].state_c, vec![-21.0, -21.0]);
+        assert_eq!(buf.len(), 4);
+        assert_eq!(all(&(buf, *since, *once)), all(&d.parts()), "deque");
+        assert_eq!(all(&s.episodes), all(&eps), "unfinished episodes");
         assert_eq!((s.h, s.c), (vec![1.0, 2.0], vec![3.0, 4.0]));
 
         let bytes = std::fs::read(&p).unwrap();

@@ -661,7 +661,13 @@ mod tests {
             kernel(&mut y, &x);
             for (&xi, &yi) in x.iter().zip(&y) {
                 let w = f(xi as f64);
-                let e = (yi as f64 - w).abs() / w.abs().max(1e-30);
+                // The NaN pre-fill catches an unwritten lane: a non-finite
+                // result is an infinite error (f64::max would drop a NaN).
+                let e = if yi.is_finite() && w.is_finite() {
+                    (yi as f64 - w).abs() / w.abs().max(1e-30)
+                } else {
+                    f64::INFINITY
+                };
                 worst = worst.max(e);
             }
         }

@@ -232,14 +232,21 @@ impl Tensor {
         Self::from_vec(shape, out)
     }
 
-    /// Largest absolute difference to another tensor of the same shape.
+    /// Largest absolute difference to another tensor of the same shape; +∞
+    /// where either value is not finite (NaN or ∞ never count as close).
     #[track_caller]
     pub fn max_abs_diff(&self, other: &Tensor) -> f32 {
         assert_eq!(self.shape, other.shape, "max_abs_diff: shapes differ");
         self.data
             .iter()
             .zip(&other.data)
-            .map(|(a, b)| (a - b).abs())
+            .map(|(a, b)| {
+                if a.is_finite() && b.is_finite() {
+                    (a - b).abs()
+                } else {
+                    f32::INFINITY
+                }
+            })
             .fold(0.0, f32::max)
     }
 }
@@ -651,6 +658,18 @@ mod tests {
 
     fn iota(shape: &[usize]) -> Tensor {
         Tensor::from_vec(shape, (0..numel(shape)).map(|i| i as f32).collect())
+    }
+
+    #[test]
+    fn max_abs_diff_counts_non_finite_values_as_infinitely_far() {
+        let a = Tensor::from_vec(&[3], vec![1.0, 2.0, 3.0]);
+        let b = Tensor::from_vec(&[3], vec![1.0, 2.5, 3.0]);
+        assert_eq!(a.max_abs_diff(&b), 0.5);
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let c = Tensor::from_vec(&[3], vec![1.0, bad, 3.0]);
+            assert_eq!(a.max_abs_diff(&c), f32::INFINITY, "{bad} vs a finite value");
+            assert_eq!(c.max_abs_diff(&c), f32::INFINITY, "{bad} vs itself");
+        }
     }
 
     #[test]

@@ -133,3 +133,96 @@ pub fn kill_after_first_checkpoint_and_resume(
     }
     finished
 }
+
+/// The files of `<dir>/checkpoint/`, sorted.
+fn checkpoint_files(dir: &Path) -> Vec<String> {
+    let ck = dir.join("checkpoint");
+    let mut names: Vec<String> = std::fs::read_dir(&ck)
+        .unwrap_or_else(|e| panic!("cannot list {}: {e}", ck.display()))
+        .map(|e| {
+            e.expect("dir entry")
+                .file_name()
+                .to_string_lossy()
+                .into_owned()
+        })
+        .collect();
+    names.sort();
+    names
+}
+
+/// Asserts that two run folders hold the same checkpoint, bit for bit: the
+/// same files; in every `.safetensors` file (weights, Adam moments and step,
+/// the generator's) the same tensor names, dtypes, shapes and bytes and the
+/// same metadata (compared parsed: the header's key order differs from
+/// process to process); every other file (replay snapshot, hindsight
+/// buffers, RNG and loop state) byte for byte. Panics naming the first
+/// file and tensor that differ.
+#[track_caller]
+pub fn assert_same_checkpoint(a: &Path, b: &Path, what: &str) {
+    let names = checkpoint_files(a);
+    assert_eq!(
+        names,
+        checkpoint_files(b),
+        "{what}: checkpoint files differ"
+    );
+    assert!(
+        names.iter().any(|n| n.ends_with(".safetensors")),
+        "{what}: no weights in {}: {names:?}",
+        a.display()
+    );
+    let mut tensors = 0;
+    for n in &names {
+        let read = |d: &Path| std::fs::read(d.join("checkpoint").join(n)).expect("checkpoint file");
+        let (fa, fb) = (read(a), read(b));
+        if !n.ends_with(".safetensors") {
+            assert!(
+                fa == fb,
+                "{what}: checkpoint/{n} differs ({} vs {} bytes)",
+                fa.len(),
+                fb.len()
+            );
+            continue;
+        }
+        let (sa, sb) = (
+            safetensors::SafeTensors::deserialize(&fa).expect("safetensors"),
+            safetensors::SafeTensors::deserialize(&fb).expect("safetensors"),
+        );
+        let (ma, mb) = (
+            safetensors::SafeTensors::read_metadata(&fa)
+                .expect("header")
+                .1,
+            safetensors::SafeTensors::read_metadata(&fb)
+                .expect("header")
+                .1,
+        );
+        assert_eq!(
+            ma.metadata(),
+            mb.metadata(),
+            "{what}: checkpoint/{n} metadata"
+        );
+        let mut ka: Vec<String> = sa.names().into_iter().cloned().collect();
+        let mut kb: Vec<String> = sb.names().into_iter().cloned().collect();
+        ka.sort();
+        kb.sort();
+        assert_eq!(ka, kb, "{what}: checkpoint/{n} holds other tensors");
+        for k in &ka {
+            let (ta, tb) = (sa.tensor(k).expect("tensor"), sb.tensor(k).expect("tensor"));
+            assert_eq!(
+                (ta.dtype(), ta.shape()),
+                (tb.dtype(), tb.shape()),
+                "{what}: checkpoint/{n} `{k}`"
+            );
+            if let Some(i) = ta.data().iter().zip(tb.data()).position(|(x, y)| x != y) {
+                panic!(
+                    "{what}: checkpoint/{n} tensor `{k}` {:?} differs from byte {i} on",
+                    ta.shape()
+                );
+            }
+            tensors += 1;
+        }
+    }
+    eprintln!(
+        "{what}: {} checkpoint files, {tensors} tensors identical",
+        names.len()
+    );
+}

@@ -3,9 +3,24 @@
 //! threads, and different seeds give different ones. Auto-reset restarts
 //! finished envs with prev action/reward 0.
 
-use ether::env::{PaperConfig, VecEnv};
+use ether::env::{Color, Kind, Obj, Outcome, PaperConfig, VecEnv};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+
+/// The outcome by value (0 = still running).
+fn outcome_code(o: Option<Outcome>) -> u64 {
+    match o {
+        None => 0,
+        Some(Outcome::Success) => 1,
+        Some(Outcome::WrongPickup) => 2,
+        Some(Outcome::Timeout) => 3,
+    }
+}
+
+/// The picked object by value: kind and colour (0 = nothing picked).
+fn picked_code(p: Option<Obj>) -> u64 {
+    p.map_or(0, |o| 1 + ((o.kind as u64) << 8 | o.color as u64))
+}
 
 /// Runs `steps` random steps and folds everything observable into a
 /// digest (FNV-1a over the bits), plus counts finished episodes.
@@ -31,7 +46,8 @@ fn run(threads: usize, seed: u64, steps: usize) -> (u64, usize) {
             for i in 0..n {
                 eat(st.reward[i].to_bits());
                 eat(st.done[i] as u64);
-                eat(format!("{:?}{:?}", st.outcome[i], st.picked[i]).len() as u64);
+                eat(outcome_code(st.outcome[i]));
+                eat(picked_code(st.picked[i]));
                 if st.done[i] {
                     episodes += 1;
                     eat(st.episode_len[i] as u64);
@@ -70,4 +86,27 @@ fn same_seed_same_trajectories_on_1_and_2_threads() {
     assert!(ea > 50, "random policy finished only {ea} episodes");
     let (c, _) = run(2, 43, 300);
     assert_ne!(a, c, "the master seed has no effect");
+}
+
+/// The digest tells every outcome and every object apart, also those whose
+/// names have the same length (a purple and a yellow ball, a key and a box),
+/// which a digest of the debug string's length did not.
+#[test]
+fn digest_codes_tell_apart_every_outcome_and_object() {
+    let mut objs = vec![None];
+    for kind in [Kind::Key, Kind::Ball, Kind::Box] {
+        for color in Color::ALL {
+            objs.push(Some(Obj { kind, color }));
+        }
+    }
+    let codes: std::collections::HashSet<u64> = objs.iter().map(|&o| picked_code(o)).collect();
+    assert_eq!(codes.len(), objs.len(), "two objects share a digest code");
+    let outs = [
+        None,
+        Some(Outcome::Success),
+        Some(Outcome::WrongPickup),
+        Some(Outcome::Timeout),
+    ];
+    let codes: std::collections::HashSet<u64> = outs.iter().map(|&o| outcome_code(o)).collect();
+    assert_eq!(codes.len(), outs.len(), "two outcomes share a digest code");
 }

@@ -184,6 +184,57 @@ fn resize_to_64_keeps_the_stack_shape() {
         (mean - mean56).abs() < 0.01,
         "resize changes the mean brightness: {mean} vs {mean56}"
     );
+    // Pixel by pixel: a bilinear resize with half-pixel centres (edge
+    // clamped) of the native frame, computed here in f64. Orientation
+    // matters: the reference of the mirrored or transposed frame differs.
+    let (src, dst) = (56usize, 64usize);
+    let tap = |o: usize| {
+        let s = ((o as f64 + 0.5) * src as f64 / dst as f64 - 0.5).max(0.0);
+        let i0 = (s.floor() as usize).min(src - 1);
+        (i0, (i0 + 1).min(src - 1), s - i0 as f64)
+    };
+    let bilinear = |plane: &[f32], at: &dyn Fn(usize, usize) -> usize, oy: usize, ox: usize| {
+        let ((y0, y1, wy), (x0, x1, wx)) = (tap(oy), tap(ox));
+        let p = |y, x| plane[at(y, x)] as f64;
+        let top = p(y0, x0) * (1.0 - wx) + p(y0, x1) * wx;
+        let bot = p(y1, x0) * (1.0 - wx) + p(y1, x1) * wx;
+        top * (1.0 - wy) + bot * wy
+    };
+    let upright = |y: usize, x: usize| y * src + x;
+    let mirrored = |y: usize, x: usize| y * src + (src - 1 - x);
+    let transposed = |y: usize, x: usize| x * src + y;
+    let mut worst = [0f64; 3];
+    for plane in 0..12 {
+        let (from, to) = (
+            &o56[plane * src * src..][..src * src],
+            &obs[plane * dst * dst..][..dst * dst],
+        );
+        for oy in 0..dst {
+            for ox in 0..dst {
+                let got = to[oy * dst + ox] as f64;
+                assert!(got.is_finite(), "plane {plane} ({oy}, {ox}) = {got}");
+                for (k, at) in [
+                    &upright as &dyn Fn(usize, usize) -> usize,
+                    &mirrored,
+                    &transposed,
+                ]
+                .into_iter()
+                .enumerate()
+                {
+                    worst[k] = worst[k].max((got - bilinear(from, at, oy, ox)).abs());
+                }
+            }
+        }
+    }
+    assert!(
+        worst[0] < 1e-5,
+        "resize differs from bilinear by {:e}",
+        worst[0]
+    );
+    assert!(
+        worst[1] > 0.1 && worst[2] > 0.1,
+        "the frame is too symmetric to tell a mirrored or transposed resize apart: {worst:?}"
+    );
 }
 
 #[test]

@@ -7,6 +7,7 @@
 //! Gradients are taken of a fixed random projection `Σ w ⊙ y` of the outputs,
 //! so every output element contributes.
 
+use autodiff::gradcheck::{rel_err, worst_of};
 use autodiff::ops::random::gumbel_noise;
 use autodiff::{Gradients, ParamId, Params, Tape, Tensor, Var};
 use rand::SeedableRng;
@@ -18,17 +19,15 @@ fn rnd(shape: &[usize], lo: f32, hi: f32, seed: u64) -> Tensor {
     Tensor::uniform(shape, lo, hi, &mut ChaCha8Rng::seed_from_u64(seed))
 }
 
-/// Worst `|a − b| / max(1, |a|, |b|)` over two tensors of one shape.
+/// Worst `|a − b| / max(1, |a|, |b|)` over two tensors of one shape; +∞
+/// when any value of either is not finite (NaN or ∞ never agree).
 fn rel(a: &Tensor, b: &Tensor) -> f64 {
     assert_eq!(a.shape(), b.shape());
     a.data()
         .iter()
         .zip(b.data())
-        .map(|(&x, &y)| {
-            let (x, y) = (x as f64, y as f64);
-            (x - y).abs() / 1f64.max(x.abs()).max(y.abs())
-        })
-        .fold(0.0, f64::max)
+        .map(|(&x, &y)| rel_err(x as f64, y as f64, 1.0))
+        .fold(0.0, worst_of)
 }
 
 /// Assert agreement and return the error, printed for the report.
@@ -38,7 +37,7 @@ fn agree(what: &str, a: &Tensor, b: &Tensor, tol: f64) -> f64 {
     eprintln!("FUSED {what} {e:.3e}");
     assert!(
         e <= tol,
-        "{what}: fused and composed differ by {e:.3e} (rel)"
+        "{what}: fused and composed differ by {e:.3e} (rel; ∞ = a value is not finite)"
     );
     e
 }
@@ -109,15 +108,18 @@ fn compare_tol<F, G>(
     let (yc, gc, pc) = run(params, inputs, composed);
     let mut worst = 0.0f64;
     for (k, (a, b)) in yf.iter().zip(&yc).enumerate() {
-        worst = worst.max(agree(&format!("{what} output {k}"), a, b, tol));
+        worst = worst_of(worst, agree(&format!("{what} output {k}"), a, b, tol));
     }
     for (k, (a, b)) in gf.iter().zip(&gc).enumerate() {
-        worst = worst.max(agree(&format!("{what} d input {k}"), a, b, tol));
+        worst = worst_of(worst, agree(&format!("{what} d input {k}"), a, b, tol));
     }
     for id in params.trainable_ids() {
         let (a, b) = (pf.param(id), pc.param(id));
         let (a, b) = (a.expect("fused grad"), b.expect("composed grad"));
-        worst = worst.max(agree(&format!("{what} d {}", params.name(id)), a, b, tol));
+        worst = worst_of(
+            worst,
+            agree(&format!("{what} d {}", params.name(id)), a, b, tol),
+        );
     }
     eprintln!("FUSED {what} worst {worst:.3e}");
 }

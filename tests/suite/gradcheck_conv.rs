@@ -13,7 +13,7 @@ fn rnd(shape: &[usize], seed: u64) -> Tensor {
 
 /// Check conv2d over the input (as a checked input) and weight / bias (as parameters).
 fn check_conv(name: &str, x: [usize; 4], w: [usize; 4], stride: usize, pad: usize, bias: bool) {
-    check_conv_with(name, x, w, stride, pad, bias, &CheckOptions::default());
+    check_conv_with(name, x, w, stride, pad, bias, &linear_opts());
 }
 
 fn check_conv_with(
@@ -40,6 +40,17 @@ fn check_conv_with(
         "every input checked"
     );
     rep.assert_ok(name);
+}
+
+/// Convolution is linear in its input and in its weight, so the difference
+/// quotient has no truncation error at any step: a step of 0.1 shrinks the
+/// f32 rounding noise of the outputs 10× against the default 1e-2 (measured
+/// worst 2e-4 against up to 4.5e-3 at 1e-2), at the default tolerance 1e-3.
+fn linear_opts() -> CheckOptions {
+    CheckOptions {
+        eps: 0.1,
+        ..CheckOptions::default()
+    }
 }
 
 #[test]
@@ -74,9 +85,10 @@ fn conv2d_3x3_stride1_pad1_winograd() {
     // noise. At the default 1e-3 that noise reached 1.1e-2 here (the
     // projected loss sums 25 600 outputs, and the Winograd forward rounds
     // differently from one perturbation to the next). The element-by-element
-    // comparison with f64 gradients is in tensor's conv tests.
+    // comparison with f64 gradients is in tensor's conv tests. At 0.05 the
+    // tensor-scaled error was 1.2e-3, at 0.5 1.5e-4.
     let opts = CheckOptions {
-        eps: 0.05,
+        eps: 0.5,
         ..CheckOptions::default()
     };
     check_conv_with("conv2d 3x3/1 pad1 winograd", x, w, 1, 1, false, &opts);
@@ -128,7 +140,7 @@ fn conv2d_constant_input_gets_no_gradient() {
             t.conv2d(xv, wv, None, 2, 1)
         }
     };
-    check(&p, &[], f, &CheckOptions::default()).assert_ok("conv2d const-input");
+    check(&p, &[], f, &linear_opts()).assert_ok("conv2d const-input");
 
     let grads = |with_x: bool| {
         let mut t = Tape::new();
@@ -206,7 +218,21 @@ fn bn_relu_conv2d_gradcheck() {
                 &mut ChaCha8Rng::seed_from_u64(12),
             ));
         }
-        let rep = check(&p, &inputs, f, &CheckOptions::default());
+        // In train mode every input moves the batch statistics and so every
+        // ReLU input: any step crosses some kink, and the numeric slope of
+        // the inputs with small gradients is off by up to 15 % (measured
+        // 1.3e-1 at eps 1e-2, 1.5e-1 at 1e-3). The parts are checked tightly
+        // elsewhere: batch_norm 2d train and relu at 1e-3 (gradcheck_norm,
+        // gradcheck_elementwise), the fused op against the composed one to
+        // 1e-5 (gradcheck_norm::batch_norm_relu_matches_composed).
+        // Step 1e-3: at the default 1e-2 a ReLU input lies within the
+        // stencil's ±2h in eval mode too.
+        let opts = CheckOptions {
+            eps: 1e-3,
+            tol: if train { 0.3 } else { 1e-2 },
+            ..CheckOptions::default()
+        };
+        let rep = check(&p, &inputs, f, &opts);
         assert_eq!(
             rep.per_tensor.len(),
             4 + 2 * !train as usize,

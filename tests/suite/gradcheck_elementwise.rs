@@ -27,7 +27,18 @@ fn gradcheck<F>(what: &str, inputs: impl Into<Vec<Tensor>>, f: F)
 where
     F: Fn(&mut Tape, &Params, &[Var]) -> Var,
 {
-    check(&Params::new(), &inputs.into(), f, &CheckOptions::default()).assert_ok(what);
+    gradcheck_tol(what, inputs, f, CheckOptions::default().tol);
+}
+
+fn gradcheck_tol<F>(what: &str, inputs: impl Into<Vec<Tensor>>, f: F, tol: f64)
+where
+    F: Fn(&mut Tape, &Params, &[Var]) -> Var,
+{
+    let opts = CheckOptions {
+        tol,
+        ..CheckOptions::default()
+    };
+    check(&Params::new(), &inputs.into(), f, &opts).assert_ok(what);
 }
 
 #[test]
@@ -40,9 +51,13 @@ fn same_shape_binary_ops() {
     gradcheck("div", [a.clone(), b.clone()], |t, _, v| t.div(v[0], v[1]));
     // One Var on both sides: both contributions land in one slot.
     gradcheck("mul same-var", [a.clone()], |t, _, v| t.mul(v[0], v[0]));
+    // (x + x) / x + x: the quotient's exact gradient is 0 (its analytic one
+    // is f32 rounding, ~1e-7), so + x keeps a gradient of 1 to compare to;
+    // a lost path of the quotient would add ±2/x.
     gradcheck("div same-var-chain", [b.clone()], |t, _, v| {
         let s = t.add(v[0], v[0]);
-        t.div(s, v[0])
+        let q = t.div(s, v[0]);
+        t.add(q, v[0])
     });
     // A constant operand gets no gradient but must not break the other side.
     let c = b.clone();
@@ -116,7 +131,10 @@ fn unary_ops() {
     gradcheck("softplus saturated", [big.clone()], |t, _, v| {
         t.softplus(v[0])
     });
-    gradcheck("sigmoid saturated", [big], |t, _, v| t.sigmoid(v[0]));
+    // sigmoid(12) = 1 − 6e-6 is stored to 6e-8 in f32, so the numeric slope
+    // there is good to ~1 %, i.e. 4e-3 of the tensor's largest gradient
+    // (measured 3.7e-3).
+    gradcheck_tol("sigmoid saturated", [big], |t, _, v| t.sigmoid(v[0]), 1e-2);
 }
 
 #[test]

@@ -10,8 +10,15 @@ fn rnd(shape: &[usize], lo: f32, hi: f32, seed: u64) -> Tensor {
     Tensor::uniform(shape, lo, hi, &mut ChaCha8Rng::seed_from_u64(seed))
 }
 
+/// Losses average over their rows, so their gradients are small next to
+/// the loss value whose f32 rounding sets the noise of the numeric slope:
+/// measured worst 1.2e-3 (cross_entropy weighted) at the default step, so
+/// the family runs at 3e-3.
 fn opts() -> CheckOptions {
-    CheckOptions::default()
+    CheckOptions {
+        tol: 3e-3,
+        ..CheckOptions::default()
+    }
 }
 
 #[test]

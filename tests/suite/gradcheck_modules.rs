@@ -71,7 +71,7 @@ impl Encoder {
     }
 }
 
-fn encoder_check(act: Act, eps: f32) -> autodiff::gradcheck::CheckReport {
+fn encoder_check(act: Act, eps: f32, tol: f64) -> autodiff::gradcheck::CheckReport {
     let mut rng = ChaCha8Rng::seed_from_u64(42);
     let mut params = Params::new();
     let enc = Encoder::new(&mut params, &mut rng);
@@ -85,6 +85,7 @@ fn encoder_check(act: Act, eps: f32) -> autodiff::gradcheck::CheckReport {
     };
     let opts = CheckOptions {
         eps,
+        tol,
         ..CheckOptions::default()
     };
     let rep = check_directional(&params, &[], f, &opts);
@@ -101,15 +102,22 @@ fn encoder_check(act: Act, eps: f32) -> autodiff::gradcheck::CheckReport {
 /// at 3e-4, 0.3 % at 1e-4 — shrinking with the step, as kinks do, while the
 /// same network without ReLU passes at 1e-3, below).
 #[test]
+///
+/// One direction per tensor (9 tensors) with the Richardson stencil: the
+/// conv weights' directions still cross kinks (measured 6.2e-2 on
+/// enc.1.conv.w), so the tolerance is 0.1 here; the same chain without
+/// ReLU holds 3e-3 (below), and the fused ReLU matches the composed one
+/// to 1e-5 (`encoder_fused_relu_matches_composed`).
 fn shared_encoder_directional_derivative() {
-    encoder_check(Act::FusedRelu, 1e-4).assert_ok("encoder directional");
-    encoder_check(Act::Relu, 1e-4).assert_ok("encoder-composed directional");
+    encoder_check(Act::FusedRelu, 1e-4, 0.1).assert_ok("encoder directional");
+    encoder_check(Act::Relu, 1e-4, 0.1).assert_ok("encoder-composed directional");
 }
 
-/// The same conv → BN chain without the ReLUs, at the default step.
+/// The same conv → BN chain without the ReLUs, at step 1e-3: measured
+/// 1.0e-3 on enc.0.bn.gamma (train-mode BN over 2 images), hence 3e-3.
 #[test]
 fn shared_encoder_without_relu_directional_derivative() {
-    encoder_check(Act::Identity, 1e-3).assert_ok("encoder-no-relu directional");
+    encoder_check(Act::Identity, 1e-3, 3e-3).assert_ok("encoder-no-relu directional");
 }
 
 /// Forward and every parameter gradient of the encoder are bit-identical on

@@ -28,8 +28,14 @@ fn fixed() -> (Tensor, Tensor, Tensor) {
 fn gumbel_softmax_soft_path_logits_and_tau() {
     let (logits, noise, tau) = fixed();
     let f = |t: &mut Tape, _: &Params, v: &[Var]| t.gumbel_softmax(v[0], &noise, v[1]);
-    check(&Params::new(), &[logits, tau], f, &CheckOptions::default())
-        .assert_ok("gumbel_softmax soft");
+    // Softmax outputs of O(1) with gradients down to 1e-4: the rounding of
+    // the outputs limits the numeric slope to ~1e-3 of the largest
+    // gradient (measured 1.1e-3).
+    let opts = CheckOptions {
+        tol: 3e-3,
+        ..CheckOptions::default()
+    };
+    check(&Params::new(), &[logits, tau], f, &opts).assert_ok("gumbel_softmax soft");
 }
 
 #[test]

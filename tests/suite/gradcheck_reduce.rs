@@ -23,8 +23,24 @@ fn gradcheck<F>(what: &str, inputs: impl Into<Vec<Tensor>>, f: F)
 where
     F: Fn(&mut Tape, &Params, &[Var]) -> Var,
 {
-    check(&Params::new(), &inputs.into(), f, &CheckOptions::default()).assert_ok(what);
+    gradcheck_tol(what, inputs, f, CheckOptions::default().tol);
 }
+
+fn gradcheck_tol<F>(what: &str, inputs: impl Into<Vec<Tensor>>, f: F, tol: f64)
+where
+    F: Fn(&mut Tape, &Params, &[Var]) -> Var,
+{
+    let opts = CheckOptions {
+        tol,
+        ..CheckOptions::default()
+    };
+    check(&Params::new(), &inputs.into(), f, &opts).assert_ok(what);
+}
+
+/// Softmax rows of O(1) with gradients down to 1e-4: the outputs' rounding
+/// limits the numeric slope to ~1e-3 of the largest gradient (measured
+/// worst 1.3e-3).
+const SOFTMAX_TOL: f64 = 3e-3;
 
 #[test]
 fn sum_and_mean_over_everything() {
@@ -86,24 +102,34 @@ fn max_dim_sends_gradient_to_the_first_argmax() {
 fn softmax_family_over_each_axis() {
     let x = rnd(&[2, 3, 4], 5);
     for axis in 0..3 {
-        gradcheck(&format!("softmax axis={axis}"), [x.clone()], |t, _, v| {
-            t.softmax(v[0], axis)
-        });
-        gradcheck(
+        gradcheck_tol(
+            &format!("softmax axis={axis}"),
+            [x.clone()],
+            |t, _, v| t.softmax(v[0], axis),
+            SOFTMAX_TOL,
+        );
+        gradcheck_tol(
             &format!("log_softmax axis={axis}"),
             [x.clone()],
             |t, _, v| t.log_softmax(v[0], axis),
+            SOFTMAX_TOL,
         );
     }
     // A last axis long enough for the SIMD body plus a tail, with large logits.
     let mut y = rnd(&[2, 13], 6);
     y.data_mut()[3] += 40.0;
-    gradcheck("softmax long-row", [y.clone()], |t, _, v| {
-        t.softmax(v[0], 1)
-    });
-    gradcheck("log_softmax long-row", [y], |t, _, v| {
-        t.log_softmax(v[0], 1)
-    });
+    gradcheck_tol(
+        "softmax long-row",
+        [y.clone()],
+        |t, _, v| t.softmax(v[0], 1),
+        SOFTMAX_TOL,
+    );
+    gradcheck_tol(
+        "log_softmax long-row",
+        [y],
+        |t, _, v| t.log_softmax(v[0], 1),
+        SOFTMAX_TOL,
+    );
 }
 
 #[test]

@@ -46,15 +46,27 @@ fn lstm_unroll(t: &mut Tape, p: &Params, ids: [ParamId; 4], v: &[Var]) -> (Var, 
     (h, c)
 }
 
+/// Unrolled gates in f32: the small recurrent gradients' numeric slopes
+/// carry ~1 % rounding noise. Measured worst at the default step 1e-2:
+/// 2.3e-2 (lstm_cell, gru_cell unroll); at 3e-2 (no kinks in the gates):
+/// 1.0e-2 (gru_cell unroll), the rest ≤ 8.5e-3. Still 5× below a 5 % error.
+fn rnn_opts() -> CheckOptions {
+    CheckOptions {
+        eps: 3e-2,
+        tol: 3e-2,
+        ..CheckOptions::default()
+    }
+}
+
 #[test]
 fn lstm_cell_three_step_unroll() {
     let (p, ids) = cell_params(4);
     let inputs = unroll_inputs(true);
     // Check both outputs: h_3 reaches c through tanh(c'), c_3 directly.
     let f = |t: &mut Tape, p: &Params, v: &[Var]| lstm_unroll(t, p, ids, v).0;
-    check(&p, &inputs, f, &CheckOptions::default()).assert_ok("lstm_cell unroll h");
+    check(&p, &inputs, f, &rnn_opts()).assert_ok("lstm_cell unroll h");
     let f = |t: &mut Tape, p: &Params, v: &[Var]| lstm_unroll(t, p, ids, v).1;
-    check(&p, &inputs, f, &CheckOptions::default()).assert_ok("lstm_cell unroll c");
+    check(&p, &inputs, f, &rnn_opts()).assert_ok("lstm_cell unroll c");
 }
 
 #[test]
@@ -69,7 +81,7 @@ fn gru_cell_three_step_unroll() {
         }
         h
     };
-    check(&p, &inputs, f, &CheckOptions::default()).assert_ok("gru_cell unroll");
+    check(&p, &inputs, f, &rnn_opts()).assert_ok("gru_cell unroll");
 }
 
 #[test]
@@ -81,13 +93,8 @@ fn lstm_gates_single_and_split_preactivations() {
             let (h, c) = t.lstm_gates(v[0], v[1]);
             [h, c][out]
         };
-        check(
-            &Params::new(),
-            &[pre.clone(), c.clone()],
-            f,
-            &CheckOptions::default(),
-        )
-        .assert_ok(&format!("lstm_gates {}", ["h", "c"][out]));
+        check(&Params::new(), &[pre.clone(), c.clone()], f, &rnn_opts())
+            .assert_ok(&format!("lstm_gates {}", ["h", "c"][out]));
         let gh = rnd(&[B, 4 * H], 42);
         let f = move |t: &mut Tape, _: &Params, v: &[Var]| {
             let (h, c) = t.lstm_gates_split(v[0], v[1], v[2]);
@@ -97,7 +104,7 @@ fn lstm_gates_single_and_split_preactivations() {
             &Params::new(),
             &[pre.clone(), gh, c.clone()],
             f,
-            &CheckOptions::default(),
+            &rnn_opts(),
         )
         .assert_ok(&format!("lstm_gates_split {}", ["h", "c"][out]));
     }
@@ -109,7 +116,7 @@ fn gru_gates_all_inputs() {
     let gh = Tensor::uniform(&[B, 3 * H], -2.0, 2.0, &mut ChaCha8Rng::seed_from_u64(51));
     let h = rnd(&[B, H], 52);
     let f = |t: &mut Tape, _: &Params, v: &[Var]| t.gru_gates(v[0], v[1], v[2]);
-    check(&Params::new(), &[gi, gh, h], f, &CheckOptions::default()).assert_ok("gru_gates");
+    check(&Params::new(), &[gi, gh, h], f, &rnn_opts()).assert_ok("gru_gates");
 }
 
 /// `lstm_seq` over 3 steps with a reset of row 1 before step 2: every
@@ -129,7 +136,7 @@ fn lstm_seq_three_steps_with_a_reset() {
             let (hs, h_t, c_t) = t.lstm_seq(gi, wh, Some(bh), v[1], v[2], Some(&keep));
             [hs, h_t, c_t][out]
         };
-        check(&p, &inputs, f, &CheckOptions::default())
+        check(&p, &inputs, f, &rnn_opts())
             .assert_ok(&format!("lstm_seq {}", ["hs", "h_T", "c_T"][out]));
     }
 }
@@ -144,7 +151,7 @@ fn gru_seq_three_steps() {
         let gi = t.linear(v[0], wi, Some(bi));
         t.gru_seq(gi, wh, Some(bh), v[1]).0
     };
-    check(&p, &inputs, f, &CheckOptions::default()).assert_ok("gru_seq hs");
+    check(&p, &inputs, f, &rnn_opts()).assert_ok("gru_seq hs");
 }
 
 #[test]

@@ -1,13 +1,15 @@
 //! `ether train --agent A --config configs/smoke.toml` for every agent
 //! (r2d2, higher, higher+, higher++, ether, ether+): exit 0, metrics with the
 //! agent's own keys, a checkpoint with the hindsight state, and `--resume`
-//! continuing the run; for ETHER+ the resumed run's metrics equal an
+//! continuing the run to the same metrics and the same final checkpoint (weights,
+//! optimiser state, replay, hindsight state) as an uninterrupted run; for ETHER+ the resumed run's metrics equal an
 //! uninterrupted run's (exact resume of D_sup, D_RG, generator, optimisers,
 //! gate state and RNGs), also after a SIGKILL at varying moments; bad agent
 //! arguments name the problem.
 
 use crate::common::{
-    ether, kill_after_first_checkpoint_and_resume, resume_train, smoke_train, stderr, TmpDir,
+    assert_same_checkpoint, ether, kill_after_first_checkpoint_and_resume, resume_train,
+    smoke_train, stderr, TmpDir,
 };
 use std::path::PathBuf;
 
@@ -58,6 +60,17 @@ fn every_agent_smoke_runs_and_resumes() {
         assert!(o.status.success(), "{agent} resume: {}", stderr(&o));
         let after = std::fs::read_to_string(d.join("metrics.jsonl")).unwrap();
         assert!(after.starts_with(&m) && after.len() > m.len(), "{agent}");
+        // Resumed = uninterrupted, to the bit: metrics, weights, optimiser
+        // state, replay and hindsight buffers (r2d2 and ether+ have their own
+        // exact-resume tests in train_cli.rs and below).
+        if !matches!(agent, "r2d2" | "ether+") {
+            let r = tmp(&format!("reference-{agent}"));
+            let o = smoke_train(agent, &r, &["--budget", "720"]);
+            assert!(o.status.success(), "{agent}: {}", stderr(&o));
+            let want = std::fs::read_to_string(r.join("metrics.jsonl")).unwrap();
+            assert_eq!(after, want, "{agent}: the resumed run's metrics differ");
+            assert_same_checkpoint(&r, &d, &format!("{agent} resumed at 480"));
+        }
     }
 }
 
@@ -79,6 +92,7 @@ fn ether_plus_resume_is_exact() {
         got, want,
         "resumed ETHER+ run differs from the uninterrupted one"
     );
+    assert_same_checkpoint(&r, &a, "ether+ resumed at 480");
 
     // SIGKILL at varying moments after the first checkpoint, then resume.
     let cfg = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/smoke.toml");
@@ -90,6 +104,7 @@ fn ether_plus_resume_is_exact() {
         interrupted += usize::from(!finished);
         let got = std::fs::read_to_string(d.join("metrics.jsonl")).unwrap();
         assert_eq!(got, want, "kill after {delay_ms} ms (finished: {finished})");
+        assert_same_checkpoint(&r, &d, &format!("ether+ killed after {delay_ms} ms"));
     }
     assert!(interrupted > 0, "every run finished before its kill");
 }

@@ -32,8 +32,15 @@ fn mean_std(t: &Tensor) -> (f64, f64) {
     (m, v.sqrt())
 }
 
+/// Largest |x|; +∞ if any value is not finite (f32::max would drop a NaN).
 fn max_abs(t: &Tensor) -> f32 {
-    t.data().iter().fold(0.0f32, |a, &x| a.max(x.abs()))
+    t.data().iter().fold(0.0f32, |a, &x| {
+        if x.is_finite() {
+            a.max(x.abs())
+        } else {
+            f32::INFINITY
+        }
+    })
 }
 
 #[test]
@@ -50,18 +57,19 @@ fn linear_names_shapes_and_gradcheck() {
         &mut rng(2),
     );
     assert!(nb.bias.is_none());
+    // Both layers' outputs, side by side: every trainable parameter must
+    // reach the checked output.
     let f = |t: &mut Tape, p: &Params, v: &[Var]| {
         let h = lin.forward(t, p, v[0]);
-        nb.forward(t, p, v[0]);
-        h
+        let g = nb.forward(t, p, v[0]);
+        t.concat(&[h, g], 1)
     };
     let mut tape = Tape::new();
     let x = tape.input(rnd(&[5, 3], 3));
     let y = f(&mut tape, &p, &[x]);
-    assert_eq!(tape.shape(y), &[5, 4]);
-    check(&p, &[rnd(&[5, 3], 3)], f, &CheckOptions::default()).assert_ok("Linear layer");
-    let g = |t: &mut Tape, p: &Params, v: &[Var]| nb.forward(t, p, v[0]);
-    check(&p, &[rnd(&[5, 3], 4)], g, &CheckOptions::default()).assert_ok("Linear layer no-bias");
+    assert_eq!(tape.shape(y), &[5, 6]);
+    // Linear in input and weights: a step of 0.1 has no truncation error.
+    check(&p, &[rnd(&[5, 3], 3)], f, &opts_eps(0.1)).assert_ok("Linear layer + no-bias layer");
 }
 
 #[test]
@@ -104,6 +112,31 @@ fn opts() -> CheckOptions {
     CheckOptions::default()
 }
 
+/// The default check at another tolerance (each use says why).
+fn opts_tol(tol: f64) -> CheckOptions {
+    CheckOptions {
+        tol,
+        ..CheckOptions::default()
+    }
+}
+
+/// BN ahead of a ReLU: step 1e-3 (see `mlp_names_shapes_modes_and_gradcheck`).
+fn mlp_opts() -> CheckOptions {
+    CheckOptions {
+        eps: 1e-3,
+        tol: 4e-2,
+        ..CheckOptions::default()
+    }
+}
+
+/// The default check with another step (each use says why).
+fn opts_eps(eps: f32) -> CheckOptions {
+    CheckOptions {
+        eps,
+        ..CheckOptions::default()
+    }
+}
+
 #[test]
 fn conv2d_shapes_init_and_gradcheck() {
     let mut p = Params::new();
@@ -119,7 +152,9 @@ fn conv2d_shapes_init_and_gradcheck() {
     assert_eq!(tape.shape(y), &[2, 4, cfg.out_size(7), cfg.out_size(7)]);
     assert_eq!(cfg.out_size(7), 4);
     let f = |t: &mut Tape, p: &Params, v: &[Var]| conv.forward(t, p, v[0]);
-    check(&p, &[x], f, &opts()).assert_ok("Conv2d layer 3x3/2 pad 1 + bias");
+    // Linear in input and weights: a step of 0.1 has no truncation error
+    // and 10× less rounding noise (3.3e-3 at 1e-2, 2.8e-4 at 0.1).
+    check(&p, &[x], f, &opts_eps(0.1)).assert_ok("Conv2d layer 3x3/2 pad 1 + bias");
 
     // Kaiming fan-out: std √2/√(O·k²).
     let mut q = Params::new();
@@ -205,7 +240,14 @@ fn batch_norm_gradcheck_1d_and_2d_train_and_eval() {
     for (shape, label) in [(&[5usize, 3][..], "1d"), (&[2, 3, 2, 3][..], "2d")] {
         for mode in [Mode::Train, Mode::Eval] {
             let f = move |t: &mut Tape, p: &Params, v: &[Var]| bn.forward(t, p, v[0], mode);
-            check(&p, &[rnd(shape, 5)], f, &opts())
+            // Train mode normalises by the batch's own statistics (a
+            // 1/σ³ term in the backward): measured 3.5e-3 at eps 1e-2,
+            // 3.1e-4 at 3e-2 (no kink in plain BN).
+            let o = match mode {
+                Mode::Train => opts_eps(3e-2),
+                Mode::Eval => opts(),
+            };
+            check(&p, &[rnd(shape, 5)], f, &o)
                 .assert_ok(&format!("BatchNorm layer {label} {mode:?}"));
         }
     }
@@ -318,7 +360,10 @@ fn lstm_unroll_matches_stepping_and_gradchecks() {
         let c = t.reshape(last.c, &[b * h]);
         t.concat(&[flat, c], 0)
     };
-    check(&p, &[x, h0, c0], f, &opts()).assert_ok("Lstm layer 3-step unroll");
+    // Three steps of f32 gates: the numeric slope of the small recurrent
+    // gradients carries ~1 % rounding noise (measured 8.9e-3, the same at
+    // eps 3e-2).
+    check(&p, &[x, h0, c0], f, &opts_tol(2e-2)).assert_ok("Lstm layer 3-step unroll");
 }
 
 #[test]
@@ -356,7 +401,8 @@ fn gru_unroll_matches_stepping_and_gradchecks() {
     }
     assert!(tape.value(s).max_abs_diff(tape.value(last)) < 1e-5);
     let f = |t: &mut Tape, p: &Params, v: &[Var]| gru.forward(t, p, v[0], Some(v[1])).0;
-    check(&p, &[x, h0], f, &opts()).assert_ok("Gru layer 3-step unroll");
+    // As the LSTM: measured 9.9e-3 (2.3e-3 at eps 3e-2).
+    check(&p, &[x, h0], f, &opts_tol(2e-2)).assert_ok("Gru layer 3-step unroll");
 }
 
 #[test]
@@ -463,14 +509,18 @@ fn mlp_names_shapes_modes_and_gradcheck() {
         );
         let f =
             move |t: &mut Tape, p: &Params, v: &[Var]| mlp.forward(t, p, v[0], mode, &mut rng(0));
-        check(&p, std::slice::from_ref(&x), f, &opts()).assert_ok(&format!("Mlp BN {mode:?}"));
+        // BN ahead of a ReLU: step 1e-3, as a wider one crosses kinks
+        // (1.3 at 1e-2 in eval mode); measured 5.2e-3 in train mode, 1.8e-2
+        // in eval mode (bn.bias of the first block).
+        check(&p, std::slice::from_ref(&x), f, &mlp_opts()).assert_ok(&format!("Mlp BN {mode:?}"));
     }
     // With dropout: the closure reseeds its RNG, so the mask is fixed.
     let mut q = Params::new();
     let cfg = MlpConfig::new(6, &[5]).with_batch_norm().with_dropout(0.25);
     let mlp = Mlp::new(&cfg, &mut q, "spk.mlp", &mut rng(23));
     let f = |t: &mut Tape, p: &Params, v: &[Var]| mlp.forward(t, p, v[0], Mode::Train, &mut rng(1));
-    check(&q, &[x], f, &opts()).assert_ok("Mlp BN dropout Train");
+    // As above (3.8e-1 at the default step 1e-2).
+    check(&q, &[x], f, &mlp_opts()).assert_ok("Mlp BN dropout Train");
 }
 
 #[test]

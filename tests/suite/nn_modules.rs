@@ -32,8 +32,11 @@ fn lstm_over_5_steps_directional() {
         tape.concat(&[a, c], 0)
     };
     for seed in [1u64, 2, 3] {
+        // Five f32 steps: the direction on the initial c (input 2) reaches
+        // the output damped by the forget gates; measured 2.3e-3.
         let opts = CheckOptions {
             seed,
+            tol: 5e-3,
             ..CheckOptions::default()
         };
         check_directional(&p, &inputs, f, &opts)

@@ -65,8 +65,8 @@ fn adam_matches_f64_reference_over_many_steps() {
             opt.step(&mut p, &grads(&[(w, g.clone())]));
             r.step(&mut theta, g.data(), &cfg);
             for (a, b) in p.get(w).data().iter().zip(&theta) {
+                assert!(a.is_finite() && b.is_finite(), "step {step}: {a} vs {b}");
                 worst = worst.max((*a as f64 - b).abs());
-                assert!(a.is_finite());
             }
         }
         eprintln!("adam eps={eps:e}: worst |f32 − f64 reference| over 50 steps {worst:.2e}");

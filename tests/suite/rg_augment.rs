@@ -25,10 +25,16 @@ fn ramp(n: usize, seed: u64) -> Vec<f32> {
     (0..n).map(|_| rng.random::<f32>()).collect()
 }
 
+/// Largest |a − b|; +∞ where either is not finite.
 fn max_diff(a: &[f32], b: &[f32]) -> f32 {
-    a.iter()
-        .zip(b)
-        .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()))
+    assert_eq!(a.len(), b.len(), "max_diff: lengths differ");
+    a.iter().zip(b).fold(0.0f32, |m, (x, y)| {
+        if x.is_finite() && y.is_finite() {
+            m.max((x - y).abs())
+        } else {
+            f32::INFINITY
+        }
+    })
 }
 
 #[test]

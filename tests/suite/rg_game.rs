@@ -198,7 +198,16 @@ fn information_loss_gradient_through_the_softmax() {
         let probs: Vec<Var> = v.iter().map(|&z| t.softmax(z, 1)).collect();
         information_loss(t, &probs)
     };
-    check(&Params::new(), &z, f, &CheckOptions::default()).assert_ok("information_loss");
+    // A scalar of ~1.4 nats whose f32 rounding (~1e-7) over the stencil's
+    // step gives numeric slopes an absolute noise of ~1e-5, above most of
+    // the gradients (≤ 6e-4): an explicit absolute floor of 1e-4, so errors
+    // above 5e-6 fail (measured worst difference 2.2e-6).
+    let opts = CheckOptions {
+        abs_floor: 1e-4,
+        tol: 5e-2,
+        ..CheckOptions::default()
+    };
+    check(&Params::new(), &z, f, &opts).assert_ok("information_loss");
 }
 
 /// Rows of one-hot (or given) distributions, one [B, 64] per position.
@@ -274,7 +283,13 @@ fn collision_loss_gradient_through_the_softmax() {
             .collect();
         collision_loss(t, &probs)
     };
-    check(&Params::new(), &z, f, &CheckOptions::default()).assert_ok("collision_loss");
+    // Products of L = 3 probabilities: gradients down to 1e-11 next to
+    // 1e-8, each numeric slope good to ~1 % in f32 (measured 1.8e-2).
+    let opts = CheckOptions {
+        tol: 5e-2,
+        ..CheckOptions::default()
+    };
+    check(&Params::new(), &z, f, &opts).assert_ok("collision_loss");
 }
 
 #[test]
@@ -537,16 +552,35 @@ fn duplicates_count_identical_frames_in_the_pool() {
 }
 
 /// A validation pass, then a training pass of the tiny game under `cfg`:
-/// both passes' stats and the speaker GRU's input weights after them.
-fn validate_then_train(cfg: RgConfig) -> (PassStats, PassStats, Tensor) {
+/// both passes' stats, the training pass's stats after its first batch
+/// (before any update could make two configurations diverge) and the
+/// speaker GRU's input weights after them.
+fn validate_then_train(cfg: RgConfig) -> (PassStats, PassStats, PassStats, Tensor) {
     let (mut m, data, tok, mut rng) = tiny_game(cfg);
     let va = m.pass(&data, &tok, Split::Validation, &mut rng);
-    let tr = m.pass(&data, &tok, Split::Train, &mut rng);
+    let mut first = None;
+    let tr = m.pass_with(&data, &tok, Split::Train, &mut rng, &mut |done, _, s| {
+        if done == 1 {
+            first = Some(s.clone());
+        }
+    });
     let w_ih = m
         .params
         .get(m.params.id("speaker.gru.w_ih").unwrap())
         .clone();
-    (va, tr, w_ih)
+    (va, tr, first.expect("a training batch"), w_ih)
+}
+
+/// The first training batch's loss with the term minus without it, and
+/// the value the term must have; asserts they agree to f32 rounding.
+#[track_caller]
+fn assert_added_term(what: &str, with: &PassStats, without: &PassStats, want: f64) {
+    assert_eq!(with.hinge, without.hinge, "{what}: the first batch differs");
+    let added = with.loss - without.loss;
+    assert!(
+        (added - want).abs() <= 1e-5 * (1.0 + without.loss.abs()),
+        "{what}: the first batch's loss grew by {added:e}, want {want:e}"
+    );
 }
 
 #[test]
@@ -554,8 +588,8 @@ fn info_weight_enters_the_training_loss_only() {
     // Same seed, same data: rg.info_weight changes the loss and the update
     // of a training pass; the information estimate is logged either way and
     // lies in [0, ln batch].
-    let (va0, tr0, w0) = validate_then_train(RgConfig::default());
-    let (va1, tr1, w1) = validate_then_train(RgConfig {
+    let (va0, tr0, b0, w0) = validate_then_train(RgConfig::default());
+    let (va1, tr1, b1, w1) = validate_then_train(RgConfig {
         info_weight: 2.0,
         ..RgConfig::default()
     });
@@ -564,6 +598,10 @@ fn info_weight_enters_the_training_loss_only() {
         "validation loss must not carry the bonus"
     );
     assert_eq!(va0.info, va1.info);
+    // The bonus is 2 · L_info = −2 · I: it lowers the loss by twice the
+    // information estimate (which must be positive for the sign to show).
+    assert!(b0.info > 1e-3, "first batch information {}", b0.info);
+    assert_added_term("info_weight 2", &b1, &b0, -2.0 * b0.info);
     assert_ne!(tr0.loss, tr1.loss);
     assert_ne!(w0, w1);
     for s in [&va0, &tr0, &tr1] {
@@ -577,13 +615,16 @@ fn info_weight_enters_the_training_loss_only() {
 fn collision_weight_enters_the_training_loss_only() {
     // As rg.info_weight: the penalty changes the training loss and update,
     // never validation; the collision probability is logged either way.
-    let (va0, tr0, w0) = validate_then_train(RgConfig::default());
-    let (va1, tr1, w1) = validate_then_train(RgConfig {
+    let (va0, tr0, b0, w0) = validate_then_train(RgConfig::default());
+    let (va1, tr1, b1, w1) = validate_then_train(RgConfig {
         collision_weight: 5.0,
         ..RgConfig::default()
     });
     assert_eq!(va0.loss, va1.loss);
     assert_eq!(va0.collision, va1.collision);
+    // The penalty is +5 · P(collision) on the first batch's loss.
+    assert!(b0.collision > 0.0, "first batch collision {}", b0.collision);
+    assert_added_term("collision_weight 5", &b1, &b0, 5.0 * b0.collision);
     assert_ne!(tr0.loss, tr1.loss);
     assert_ne!(w0, w1);
     let rows = tr0.rows("rg");
@@ -625,6 +666,10 @@ fn blur_matches_a_direct_2d_convolution_with_reflect_padding() {
     }
     let mut got = plane.clone();
     blur_plane(&mut got, side, &w);
+    assert!(
+        got.iter().all(|v| v.is_finite()),
+        "blur gave a non-finite value"
+    );
     let diff = got
         .iter()
         .zip(&want)

@@ -7,7 +7,8 @@
 //! bad input fails with a message naming the problem and overwrites nothing.
 
 use crate::common::{
-    ether, kill_after_first_checkpoint_and_resume, resume_train, smoke_train, stderr, TmpDir,
+    assert_same_checkpoint, ether, kill_after_first_checkpoint_and_resume, resume_train,
+    smoke_train, stderr, TmpDir,
 };
 use std::path::{Path, PathBuf};
 use std::process::Output;
@@ -208,17 +209,18 @@ fn bad_input_names_the_problem_and_overwrites_nothing() {
     assert!(stderr(&o).contains("config.toml"), "{}", stderr(&o));
 }
 
-/// The uninterrupted smoke run's metrics (budget 720).
-fn reference_metrics(name: &str) -> String {
+/// The uninterrupted smoke run (budget 720): its folder and metrics.
+fn reference_run(name: &str) -> (TmpDir, String) {
     let r = tmp(name);
     let o = smoke(&r, &["--budget", "720"]);
     assert!(o.status.success(), "{}", stderr(&o));
-    std::fs::read_to_string(r.join("metrics.jsonl")).unwrap()
+    let m = std::fs::read_to_string(r.join("metrics.jsonl")).unwrap();
+    (r, m)
 }
 
 #[test]
 fn resume_is_exact() {
-    let want = reference_metrics("reference-exact");
+    let (r, want) = reference_run("reference-exact");
     // Stop at a checkpoint (budget 480), continue to 720.
     let a = tmp("exact");
     assert!(smoke(&a, &["--budget", "480"]).status.success());
@@ -227,11 +229,13 @@ fn resume_is_exact() {
     let got = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
     // The short run's final eval at 480 is also the long run's eval at 480.
     assert_eq!(got, want, "resumed run differs from the uninterrupted one");
+    // And the final state: online and target weights, Adam, replay, RNGs.
+    assert_same_checkpoint(&r, &a, "r2d2 resumed at 480");
 }
 
 #[test]
 fn sigkill_then_resume_matches_the_uninterrupted_run() {
-    let want = reference_metrics("reference-kill");
+    let (r, want) = reference_run("reference-kill");
     let mut interrupted = 0;
     for (k, delay_ms) in [0u64, 7, 23].into_iter().enumerate() {
         let a = tmp(&format!("killed{k}"));
@@ -243,6 +247,7 @@ fn sigkill_then_resume_matches_the_uninterrupted_run() {
             got, want,
             "kill after {delay_ms} ms (finished before the kill: {finished})"
         );
+        assert_same_checkpoint(&r, &a, &format!("r2d2 killed after {delay_ms} ms"));
     }
     assert!(
         interrupted > 0,
