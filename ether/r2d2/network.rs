@@ -669,8 +669,10 @@ pub(crate) mod tests {
             ..CheckOptions::default()
         };
         let rep = check_directional(&p, &inputs, f, &opts);
+        // Every input and every trainable tensor is compared (or missing,
+        // which fails in assert_ok with the names).
         assert_eq!(
-            rep.per_tensor.len(),
+            rep.per_tensor.len() + rep.missing.len(),
             inputs.len() + p.trainable_ids().count(),
             "{rep:?}"
         );
