@@ -174,6 +174,22 @@ pub fn assert_same_checkpoint(a: &Path, b: &Path, what: &str) {
     for n in &names {
         let read = |d: &Path| std::fs::read(d.join("checkpoint").join(n)).expect("checkpoint file");
         let (fa, fb) = (read(a), read(b));
+        if n == "state.json" {
+            // Everything but the wall clock (seconds by phase, which no two
+            // runs share) must be the same.
+            let parse = |t: &[u8]| {
+                let mut v: serde_json::Value =
+                    serde_json::from_slice(t).expect("state.json is JSON");
+                let wall = v.as_object_mut().and_then(|o| o.remove("wall"));
+                assert!(wall.is_some(), "{what}: state.json has no wall times");
+                v
+            };
+            assert!(
+                parse(&fa) == parse(&fb),
+                "{what}: checkpoint/state.json differs (beyond its wall times)"
+            );
+            continue;
+        }
         if !n.ends_with(".safetensors") {
             assert!(
                 fa == fb,
