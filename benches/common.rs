@@ -4,14 +4,17 @@
 //! `ether::r2d2::network`), not copies.
 #![allow(dead_code)]
 
-/// `criterion_main!` with the binary's allocator setting first
-/// (`ether::alloc`: freed memory kept, as the peer's `--malloc-fix`).
+/// `criterion_main!` with the kernel policy of `ETHER_KERNELS` first
+/// ([`set_kernels`]; by default its allocator setting keeps freed memory,
+/// as the peer's `--malloc-fix`). A bench of another kernel variant is the
+/// same bench under another `ETHER_KERNELS`, e.g.
+/// `ETHER_KERNELS=gemm=avx2 cargo bench --bench matmul`.
 /// Bench files declare `#[macro_use] mod common;` and call
 /// `bench_main!(group, ...);`.
 macro_rules! bench_main {
     ($($group:path),+ $(,)?) => {
         fn main() {
-            ether::alloc::keep_freed_memory();
+            common::set_kernels();
             $($group();)+
             criterion::Criterion::default()
                 .configure_from_args()
@@ -76,4 +79,19 @@ pub fn gru_goal_gflop(b: usize, steps: usize) -> f64 {
     let f = 2.0 * (b * 3 * 1024 * (256 + 1024) * steps) as f64 / 1e9
         + 2.0 * (b * 1024 * 256) as f64 / 1e9;
     3.0 * f
+}
+
+/// The process's kernel policy from `ETHER_KERNELS` (the `--kernels`
+/// grammar of `tensor::KernelPolicy::parse`; unset = `auto`), read only by
+/// the benches and examples, set before anything runs and printed; then
+/// the allocator setting it names (`ether::alloc`).
+pub fn set_kernels() {
+    let spec = std::env::var("ETHER_KERNELS").unwrap_or_else(|_| "auto".into());
+    let p = tensor::KernelPolicy::parse(&spec).unwrap_or_else(|e| {
+        eprintln!("ETHER_KERNELS: {e}");
+        std::process::exit(2)
+    });
+    tensor::KernelPolicy::set(p.clone());
+    ether::alloc::keep_freed_memory();
+    eprintln!("kernels: {p}");
 }

@@ -8,12 +8,15 @@
 //! heap and are reused. This is the same setting as the PyTorch peer's
 //! `--malloc-fix`. It changes no result, only where buffers live.
 //!
-//! Opt out with `ETHER_MALLOC_DEFAULT=1` (e.g. to compare).
+//! Opt out with the kernel policy's `malloc=system` (`--kernels`,
+//! `compute.kernels`; e.g. to compare).
 
-/// Apply the setting once, as early as possible (before the big buffers).
-/// A no-op outside glibc Linux or when `ETHER_MALLOC_DEFAULT` is set.
+/// Apply the setting of the process's kernel policy
+/// (`tensor::KernelPolicy::current`) once, as early as possible (before the
+/// big buffers), after the policy is set. A no-op outside glibc Linux or
+/// under `malloc=system`.
 pub fn keep_freed_memory() {
-    if std::env::var_os("ETHER_MALLOC_DEFAULT").is_some() {
+    if tensor::KernelPolicy::current().malloc == tensor::policy::Malloc::System {
         return;
     }
     #[cfg(all(target_os = "linux", target_env = "gnu"))]

@@ -36,6 +36,26 @@ pub struct Config {
     pub preset: crate::her::Preset,
     /// Hindsight relabelling and the instruction generator / RG schedules (spec §3.3, §3.6, §7.3–7.9).
     pub her: crate::her::HerConfig,
+    /// Which kernels compute (not the algorithm: results differ in the last bits).
+    pub compute: ComputeConfig,
+}
+
+/// The kernel policy (`tensor::KernelPolicy`, recorded in `kernels.json`).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ComputeConfig {
+    /// Kernel policy: `auto` (this CPU's fastest) or overrides such as
+    /// `gemm=faer|avx2|avx512,conv=im2col|winograd|direct|winograd+direct,cols=N,malloc=keep|system`;
+    /// `--kernels` overrides it.
+    pub kernels: String,
+}
+
+impl Default for ComputeConfig {
+    fn default() -> Self {
+        Self {
+            kernels: "auto".into(),
+        }
+    }
 }
 
 /// Environment and wrappers (spec §1).
@@ -183,6 +203,7 @@ impl Default for Config {
             agent: crate::her::AgentKind::R2d2,
             preset: crate::her::Preset::Paper,
             her: crate::her::HerConfig::default(),
+            compute: ComputeConfig::default(),
         }
     }
 }

@@ -6,6 +6,7 @@ pub mod alloc;
 pub mod config;
 pub mod env;
 pub mod her;
+pub mod kernels;
 pub mod logging;
 pub mod nets;
 pub mod r2d2;

@@ -31,13 +31,21 @@ enum Command {
 }
 
 fn main() -> Result<()> {
-    ether::alloc::keep_freed_memory();
     let cli = Cli::parse();
+    // `train` and `rg` set their run's kernel policy (`--kernels`,
+    // `compute.kernels`) and its allocator setting; the rest run on the
+    // detected policy.
     match cli.command {
-        Some(Command::Env(cmd)) => ether::env::cli::run(cmd),
+        Some(Command::Env(cmd)) => {
+            ether::alloc::keep_freed_memory();
+            ether::env::cli::run(cmd)
+        }
         Some(Command::Rg(args)) => ether::rg::cli::run(args),
         Some(Command::Train(args)) => ether::r2d2::train::run(&args),
-        Some(Command::Cooccurrence(args)) => ether::rg::cli::run_cooccurrence(args),
+        Some(Command::Cooccurrence(args)) => {
+            ether::alloc::keep_freed_memory();
+            ether::rg::cli::run_cooccurrence(args)
+        }
         None => {
             // The main job: ETHER+ with the paper preset into a fresh run
             // folder under runs/.

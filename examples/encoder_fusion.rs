@@ -21,7 +21,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 fn main() {
-    ether::alloc::keep_freed_memory();
+    common::set_kernels();
     let (b, pairs) = (arg(1, 1280).max(2), arg(2, 20).max(1));
     let backward = std::env::args().nth(3).as_deref() != Some("fwd");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);

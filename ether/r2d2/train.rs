@@ -89,6 +89,10 @@ pub struct TrainArgs {
     /// No progress line on stderr.
     #[arg(long)]
     pub quiet: bool,
+    /// Kernel policy (overrides `compute.kernels`): `auto`, or e.g.
+    /// `gemm=faer|avx2|avx512,conv=im2col|winograd|direct,cols=N,malloc=keep|system`.
+    #[arg(long, value_name = "POLICY")]
+    pub kernels: Option<String>,
 }
 
 impl TrainArgs {
@@ -106,6 +110,7 @@ impl TrainArgs {
             out: None,
             resume: None,
             quiet: false,
+            kernels: None,
         }
     }
 }
@@ -407,6 +412,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         if let Some(w) = commit_mismatch(&std::fs::read_to_string(&cp).unwrap_or_default()) {
             eprintln!("warning: {w}");
         }
+        crate::kernels::resume_run(dir, args.kernels.as_deref(), &mut cfg)?;
         return train(&cfg, dir, true, args.quiet);
     }
     let pre = preset_sets(agent, preset, args.n_neg)?;
@@ -443,6 +449,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&out)
         .with_context(|| format!("cannot create output folder {}", out.display()))?;
+    crate::kernels::start_run(&out, args.kernels.as_deref(), &mut cfg)?;
     let text = format!("# git commit {}\n{}", git_commit(), cfg.to_toml());
     std::fs::write(out.join("config.toml"), text)
         .with_context(|| format!("cannot write {}", out.join("config.toml").display()))?;

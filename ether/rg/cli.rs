@@ -53,6 +53,10 @@ pub struct RgArgs {
     /// stimuli, episodes and config are the run's own).
     #[arg(long, value_name = "DIR")]
     pub resume: Option<PathBuf>,
+    /// Kernel policy (overrides `compute.kernels`): `auto`, or e.g.
+    /// `gemm=faer|avx2|avx512,conv=im2col|winograd|direct,cols=N,malloc=keep|system`.
+    #[arg(long, value_name = "POLICY")]
+    pub kernels: Option<String>,
 }
 
 /// What `checkpoint/state.json` of an `ether rg` run folder holds besides
@@ -144,9 +148,10 @@ pub fn collect_stimuli(policy: Policy, episodes: usize, cfg: &Config) -> Stimuli
 /// checkpoint.
 pub fn run(args: RgArgs) -> Result<()> {
     if let Some(dir) = &args.resume {
-        return resume(dir, &args.sets);
+        return resume(dir, &args.sets, args.kernels.as_deref());
     }
-    let cfg = Config::load(args.config.as_deref(), &args.sets)?;
+    let mut cfg = Config::load(args.config.as_deref(), &args.sets)?;
+    let kernels = crate::kernels::install(args.kernels.as_deref(), &mut cfg)?;
     if args.episodes == 0 {
         bail!("--episodes must be > 0");
     }
@@ -170,6 +175,7 @@ pub fn run(args: RgArgs) -> Result<()> {
     // Collect and check the stimuli before anything is written.
     let data = collect_checked(args.stimuli, args.episodes, &cfg)?;
     prepare_dir(&out)?;
+    crate::kernels::write(&out, &kernels)?;
     write_atomic(
         &out.join("config.toml"),
         format!(
@@ -183,7 +189,7 @@ pub fn run(args: RgArgs) -> Result<()> {
 }
 
 /// `ether rg --resume DIR [--set rg.epochs=N] [--set rg.early_stop_acc=X]`.
-fn resume(dir: &Path, sets: &[String]) -> Result<()> {
+fn resume(dir: &Path, sets: &[String], kernels: Option<&str>) -> Result<()> {
     const MAY_CHANGE: [&str; 2] = ["rg.epochs", "rg.early_stop_acc"];
     for s in sets {
         let key = s.split('=').next().unwrap_or("").trim();
@@ -202,8 +208,9 @@ fn resume(dir: &Path, sets: &[String]) -> Result<()> {
             cp.display()
         )
     })?;
-    let cfg = Config::load(Some(&cp), sets)
+    let mut cfg = Config::load(Some(&cp), sets)
         .with_context(|| format!("--resume: cannot use {}", cp.display()))?;
+    crate::kernels::resume_run(dir, kernels, &mut cfg)?;
     let sp = checkpoint_dir(dir).join("state.json");
     let st: RgState = serde_json::from_str(&std::fs::read_to_string(&sp).with_context(|| {
         format!(

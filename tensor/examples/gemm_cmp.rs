@@ -1,7 +1,9 @@
 //! faer against our kernel (`tensor::sgemm`, AVX-512 or AVX2) on given GEMM shapes,
 //! best of three timed loops each, with the largest relative difference.
-//! Where our kernel is off (no AVX2 + FMA, or `ETHER_GEMM_FAER` set) it times
-//! faer alone.
+//! Where our kernel is off (no AVX2 + FMA, or `ETHER_KERNELS=gemm=faer`) it
+//! times faer alone; `ETHER_KERNELS=gemm=avx2` times the AVX2 kernel on an
+//! AVX-512 CPU (`ETHER_KERNELS` takes the `--kernels` grammar of
+//! `tensor::KernelPolicy::parse`).
 //!
 //! ```sh
 //! cargo run --release -p tensor --example gemm_cmp -- '2048,2048,2048;1024,1024,64,n,t'
@@ -49,7 +51,11 @@ fn main() -> Result<(), String> {
         .and_then(|s| s.parse().ok())
         .unwrap_or(2);
     let packed = std::env::var_os("PACKED").is_some();
-    // Without our kernel (or with ETHER_GEMM_FAER set) only faer is timed.
+    let spec = std::env::var("ETHER_KERNELS").unwrap_or_else(|_| "auto".into());
+    let policy = tensor::KernelPolicy::parse(&spec).map_err(|e| format!("ETHER_KERNELS: {e}"))?;
+    tensor::KernelPolicy::set(policy.clone());
+    eprintln!("kernels: {policy}");
+    // Without our kernel (gemm=faer, or no AVX2 + FMA) only faer is timed.
     let ours = tensor::sgemm::available();
     for (m, k, n, ta, tb) in parse(&spec)? {
         let a: Vec<f32> = (0..m * k).map(|i| ((i * 7 % 13) as f32) * 0.1).collect();

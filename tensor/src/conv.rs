@@ -40,7 +40,7 @@
 
 #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
 use crate::lanes::{lane_mask, load_lanes, store_lanes};
-use crate::matmul::{gemm, Acc};
+use crate::matmul::{gemm_with, Acc};
 use rayon::prelude::*;
 use wide::f32x8;
 
@@ -50,25 +50,16 @@ pub const MAX_CHUNKS: usize = 8;
 
 /// Columns one GEMM should get at least: images are grouped until their
 /// outputs reach this many pixels (see [`Conv2dGeom::group`]). Chosen by
-/// measurement (`film/fwd_bwd/1280`, DEVELOPERS.md); the environment variable
-/// `ETHER_CONV_COLS` overrides it for such measurements (`1` = one image per
+/// measurement (`film/fwd_bwd/1280`, DEVELOPERS.md); the kernel policy's
+/// `cols=N` overrides it for such measurements (`cols=1` = one image per
 /// GEMM, the kernels before grouping).
 pub const GROUP_COLS: usize = 256;
 
-fn group_cols() -> usize {
-    use std::sync::OnceLock;
-    static COLS: OnceLock<usize> = OnceLock::new();
-    *COLS.get_or_init(|| match std::env::var("ETHER_CONV_COLS") {
-        Err(_) => GROUP_COLS,
-        Ok(v) => v.parse().ok().filter(|&c| c >= 1).unwrap_or_else(|| {
-            eprintln!("ETHER_CONV_COLS={v:?} is not a whole number >= 1; using {GROUP_COLS}");
-            GROUP_COLS
-        }),
-    })
-}
-
 /// Sizes of one convolution: input `[n, c, h, w]`, weight `[o, c, kh, kw]`,
-/// output `[n, o, ho, wo]` with `ho = (h + 2·pad − kh) / stride + 1`.
+/// output `[n, o, ho, wo]` with `ho = (h + 2·pad − kh) / stride + 1`; and
+/// the kernels it runs on (the process's policy unless
+/// [`Conv2dGeom::with_kernels`] said otherwise), which its scratch sizes
+/// follow.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Conv2dGeom {
     pub n: usize,
@@ -82,6 +73,7 @@ pub struct Conv2dGeom {
     pub pad: usize,
     pub ho: usize,
     pub wo: usize,
+    pub kernels: crate::policy::Kernels,
 }
 
 impl Conv2dGeom {
@@ -119,7 +111,23 @@ impl Conv2dGeom {
             pad,
             ho: (h + 2 * pad - kh) / stride + 1,
             wo: (w + 2 * pad - kw) / stride + 1,
+            kernels: crate::policy::Kernels::current(),
         }
+    }
+
+    /// The same convolution on explicit kernels (a test of every variant
+    /// in one process). The direct forward still needs its shape and a CPU
+    /// with AVX-512F ([`Conv2dGeom::direct`]).
+    ///
+    /// # Panics
+    /// If this CPU cannot execute `kernels.gemm`, or `conv_cols` is 0.
+    #[track_caller]
+    pub fn with_kernels(self, kernels: crate::policy::Kernels) -> Self {
+        assert!(
+            crate::policy::cpu_runs(kernels.gemm) && kernels.conv_cols >= 1,
+            "Conv2dGeom::with_kernels({kernels}): this CPU cannot execute it"
+        );
+        Self { kernels, ..self }
     }
 
     /// Output shape `[n, o, ho, wo]`.
@@ -162,7 +170,7 @@ impl Conv2dGeom {
     /// Images per GEMM: enough that the group's output pixels reach
     /// [`GROUP_COLS`], at most a chunk; 1 when one image already has that many.
     pub fn group(&self) -> usize {
-        self.group_for(group_cols())
+        self.group_for(self.kernels.conv_cols)
     }
 
     fn group_for(&self, cols: usize) -> usize {
@@ -1041,7 +1049,20 @@ pub fn conv2d_forward_pre(
                     None => Acc::Replace,
                 };
                 let (m, k, n) = (g.o, g.ck(), g.hw_out());
-                gemm(y, acc, w, false, cols, false, m, k, n, 1.0, faer::Par::Seq);
+                gemm_with(
+                    g.kernels.gemm,
+                    y,
+                    acc,
+                    w,
+                    false,
+                    cols,
+                    false,
+                    m,
+                    k,
+                    n,
+                    1.0,
+                    faer::Par::Seq,
+                );
             }
         });
 }
@@ -1067,7 +1088,8 @@ fn forward_groups(
         let (col, stage_o) = (&mut col[..ck * cols], &mut stage_o[..g.o * cols]);
         let xs = staged(xs, stage, pre, g);
         group_columns(col, xs, ph, g);
-        gemm(
+        gemm_with(
+            g.kernels.gemm,
             stage_o,
             Acc::Replace,
             w,
@@ -1238,16 +1260,55 @@ fn backward_chunk(
                 c
             };
             // dW [o, ck] += dY[n] [o, hw] · colᵀ [hw, ck]
-            gemm(p, Acc::Add, dyi, false, cols, true, o, hw, ck, 1.0, seq);
+            gemm_with(
+                g.kernels.gemm,
+                p,
+                Acc::Add,
+                dyi,
+                false,
+                cols,
+                true,
+                o,
+                hw,
+                ck,
+                1.0,
+                seq,
+            );
         }
         if let Some((dx, acc)) = dx.as_mut() {
             let dxi = &mut dx[i * in_img..(i + 1) * in_img];
             // dcol [ck, hw] = Wᵀ [ck, o] · dY[n] [o, hw]
             if g.pointwise() {
-                gemm(dxi, *acc, w, true, dyi, false, ck, o, hw, 1.0, seq);
+                gemm_with(
+                    g.kernels.gemm,
+                    dxi,
+                    *acc,
+                    w,
+                    true,
+                    dyi,
+                    false,
+                    ck,
+                    o,
+                    hw,
+                    1.0,
+                    seq,
+                );
             } else {
                 let (c, ph) = col.split_at_mut(ck * hw);
-                gemm(c, Acc::Replace, w, true, dyi, false, ck, o, hw, 1.0, seq);
+                gemm_with(
+                    g.kernels.gemm,
+                    c,
+                    Acc::Replace,
+                    w,
+                    true,
+                    dyi,
+                    false,
+                    ck,
+                    o,
+                    hw,
+                    1.0,
+                    seq,
+                );
                 col2im_into(dxi, c, hw, ph, g, *acc == Acc::Replace);
             }
         }
@@ -1287,12 +1348,26 @@ fn backward_groups(
         if let Some(p) = part.as_deref_mut() {
             group_columns(col, staged(xs, x_stage, pre, g), ph, g);
             // dW [o, ck] += dY_G [o, G·hw] · col_Gᵀ [G·hw, ck]
-            gemm(p, Acc::Add, dy_g, false, col, true, o, cols, ck, 1.0, seq);
+            gemm_with(
+                g.kernels.gemm,
+                p,
+                Acc::Add,
+                dy_g,
+                false,
+                col,
+                true,
+                o,
+                cols,
+                ck,
+                1.0,
+                seq,
+            );
         }
         if let Some((dx, acc)) = dx.as_mut() {
             let dxs = &mut dx[gi * gr * in_img..][..xs.len()];
             // dcol_G [ck, G·hw] = Wᵀ [ck, o] · dY_G [o, G·hw]
-            gemm(
+            gemm_with(
+                g.kernels.gemm,
                 col,
                 Acc::Replace,
                 w,
@@ -1533,13 +1608,21 @@ pub(crate) mod tests {
 
     #[test]
     fn winograd_runs_exactly_the_cases_meant_for_it() {
-        if std::env::var("ETHER_CONV_WINOGRAD").as_deref() == Ok("0") {
-            return; // switched off for an A/B run
-        }
+        let on = crate::policy::Kernels {
+            winograd: true,
+            ..crate::policy::Kernels::current()
+        };
+        let off = crate::policy::Kernels {
+            winograd: false,
+            ..on
+        };
         let wino: Vec<bool> = CASES
             .iter()
-            .map(|(xs, ws, s, p)| Conv2dGeom::new(xs, ws, *s, *p).winograd())
+            .map(|(xs, ws, s, p)| Conv2dGeom::new(xs, ws, *s, *p).with_kernels(on).winograd())
             .collect();
+        assert!(CASES
+            .iter()
+            .all(|(xs, ws, s, p)| !Conv2dGeom::new(xs, ws, *s, *p).with_kernels(off).winograd()));
         let mut want = vec![false; 13];
         want.extend([true, true, false, false, false, false, true, false, false]);
         assert_eq!(wino, want);
@@ -1547,7 +1630,7 @@ pub(crate) mod tests {
         // hold 8 images (acting's 32 actors: 4 chunks), where im2col's would
         // hold n / 8.
         let chunking = |n: usize| {
-            let g = Conv2dGeom::new(&[n, 64, 7, 7], &[64, 64, 3, 3], 1, 1);
+            let g = Conv2dGeom::new(&[n, 64, 7, 7], &[64, 64, 3, 3], 1, 1).with_kernels(on);
             (g.winograd(), g.chunk_len(), g.chunks())
         };
         assert_eq!(chunking(15), (false, 2, 8));
@@ -1571,6 +1654,45 @@ pub(crate) mod tests {
         // An output of GROUP_COLS pixels or more is one image per GEMM.
         let big = Conv2dGeom::new(&[64, 12, 56, 56], &[32, 12, 3, 3], 2, 1);
         assert_eq!(big.group_for(GROUP_COLS), 1);
+    }
+
+    /// The convolution kernels this CPU executes (im2col, Winograd, the
+    /// direct forward and both; the direct one needs AVX-512F), on the
+    /// process's GEMM (these convolutions' GEMMs are below the size where
+    /// the GEMM choice matters; `matmul`'s tests cover every GEMM kernel).
+    /// Each is named on stderr (shown with `--nocapture`).
+    pub(crate) fn conv_variants(test: &str) -> Vec<crate::policy::Kernels> {
+        let now = crate::policy::Kernels::current();
+        let v: Vec<_> = crate::policy::Kernels::variants(&crate::KernelPolicy::current().cpu)
+            .into_iter()
+            .filter(|k| k.gemm == now.gemm)
+            .collect();
+        let names: Vec<&str> = v.iter().map(|k| k.conv_name()).collect();
+        eprintln!("{test}: conv kernels run on this CPU: {names:?}");
+        v
+    }
+
+    /// Every convolution variant this CPU executes takes its path on some
+    /// of the test cases (else the tests looping over variants would test
+    /// im2col under another name), and none takes a path it excludes.
+    #[test]
+    fn every_conv_variant_takes_its_path_on_some_case() {
+        let variants = conv_variants("every_conv_variant_takes_its_path");
+        let want = if crate::policy::cpu_runs(crate::policy::Gemm::Avx512) {
+            4
+        } else {
+            2
+        };
+        assert_eq!(variants.len(), want, "{variants:?}");
+        for kern in variants {
+            let geoms: Vec<Conv2dGeom> = CASES
+                .iter()
+                .map(|(xs, ws, s, p)| Conv2dGeom::new(xs, ws, *s, *p).with_kernels(kern))
+                .collect();
+            assert_eq!(geoms.iter().any(|g| g.winograd()), kern.winograd, "{kern}");
+            assert_eq!(geoms.iter().any(|g| g.direct()), kern.direct, "{kern}");
+            assert!(geoms.iter().any(|g| !g.winograd() && !g.direct()), "{kern}");
+        }
     }
 
     fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, g: &Conv2dGeom) -> Vec<f32> {
@@ -1599,16 +1721,20 @@ pub(crate) mod tests {
 
     #[test]
     fn forward_matches_direct_convolution() {
+        let variants = conv_variants("forward_matches_direct_convolution");
         for (k, (xs, ws, s, p)) in CASES.into_iter().enumerate() {
-            let g = Conv2dGeom::new(&xs, &ws, s, p);
+            let g0 = Conv2dGeom::new(&xs, &ws, s, p);
             let x = rnd(xs.iter().product(), 10 + k as u64);
             let w = rnd(ws.iter().product(), 20 + k as u64);
             let b = rnd(ws[0], 30 + k as u64);
             for bias in [None, Some(&b[..])] {
-                let got = forward(&x, &w, bias, &g);
-                let want = conv2d_naive(&x, &w, bias, &g);
-                for (a, e) in got.iter().zip(&want) {
-                    assert!((a - e).abs() < 1e-5, "case {k}: {a} vs {e}");
+                let want = conv2d_naive(&x, &w, bias, &g0);
+                for &kern in &variants {
+                    let g = g0.with_kernels(kern);
+                    let got = forward(&x, &w, bias, &g);
+                    for (a, e) in got.iter().zip(&want) {
+                        assert!((a - e).abs() < 1e-5, "case {k} {kern}: {a} vs {e}");
+                    }
                 }
             }
         }
@@ -1649,12 +1775,12 @@ pub(crate) mod tests {
     /// one random direction; this pins every entry).
     #[test]
     fn backward_matches_direct_gradients() {
+        let variants = conv_variants("backward_matches_direct_gradients");
         for (k, (xs, ws, s, p)) in CASES.into_iter().enumerate() {
             let g = Conv2dGeom::new(&xs, &ws, s, p);
             let x = rnd(xs.iter().product(), 120 + k as u64);
             let w = rnd(ws.iter().product(), 130 + k as u64);
             let dy = rnd(g.n * g.o * g.hw_out(), 140 + k as u64);
-            let (dx, dw) = backward(&dy, &x, &w, &g);
             let (mut ex, mut ew) = (vec![0f64; x.len()], vec![0f64; w.len()]);
             // Σ |terms| of every entry: the scale its rounding error follows.
             let (mut sx, mut sw) = (vec![0f64; x.len()], vec![0f64; w.len()]);
@@ -1691,14 +1817,17 @@ pub(crate) mod tests {
             }
             // Every path (im2col, grouped, Winograd) was within 1.4e-7 of
             // Σ|terms| when this was written: about one rounding of the scale.
-            for (name, got, want, scale) in [("dx", &dx, &ex, &sx), ("dw", &dw, &ew, &sw)] {
-                for (i, ((&a, &e), &sc)) in
-                    got.iter().zip(want.iter()).zip(scale.iter()).enumerate()
-                {
-                    assert!(
-                        (a as f64 - e).abs() < 1e-6 * (sc + 1e-3),
-                        "case {k} {name}[{i}]: {a} vs {e} (Σ|terms| {sc})"
-                    );
+            for &kern in &variants {
+                let (dx, dw) = backward(&dy, &x, &w, &g.with_kernels(kern));
+                for (name, got, want, scale) in [("dx", &dx, &ex, &sx), ("dw", &dw, &ew, &sw)] {
+                    for (i, ((&a, &e), &sc)) in
+                        got.iter().zip(want.iter()).zip(scale.iter()).enumerate()
+                    {
+                        assert!(
+                            (a as f64 - e).abs() < 1e-6 * (sc + 1e-3),
+                            "case {k} {kern} {name}[{i}]: {a} vs {e} (Σ|terms| {sc})"
+                        );
+                    }
                 }
             }
         }
@@ -1765,40 +1894,43 @@ pub(crate) mod tests {
     /// zero: a positive shift would make relu(0·scale + shift) > 0.
     #[test]
     fn input_affine_matches_the_transformed_input_bit_for_bit() {
+        let variants = conv_variants("input_affine_matches_the_transformed_input");
         for (k, (xs, ws, s, p)) in CASES.iter().enumerate() {
-            let g = Conv2dGeom::new(xs, ws, *s, *p);
-            let x = rnd(xs.iter().product(), 10 + k as u64);
-            let w = rnd(ws.iter().product(), 20 + k as u64);
-            let dy = rnd(g.n * g.o * g.hw_out(), 30 + k as u64);
-            let scale: Vec<f32> = (0..g.c).map(|i| 0.5 + 0.3 * i as f32).collect();
-            let shift: Vec<f32> = (0..g.c).map(|i| 0.25 - 0.2 * i as f32).collect();
-            let mut y = vec![0.0; x.len()];
-            let hw = g.h * g.w;
-            crate::norm::bn_apply(&mut y, &x, &scale, &shift, g.n, g.c, hw, true);
-            let pre = Some(InputAffine {
-                scale: &scale,
-                shift: &shift,
-            });
-            let mut out = vec![f32::NAN; g.n * g.o * g.hw_out()];
-            let mut scratch = vec![f32::NAN; g.scratch_len_pre()];
-            conv2d_forward_pre(&mut out, &x, pre, &w, None, &g, &mut scratch);
-            assert!(out == forward(&y, &w, None, &g), "forward, case {k}: {g:?}");
-            let (mut dx, mut dw) = (vec![0.0; x.len()], vec![0.0; w.len()]);
-            let mut partials = vec![f32::NAN; g.partials_len()];
-            conv2d_backward_pre(
-                Some((&mut dx, Acc::Add)),
-                Some(&mut dw),
-                &dy,
-                &x,
-                pre,
-                &w,
-                &g,
-                &mut scratch,
-                &mut partials,
-            );
-            let (dx_ref, dw_ref) = backward(&dy, &y, &w, &g);
-            assert!(dw == dw_ref, "weight gradient, case {k}: {g:?}");
-            assert!(dx == dx_ref, "input gradient, case {k}: {g:?}");
+            for &kern in &variants {
+                let g = Conv2dGeom::new(xs, ws, *s, *p).with_kernels(kern);
+                let x = rnd(xs.iter().product(), 10 + k as u64);
+                let w = rnd(ws.iter().product(), 20 + k as u64);
+                let dy = rnd(g.n * g.o * g.hw_out(), 30 + k as u64);
+                let scale: Vec<f32> = (0..g.c).map(|i| 0.5 + 0.3 * i as f32).collect();
+                let shift: Vec<f32> = (0..g.c).map(|i| 0.25 - 0.2 * i as f32).collect();
+                let mut y = vec![0.0; x.len()];
+                let hw = g.h * g.w;
+                crate::norm::bn_apply(&mut y, &x, &scale, &shift, g.n, g.c, hw, true);
+                let pre = Some(InputAffine {
+                    scale: &scale,
+                    shift: &shift,
+                });
+                let mut out = vec![f32::NAN; g.n * g.o * g.hw_out()];
+                let mut scratch = vec![f32::NAN; g.scratch_len_pre()];
+                conv2d_forward_pre(&mut out, &x, pre, &w, None, &g, &mut scratch);
+                assert!(out == forward(&y, &w, None, &g), "forward, case {k}: {g:?}");
+                let (mut dx, mut dw) = (vec![0.0; x.len()], vec![0.0; w.len()]);
+                let mut partials = vec![f32::NAN; g.partials_len()];
+                conv2d_backward_pre(
+                    Some((&mut dx, Acc::Add)),
+                    Some(&mut dw),
+                    &dy,
+                    &x,
+                    pre,
+                    &w,
+                    &g,
+                    &mut scratch,
+                    &mut partials,
+                );
+                let (dx_ref, dw_ref) = backward(&dy, &y, &w, &g);
+                assert!(dw == dw_ref, "weight gradient, case {k}: {g:?}");
+                assert!(dx == dx_ref, "input gradient, case {k}: {g:?}");
+            }
         }
     }
 

@@ -25,11 +25,10 @@
 //! Every output is summed over the taps in one fixed order, whatever the
 //! group, chunk or thread, so results are bit-identical across thread counts
 //! (they differ from im2col + GEMM in the last bits: another sum order).
-//! `ETHER_CONV_DIRECT=0` (or [`set_enabled`]) turns the path off, for A/B
-//! measurements.
+//! The kernel policy's `conv=im2col` or `conv=winograd` turns the path off
+//! (and `gemm=avx2` or `gemm=faer` under `conv=auto`), for A/B measurements.
 
 use crate::conv::{Conv2dGeom, InputAffine};
-use crate::switch::Switch;
 use wide::f32x8;
 
 /// Flat output positions per register tile (three 16-lane vectors).
@@ -40,34 +39,17 @@ pub const OC: usize = 8;
 /// half of a 1 MiB L2, so the tiles read the planes from cache.
 const GROUP_BYTES: usize = 448 << 10;
 
-/// The path's switch (see [`Switch`]).
-static SWITCH: Switch = Switch::new("ETHER_CONV_DIRECT");
-
-/// Whether the path is allowed: `ETHER_CONV_DIRECT` (`0` turns it off)
-/// unless [`set_enabled`] said otherwise.
-fn enabled() -> bool {
-    SWITCH.on()
-}
-
-/// Turn the direct path on or off for the rest of the process, overriding
-/// `ETHER_CONV_DIRECT` (for A/B runs in one process). Call it between
-/// convolutions only: a geometry's scratch sizes and its kernels must see the
-/// same setting.
-pub fn set_enabled(on: bool) {
-    SWITCH.set(on);
-}
-
 impl Conv2dGeom {
     /// Whether the forward runs here: a 3×3 kernel, stride 2, pad 1, even
-    /// input height and width, a multiple of [`OC`] output channels, and an
-    /// AVX-512 CPU, unless `ETHER_CONV_DIRECT=0`.
+    /// input height and width, a multiple of [`OC`] output channels, an
+    /// AVX-512 CPU, and kernels that allow it (`Kernels::direct`).
     pub fn direct(&self) -> bool {
         self.is_k3s2p1_even()
             && self.h.is_multiple_of(2)
             && self.o.is_multiple_of(OC)
             && self.o > 0
-            && crate::sgemm::isa() == Some(crate::sgemm::Isa::Avx512)
-            && enabled()
+            && self.kernels.direct
+            && crate::policy::cpu_runs(crate::policy::Gemm::Avx512)
     }
 
     /// Rows and columns of one padded phase plane, and its length.
@@ -409,13 +391,31 @@ mod tests {
         ([1, 1, 2, 2], [8, 1, 3, 3]),
     ];
 
+    /// The direct kernel and im2col (what it replaces, and what a CPU
+    /// without AVX-512F runs), named on stderr: the direct one wherever
+    /// this CPU has AVX-512F.
+    fn variants(test: &str) -> Vec<crate::policy::Kernels> {
+        let v = crate::conv::tests::conv_variants(test);
+        let has = crate::policy::cpu_runs(crate::policy::Gemm::Avx512);
+        assert_eq!(
+            v.iter().any(|k| k.direct),
+            has,
+            "{test}: direct variant skipped"
+        );
+        v.into_iter().filter(|k| !k.winograd).collect()
+    }
+
     #[test]
     fn direct_forward_matches_the_naive_convolution() {
+        for kern in variants("direct_forward_matches_the_naive_convolution") {
+            forward_matches_on(kern);
+        }
+    }
+
+    fn forward_matches_on(kern: crate::policy::Kernels) {
         for (k, (xs, ws)) in CASES.into_iter().enumerate() {
-            let g = Conv2dGeom::new(&xs, &ws, 2, 1);
-            if !g.direct() {
-                eprintln!("case {k}: no AVX-512 here (or ETHER_CONV_DIRECT=0); im2col path tested instead");
-            }
+            let g = Conv2dGeom::new(&xs, &ws, 2, 1).with_kernels(kern);
+            assert_eq!(g.direct(), kern.direct, "case {k} under {kern}");
             let x = rnd(xs.iter().product(), 10 + k as u64);
             let w = rnd(ws.iter().product(), 20 + k as u64);
             let b = rnd(ws[0], 30 + k as u64);
@@ -426,7 +426,7 @@ mod tests {
                 let want = conv2d_naive(&x, &w, bias, &g);
                 let tol = 1e-6 * g.ck() as f32;
                 for (i, (a, e)) in out.iter().zip(&want).enumerate() {
-                    assert!((a - e).abs() < tol, "case {k} [{i}]: {a} vs {e}");
+                    assert!((a - e).abs() < tol, "case {k} {kern} [{i}]: {a} vs {e}");
                 }
             }
         }
@@ -436,8 +436,14 @@ mod tests {
     /// the plain convolution.
     #[test]
     fn direct_forward_with_input_affine_matches_the_composed_ops() {
+        for kern in variants("direct_forward_with_input_affine") {
+            affine_matches_on(kern);
+        }
+    }
+
+    fn affine_matches_on(kern: crate::policy::Kernels) {
         for (k, (xs, ws)) in CASES.into_iter().enumerate() {
-            let g = Conv2dGeom::new(&xs, &ws, 2, 1);
+            let g = Conv2dGeom::new(&xs, &ws, 2, 1).with_kernels(kern);
             let x = rnd(xs.iter().product(), 40 + k as u64);
             let w = rnd(ws.iter().product(), 50 + k as u64);
             let scale = rnd(g.c, 60 + k as u64);
@@ -454,7 +460,7 @@ mod tests {
             let mut want = vec![f32::NAN; out.len()];
             let mut scratch = vec![f32::NAN; g.scratch_len()];
             conv2d_forward(&mut want, &xa, &w, None, &g, &mut scratch);
-            assert_eq!(out, want, "case {k}: fused and composed differ");
+            assert_eq!(out, want, "case {k} {kern}: fused and composed differ");
         }
     }
 

@@ -19,6 +19,8 @@
 //! - `lanes`: partial AVX2 loads and stores (a row's last `n < 8` values) shared by conv and sgemm.
 //! - [`pool`]: a size-keyed buffer pool so hot loops reuse memory.
 //! - [`par`]: the thresholds and helpers that decide when to use rayon.
+//! - [`policy`]: the kernel policy (which GEMM and convolution kernels run),
+//!   set once per process.
 //!
 //! To add a kernel: put it in its family file with `#[track_caller]` shape
 //! asserts and a unit test at the bottom of that file.
@@ -32,14 +34,15 @@ pub mod loss;
 pub mod matmul;
 pub mod norm;
 pub mod par;
+pub mod policy;
 pub mod pool;
 pub mod reduce;
 pub mod rnn;
 pub mod sgemm;
-mod switch;
 #[allow(clippy::module_inception)]
 pub mod tensor;
 pub mod winograd;
 
+pub use policy::{KernelPolicy, Kernels};
 pub use pool::Pool;
 pub use tensor::Tensor;

@@ -5,6 +5,7 @@
 //! its transpose is the same memory read column-major, so every transpose
 //! combination is a zero-copy view.
 
+use crate::policy::Gemm;
 use faer::mat::{MatMut, MatRef};
 use faer::Accum;
 
@@ -46,11 +47,16 @@ pub const SGEMM_MIN_N: usize = 96;
 /// [1024, 4096]ᵀ`). Products with an A packed once for many calls (LSTM/GRU
 /// W_hh) use ours on either ISA, in `crate::rnn`.
 pub fn uses_sgemm(m: usize, k: usize, n: usize, ta: bool) -> bool {
+    uses_sgemm_with(crate::policy::Kernels::current().gemm, m, k, n, ta)
+}
+
+/// [`uses_sgemm`] under the GEMM choice `kind` instead of the process's.
+pub fn uses_sgemm_with(kind: Gemm, m: usize, k: usize, n: usize, ta: bool) -> bool {
     let big = m * n * k >= SGEMM_MIN && n >= SGEMM_MIN_N;
-    match crate::sgemm::isa() {
-        Some(crate::sgemm::Isa::Avx512) => big,
-        Some(crate::sgemm::Isa::Avx2) => big && ta,
-        None => false,
+    match kind {
+        Gemm::Avx512 => big,
+        Gemm::Avx2 => big && ta,
+        Gemm::Faer => false,
     }
 }
 
@@ -64,6 +70,31 @@ pub fn uses_sgemm(m: usize, k: usize, n: usize, ta: bool) -> bool {
 #[allow(clippy::too_many_arguments)]
 #[track_caller]
 pub fn gemm(
+    dst: &mut [f32],
+    acc: Acc,
+    a: &[f32],
+    ta: bool,
+    b: &[f32],
+    tb: bool,
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    par: faer::Par,
+) {
+    let kind = crate::policy::Kernels::current().gemm;
+    gemm_with(kind, dst, acc, a, ta, b, tb, m, k, n, alpha, par)
+}
+
+/// [`gemm`] under the GEMM choice `kind` ([`uses_sgemm_with`]) instead of
+/// the process's policy.
+///
+/// # Panics
+/// As [`gemm`], and if this CPU cannot execute `kind`.
+#[allow(clippy::too_many_arguments)]
+#[track_caller]
+pub fn gemm_with(
+    kind: Gemm,
     dst: &mut [f32],
     acc: Acc,
     a: &[f32],
@@ -97,14 +128,16 @@ pub fn gemm(
     if m == 0 || n == 0 {
         return;
     }
-    if uses_sgemm(m, k, n, ta) {
+    if uses_sgemm_with(kind, m, k, n, ta) {
+        let isa = kind.isa().expect("uses_sgemm_with is false for faer");
         let threads = crate::par::par_threads(par);
         let (ars, acs) = if ta { (1, m) } else { (k, 1) };
         let (brs, bcs) = if tb { (1, k) } else { (n, 1) };
         // SAFETY: the asserts above bound every element of both operands and
         // of `dst`, which is a distinct `&mut` slice.
         unsafe {
-            crate::sgemm::sgemm(
+            crate::sgemm::sgemm_isa(
+                isa,
                 m,
                 n,
                 k,
@@ -321,6 +354,58 @@ mod tests {
             for i in 0..r {
                 for j in 0..c {
                     assert_eq!(dst[j * r + i], src[i * c + j]);
+                }
+            }
+        }
+    }
+
+    /// A product above the size thresholds on every GEMM kernel this CPU
+    /// executes (named on stderr), each dispatching where it should: ours on
+    /// AVX-512, ours on AVX2 only with a transposed A, faer otherwise.
+    #[test]
+    fn every_gemm_kernel_matches_naive_above_the_thresholds() {
+        let kinds = crate::policy::Kernels::gemm_variants(&crate::KernelPolicy::current().cpu);
+        eprintln!("every_gemm_kernel_matches_naive: GEMM kernels run on this CPU: {kinds:?}");
+        assert_eq!(
+            kinds.contains(&Gemm::Avx512),
+            crate::policy::cpu_runs(Gemm::Avx512)
+        );
+        assert_eq!(
+            kinds.contains(&Gemm::Avx2),
+            crate::policy::cpu_runs(Gemm::Avx2)
+        );
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let (m, k, n) = (130, 1000, 260);
+        assert!(m * k * n >= SGEMM_MIN && n >= SGEMM_MIN_N);
+        let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        for ta in [false, true] {
+            let want = matmul_naive(&a, ta, &b, false, m, k, n);
+            for &kind in &kinds {
+                let ours = match kind {
+                    Gemm::Avx512 => true,
+                    Gemm::Avx2 => ta,
+                    Gemm::Faer => false,
+                };
+                assert_eq!(uses_sgemm_with(kind, m, k, n, ta), ours, "{kind:?} ta={ta}");
+                let mut got = vec![f32::NAN; m * n];
+                let par = faer::Par::rayon(2);
+                gemm_with(
+                    kind,
+                    &mut got,
+                    Acc::Replace,
+                    &a,
+                    ta,
+                    &b,
+                    false,
+                    m,
+                    k,
+                    n,
+                    1.0,
+                    par,
+                );
+                for (g, w) in got.iter().zip(&want) {
+                    assert!((g - w).abs() < 1e-3, "{kind:?} ta={ta}: {g} vs {w}");
                 }
             }
         }

@@ -26,11 +26,13 @@
 //! the same order whatever the cut, so the result does not depend on the
 //! thread count.
 //!
-//! Which kernel runs is decided once per process ([`isa`]): AVX-512F where
-//! the CPU has it, else AVX2 + FMA, else none (then [`available`] is false
-//! and [`crate::matmul::gemm`] sends every product to faer).
-//! `ETHER_GEMM_FAER=1` turns our kernels off; `ETHER_GEMM_ISA=avx2` runs the
-//! AVX2 kernel on an AVX-512 CPU (to compare the two on one machine).
+//! Which kernel runs is the process's [`crate::policy::KernelPolicy`]
+//! ([`isa`]): automatically AVX-512F where the CPU has it, else AVX2 + FMA,
+//! else none (then [`available`] is false and [`crate::matmul::gemm`] sends
+//! every product to faer); `gemm=faer` turns ours off, `gemm=avx2` runs the
+//! AVX2 kernel on an AVX-512 CPU. [`sgemm_isa`] and [`PackedA::for_isa`]
+//! take the kernel explicitly (tests run both in one process); a packed A
+//! remembers its kernel, whose tile sizes it was packed for.
 
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
@@ -39,7 +41,7 @@ use std::cell::Cell;
 #[cfg(target_arch = "x86_64")]
 use crate::lanes::{load_lanes, store_lanes};
 
-/// The register kernel this process uses.
+/// A register kernel.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Isa {
     /// 12×32 tile in zmm registers.
@@ -95,55 +97,29 @@ const PF: usize = 16;
 #[cfg(target_arch = "x86_64")]
 const PF_A: usize = 48;
 
-/// The kernel this CPU runs (checked once), `None` where faer does every
-/// product: no AVX2 + FMA, or `ETHER_GEMM_FAER` set.
+/// The kernel of the process's policy ([`crate::policy::Kernels::current`]),
+/// `None` where faer does every product (no AVX2 + FMA, or `gemm=faer`).
 pub fn isa() -> Option<Isa> {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::sync::OnceLock;
-        static ISA: OnceLock<Option<Isa>> = OnceLock::new();
-        *ISA.get_or_init(|| {
-            if std::env::var_os("ETHER_GEMM_FAER").is_some() {
-                return None;
-            }
-            let force_avx2 = match std::env::var("ETHER_GEMM_ISA") {
-                Ok(v) if v == "avx2" => true,
-                Ok(v) => {
-                    eprintln!(
-                        "ETHER_GEMM_ISA={v:?} is not a kernel name (only \"avx2\" is); ignored"
-                    );
-                    false
-                }
-                Err(_) => false,
-            };
-            let avx2 = std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma");
-            if std::arch::is_x86_feature_detected!("avx512f") && !force_avx2 {
-                Some(Isa::Avx512)
-            } else if avx2 {
-                Some(Isa::Avx2)
-            } else {
-                None
-            }
-        })
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        None
-    }
+    crate::policy::Kernels::current().gemm.isa()
 }
 
-/// Whether this CPU runs one of our kernels.
+/// Whether this process runs one of our kernels.
 pub fn available() -> bool {
     isa().is_some()
 }
 
-/// The geometry of this process's kernel.
-///
-/// # Panics
-/// Where [`available`] is false (callers check it first).
-fn geom() -> Geom {
-    Geom::of(isa().expect("sgemm: no kernel on this CPU (sgemm::available() is false)"))
+/// Panics unless this CPU can execute `isa` (an explicit kernel choice that
+/// did not come through the policy, which admits only what the CPU runs).
+#[track_caller]
+fn check_runs(op: &str, isa: Isa) {
+    let gemm = match isa {
+        Isa::Avx512 => crate::policy::Gemm::Avx512,
+        Isa::Avx2 => crate::policy::Gemm::Avx2,
+    };
+    assert!(
+        crate::policy::cpu_runs(gemm),
+        "sgemm::{op}: this CPU cannot execute the {isa:?} kernel"
+    );
 }
 
 /// A strided read-only matrix: element `(i, j)` at `ptr[i·rs + j·cs]`.
@@ -202,11 +178,35 @@ pub struct PackedA {
     m: usize,
     k: usize,
     data: Vec<f32>,
+    /// The kernel every packing uses ([`PackedA::for_isa`]); `None`: the
+    /// process's.
+    want: Option<Isa>,
+    /// The kernel the current contents were packed for.
+    isa: Option<Isa>,
 }
 
 impl PackedA {
+    /// An empty buffer that packs for the process's kernel ([`isa`]).
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// An empty buffer that packs for `isa`, whatever the process's policy.
+    ///
+    /// # Panics
+    /// If this CPU cannot execute `isa`.
+    #[track_caller]
+    pub fn for_isa(isa: Isa) -> Self {
+        check_runs("PackedA::for_isa", isa);
+        Self {
+            want: Some(isa),
+            ..Self::default()
+        }
+    }
+
+    /// The kernel the contents were packed for (`None` before the first packing).
+    pub fn isa(&self) -> Option<Isa> {
+        self.isa
     }
 
     /// A row-major `a` `[m, k]`, packed.
@@ -298,13 +298,21 @@ impl PackedA {
     ///
     /// # Safety
     /// As [`PackedA::pack`].
+    ///
+    /// # Panics
+    /// Where the buffer was made by [`PackedA::new`] and [`available`] is false.
     pub unsafe fn pack_par(&mut self, a: Strided, m: usize, k: usize, threads: usize) {
+        let isa = self
+            .want
+            .or_else(isa)
+            .expect("PackedA::pack: no kernel in this process (sgemm::available() is false)");
         self.m = m;
         self.k = k;
+        self.isa = Some(isa);
         if self.data.len() < m * k {
             self.data.resize(m * k, 0.0);
         }
-        let g = geom();
+        let g = Geom::of(isa);
         let parts = threads.min(m.div_ceil(g.mr)).max(1);
         let rows = m.div_ceil(g.mr).div_ceil(parts) * g.mr;
         for pc in (0..k).step_by(g.kc) {
@@ -330,7 +338,8 @@ impl PackedA {
 }
 
 /// `C[m, n] (+)= alpha · A[m, k] · B[k, n]`, `C` row-major with row stride
-/// `ldc`; `accumulate = false` overwrites C. `threads` ≥ 1.
+/// `ldc`; `accumulate = false` overwrites C. `threads` ≥ 1. The process's
+/// kernel ([`isa`]).
 ///
 /// # Safety
 /// `available()` must be true; `a`, `b` must be valid for every element of
@@ -338,6 +347,28 @@ impl PackedA {
 /// overlap `a` or `b`.
 #[allow(clippy::too_many_arguments)]
 pub unsafe fn sgemm(
+    m: usize,
+    n: usize,
+    k: usize,
+    alpha: f32,
+    a: Strided,
+    b: Strided,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+    threads: usize,
+) {
+    let isa = isa().expect("sgemm: no kernel in this process (sgemm::available() is false)");
+    sgemm_isa(isa, m, n, k, alpha, a, b, c, ldc, accumulate, threads)
+}
+
+/// [`sgemm`] on the kernel `isa`, whatever the process's policy.
+///
+/// # Safety
+/// As [`sgemm`], with this CPU able to execute `isa` (checked: panics).
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn sgemm_isa(
+    isa: Isa,
     m: usize,
     n: usize,
     k: usize,
@@ -360,10 +391,13 @@ pub unsafe fn sgemm(
         }
         return;
     }
+    check_runs("sgemm_isa", isa);
     let mut pa = PackedA {
         m: 0,
         k: 0,
         data: A_BUF.with(|c| c.take()),
+        want: Some(isa),
+        isa: None,
     };
     pa.pack_par(a, m, k, threads);
     sgemm_packed(&pa, n, alpha, b, c, ldc, accumulate, threads);
@@ -390,7 +424,7 @@ pub unsafe fn sgemm_packed(
         return;
     }
     let c = OutPtr(c);
-    let g = geom();
+    let g = Geom::of(pa.isa.expect("sgemm_packed: A was never packed"));
     // Cut along the longer side, in whole register tiles.
     let (tiles, unit, by_cols) = if n >= m {
         (n.div_ceil(g.nr), g.nr, true)
@@ -461,7 +495,7 @@ unsafe fn seq(
     accumulate: bool,
 ) {
     let k = pa.k;
-    let g = geom();
+    let g = Geom::of(pa.isa.expect("sgemm: A was never packed"));
     with_buf(&B_BUF, |vb| {
         let nc_max = n.min(g.nc).div_ceil(g.nr) * g.nr;
         let bpack = aligned(vb, k.min(g.kc) * nc_max);
@@ -811,31 +845,39 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
+    /// Our kernels this CPU executes, each named on stderr (shown with
+    /// `--nocapture`) so a log says what was covered.
+    fn isas_here(test: &str) -> Vec<Isa> {
+        let cpu = &crate::policy::KernelPolicy::current().cpu;
+        let isas: Vec<Isa> = crate::policy::Kernels::gemm_variants(cpu)
+            .into_iter()
+            .filter_map(|g| g.isa())
+            .collect();
+        eprintln!("{test}: sgemm kernels run on this CPU: {isas:?}");
+        isas
+    }
+
     #[test]
     fn repack_matches_fresh_packing_on_any_thread_count() {
-        if !available() {
-            eprintln!("no AVX2 + FMA (or ETHER_GEMM_FAER set): packing not tested here");
-            return;
-        }
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-        // One buffer reused across shapes, larger then smaller, so stale
-        // contents from an earlier packing would show.
-        let mut pa = PackedA::new();
-        for &(m, k) in &[(300, 700), (37, 1030), (12, 5), (1, 1)] {
-            let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
-            for row_major in [true, false] {
-                let fresh = if row_major {
-                    PackedA::from_row_major(&a, m, k)
-                } else {
-                    PackedA::from_col_major(&a, m, k)
-                };
-                for threads in [1, 2, 3] {
-                    pa.repack(&a, m, k, row_major, threads);
-                    assert_eq!(pa.shape(), (m, k));
-                    assert!(
-                        pa.data[..m * k] == fresh.data[..m * k],
-                        "[{m}, {k}] row_major={row_major} threads={threads}: packing differs"
-                    );
+        for isa in isas_here("repack_matches_fresh_packing") {
+            // One buffer reused across shapes, larger then smaller, so stale
+            // contents from an earlier packing would show.
+            let mut pa = PackedA::for_isa(isa);
+            for &(m, k) in &[(300, 700), (37, 1030), (12, 5), (1, 1)] {
+                let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+                for row_major in [true, false] {
+                    let mut fresh = PackedA::for_isa(isa);
+                    fresh.repack(&a, m, k, row_major, 1);
+                    assert_eq!(fresh.isa(), Some(isa));
+                    for threads in [1, 2, 3] {
+                        pa.repack(&a, m, k, row_major, threads);
+                        assert_eq!(pa.shape(), (m, k));
+                        assert!(
+                            pa.data[..m * k] == fresh.data[..m * k],
+                            "{isa:?} [{m}, {k}] row_major={row_major} threads={threads}: packing differs"
+                        );
+                    }
                 }
             }
         }
@@ -843,11 +885,12 @@ mod tests {
 
     #[test]
     fn matches_naive_over_tails_strides_and_threads() {
-        if !available() {
-            eprintln!("no AVX2 + FMA (or ETHER_GEMM_FAER set): sgemm kernels not tested here");
-            return;
+        for isa in isas_here("matches_naive_over_tails_strides_and_threads") {
+            matches_naive_on(isa);
         }
-        eprintln!("sgemm kernel under test: {:?}", isa());
+    }
+
+    fn matches_naive_on(isa: Isa) {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         for &(m, k, n) in &[
             (1, 1, 1),
@@ -869,7 +912,8 @@ mod tests {
                         let ldc = n + 3;
                         let mut c = vec![0.5f32; m * ldc];
                         unsafe {
-                            sgemm(
+                            sgemm_isa(
+                                isa,
                                 m,
                                 n,
                                 k,
@@ -896,7 +940,7 @@ mod tests {
                                 let g = c[i * ldc + j] as f64;
                                 assert!(
                                     (g - w).abs() < 1e-4 * (k as f64).sqrt() + 1e-5,
-                                    "{m}x{k}x{n} ta={ta} tb={tb} t={threads} ({i},{j}): {g} vs {w}"
+                                    "{isa:?} {m}x{k}x{n} ta={ta} tb={tb} t={threads} ({i},{j}): {g} vs {w}"
                                 );
                             }
                             for j in n..ldc {
@@ -904,7 +948,7 @@ mod tests {
                             }
                         }
                         // The same product through a reused, once-packed A.
-                        let mut pa = PackedA::new();
+                        let mut pa = PackedA::for_isa(isa);
                         unsafe {
                             pa.pack(
                                 Strided {

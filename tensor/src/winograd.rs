@@ -32,8 +32,7 @@
 //! thread counts.
 
 use crate::conv::Conv2dGeom;
-use crate::matmul::{gemm, Acc};
-use crate::switch::Switch;
+use crate::matmul::{gemm_with, Acc};
 use wide::f32x8;
 
 /// Images per group: the lanes of the transforms' vectors.
@@ -48,28 +47,11 @@ pub const MIN_CHANNELS: usize = 16;
 /// [`LANES`], one per core. Acting's 32 actors run as four chunks of 8.
 pub const MIN_BATCH: usize = 2 * LANES;
 
-/// The path's switch (see [`Switch`]).
-static SWITCH: Switch = Switch::new("ETHER_CONV_WINOGRAD");
-
-/// Whether the Winograd path is allowed: `ETHER_CONV_WINOGRAD` (`0` turns it
-/// off, for A/B measurements against im2col) unless [`set_enabled`] said
-/// otherwise.
-fn enabled() -> bool {
-    SWITCH.on()
-}
-
-/// Turn the Winograd path on or off for the rest of the process, overriding
-/// `ETHER_CONV_WINOGRAD`: for A/B runs that alternate the two paths in one
-/// process (`examples/conv_ab.rs`). Call it between convolutions only: a
-/// geometry's scratch sizes and its kernels must see the same setting.
-pub fn set_enabled(on: bool) {
-    SWITCH.set(on);
-}
-
 impl Conv2dGeom {
     /// Whether this convolution runs as Winograd F(2×2, 3×3): a 3×3 kernel,
     /// stride 1, pad 1, at least [`MIN_CHANNELS`] input and output channels,
-    /// and at least [`MIN_BATCH`] images, unless `ETHER_CONV_WINOGRAD=0`.
+    /// and at least [`MIN_BATCH`] images, where the kernels allow Winograd
+    /// (`conv=im2col` or `conv=direct` in the policy turn it off).
     /// Its batch chunks then hold at least [`LANES`] images
     /// ([`Conv2dGeom::chunk_len`]), so only a batch's last chunk can leave
     /// lanes empty.
@@ -81,7 +63,7 @@ impl Conv2dGeom {
             && self.c >= MIN_CHANNELS
             && self.o >= MIN_CHANNELS
             && self.n >= MIN_BATCH
-            && enabled()
+            && self.kernels.winograd
     }
 
     /// Tiles per image: `ceil(ho / 2) × ceil(wo / 2)`.
@@ -478,7 +460,8 @@ pub(crate) fn forward_chunk(
         let n = xs.len() / in_img;
         transform_input(v, xs, n, &mut plane, g);
         for xi in 0..XI {
-            gemm(
+            gemm_with(
+                g.kernels.gemm,
                 &mut m[xi * g.o * t..][..g.o * t],
                 Acc::Replace,
                 &u[xi * g.o * g.c..][..g.o * g.c],
@@ -530,7 +513,8 @@ pub(crate) fn backward_chunk(
             for xi in 0..XI {
                 // dU_ξ [O, C] += dM_ξ [O, T] · V_ξᵀ [T, C]
                 let (mx, vx) = (&m[xi * ot..][..ot], &v[xi * ct..][..ct]);
-                gemm(
+                gemm_with(
+                    g.kernels.gemm,
                     &mut p[xi * oc..][..oc],
                     Acc::Add,
                     mx,
@@ -549,7 +533,8 @@ pub(crate) fn backward_chunk(
             for xi in 0..XI {
                 // dV_ξ [C, T] = U_ξᵀ [C, O] · dM_ξ [O, T]
                 let (ux, mx) = (&u[xi * oc..][..oc], &m[xi * ot..][..ot]);
-                gemm(
+                gemm_with(
+                    g.kernels.gemm,
                     &mut v[xi * ct..][..ct],
                     Acc::Replace,
                     ux,

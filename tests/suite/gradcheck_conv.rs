@@ -65,10 +65,14 @@ fn conv2d_3x3_stride1_pad1() {
 #[test]
 fn conv2d_3x3_stride1_pad1_winograd() {
     let (x, w) = ([64, 16, 5, 5], [16, 16, 3, 3]);
-    if std::env::var("ETHER_CONV_WINOGRAD").as_deref() != Ok("0") {
-        let g = tensor::conv::Conv2dGeom::new(&x, &w, 1, 1);
-        assert!(g.winograd(), "{g:?} should take the Winograd path");
-    }
+    // The tape's convolutions run on the process's kernel policy (`auto`
+    // in the suite: Winograd on).
+    let g = tensor::conv::Conv2dGeom::new(&x, &w, 1, 1);
+    assert_eq!(
+        g.winograd(),
+        tensor::Kernels::current().winograd,
+        "{g:?} should take the Winograd path"
+    );
     // The convolution is linear in each argument, so a central difference
     // has no truncation error and a wide step only shrinks the rounding
     // noise. At the default 1e-3 that noise reached 1.1e-2 here (the

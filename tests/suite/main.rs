@@ -30,6 +30,7 @@ mod gradcheck_shape;
 mod her_cli;
 mod her_relabel;
 mod her_schedule;
+mod kernel_variants;
 mod nn_checkpoint;
 mod nn_layers;
 mod nn_modules;

@@ -249,3 +249,46 @@ fn sigkill_then_resume_matches_the_uninterrupted_run() {
         "every run finished before its kill: the test proved nothing"
     );
 }
+
+/// The kernel policy: printed at start, written as kernels.json (the
+/// `--kernels` override recorded in config.toml too), a resume on other
+/// kernels warns while one on the same does not, and a bad policy is an
+/// error naming the token and the valid values.
+#[test]
+fn kernels_are_printed_recorded_and_checked_on_resume() {
+    let a = tmp("kernels");
+    let o = smoke(&a, &["--kernels", "gemm=faer,conv=im2col"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let want = tensor::KernelPolicy::parse("gemm=faer,conv=im2col").unwrap();
+    assert!(
+        stderr(&o).contains(&format!("kernels: {want}")),
+        "{}",
+        stderr(&o)
+    );
+    let text = std::fs::read_to_string(a.join("kernels.json")).unwrap();
+    let recorded: tensor::KernelPolicy = serde_json::from_str(&text).unwrap();
+    assert_eq!(recorded, want);
+    let cfg = std::fs::read_to_string(a.join("config.toml")).unwrap();
+    assert!(cfg.contains("kernels = \"gemm=faer,conv=im2col\""), "{cfg}");
+    // Same kernels (from the recorded config): no warning.
+    let o = resume_train(&a, &["--budget", "600"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!stderr(&o).contains("other kernels"), "{}", stderr(&o));
+    // Other kernels: a warning naming both.
+    let o = resume_train(&a, &["--budget", "720", "--kernels", "auto"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(
+        e.contains("other kernels") && e.contains("gemm=faer") && e.contains("not bit-identical"),
+        "{e}"
+    );
+    let b = tmp("kernels-bad");
+    let o = smoke(&b, &["--kernels", "gemm=blas"]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(
+        e.contains("gemm=blas") && e.contains("faer, avx2, avx512"),
+        "{e}"
+    );
+    assert!(!b.exists(), "a bad policy leaves no run folder");
+}
