@@ -51,8 +51,9 @@ fn main() -> Result<(), String> {
         .and_then(|s| s.parse().ok())
         .unwrap_or(2);
     let packed = std::env::var_os("PACKED").is_some();
-    let spec = std::env::var("ETHER_KERNELS").unwrap_or_else(|_| "auto".into());
-    let policy = tensor::KernelPolicy::parse(&spec).map_err(|e| format!("ETHER_KERNELS: {e}"))?;
+    let kernels = std::env::var("ETHER_KERNELS").unwrap_or_else(|_| "auto".into());
+    let policy =
+        tensor::KernelPolicy::parse(&kernels).map_err(|e| format!("ETHER_KERNELS: {e}"))?;
     tensor::KernelPolicy::set(policy.clone());
     eprintln!("kernels: {policy}");
     // Without our kernel (gemm=faer, or no AVX2 + FMA) only faer is timed.
