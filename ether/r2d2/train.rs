@@ -94,6 +94,10 @@ pub struct TrainArgs {
     /// No progress line on stderr.
     #[arg(long)]
     pub quiet: bool,
+    /// Kernel policy (overrides `compute.kernels`): `auto`, or e.g.
+    /// `gemm=faer|avx2|avx512,conv=im2col|winograd|direct,cols=N,malloc=keep|system`.
+    #[arg(long, value_name = "POLICY")]
+    pub kernels: Option<String>,
 }
 
 impl TrainArgs {
@@ -111,6 +115,7 @@ impl TrainArgs {
             out: None,
             resume: None,
             quiet: false,
+            kernels: None,
         }
     }
 }
@@ -445,7 +450,8 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         if let Some(w) = commit_mismatch(&text) {
             eprintln!("warning: {w}");
         }
-        if args.budget.is_some() || !args.sets.is_empty() {
+        crate::kernels::resume_run(dir, args.kernels.as_deref(), &mut cfg)?;
+        if args.budget.is_some() || !args.sets.is_empty() || args.kernels.is_some() {
             // Written back, so that a later plain `--resume` keeps the new
             // budget; the first line still names the commit that made the run.
             let first = text
@@ -491,6 +497,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&out)
         .with_context(|| format!("cannot create output folder {}", out.display()))?;
+    crate::kernels::start_run(&out, args.kernels.as_deref(), &mut cfg)?;
     let text = format!("# git commit {}\n{}", git_commit(), cfg.to_toml());
     std::fs::write(out.join("config.toml"), text)
         .with_context(|| format!("cannot write {}", out.join("config.toml").display()))?;
@@ -1037,7 +1044,7 @@ fn run_facts<'a>(cfg: &'a Config, state: &'a RunState) -> RunFacts<'a> {
 
 /// The kernels this process runs, in one line.
 fn kernels_line() -> String {
-    format!("gemm {:?}", tensor::sgemm::isa())
+    tensor::KernelPolicy::current().to_string()
 }
 
 /// The learning curve (training and greedy success ratios against
