@@ -13,6 +13,7 @@
 
 use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
+use std::fmt::Write as _;
 use std::path::Path;
 
 /// Everything a training run reads.
@@ -278,8 +279,17 @@ fn parse_value(raw: &str) -> toml::Value {
     }
 }
 
-/// Merge `src` into `dst`; keys absent from `dst` are errors naming the dotted path.
-fn merge(dst: &mut toml::Table, src: &toml::Table, prefix: &str, origin: &str) -> Result<()> {
+/// Merge `src` into `dst`; keys absent from `dst` are errors naming the
+/// dotted path and, if one is close, the nearest keys of `known` (every
+/// dotted key of the defaults). An integer given for a float key becomes a
+/// float (`learning_rate=1`).
+fn merge(
+    dst: &mut toml::Table,
+    src: &toml::Table,
+    prefix: &str,
+    origin: &str,
+    known: &[String],
+) -> Result<()> {
     for (k, v) in src {
         let path = if prefix.is_empty() {
             k.clone()
@@ -287,10 +297,18 @@ fn merge(dst: &mut toml::Table, src: &toml::Table, prefix: &str, origin: &str) -
             format!("{prefix}.{k}")
         };
         match (dst.get_mut(k), v) {
-            (None, _) => bail!("{origin}: unknown config key `{path}`"),
-            (Some(toml::Value::Table(d)), toml::Value::Table(s)) => merge(d, s, &path, origin)?,
+            (None, _) => bail!(
+                "{origin}: unknown config key `{path}`{}",
+                suggestion(&path, known)
+            ),
+            (Some(toml::Value::Table(d)), toml::Value::Table(s)) => {
+                merge(d, s, &path, origin, known)?
+            }
             (Some(toml::Value::Table(_)), _) => {
                 bail!("{origin}: `{path}` is a section, not a value")
+            }
+            (Some(slot @ toml::Value::Float(_)), toml::Value::Integer(i)) => {
+                *slot = toml::Value::Float(*i as f64)
             }
             (Some(slot), v) => *slot = v.clone(),
         }
@@ -298,8 +316,70 @@ fn merge(dst: &mut toml::Table, src: &toml::Table, prefix: &str, origin: &str) -
     Ok(())
 }
 
+/// Every dotted key (leaves, not sections) of `t`, in the table's order.
+fn leaf_keys(t: &toml::Table, prefix: &str, out: &mut Vec<String>) {
+    for (k, v) in t {
+        let path = if prefix.is_empty() {
+            k.clone()
+        } else {
+            format!("{prefix}.{k}")
+        };
+        match v {
+            toml::Value::Table(inner) => leaf_keys(inner, &path, out),
+            _ => out.push(path),
+        }
+    }
+}
+
+/// Edit distance (insertions, deletions, substitutions) between `a` and `b`.
+fn levenshtein(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut diag = row[0];
+        row[0] = i + 1;
+        for (j, cb) in b.iter().enumerate() {
+            let up = row[j + 1];
+            row[j + 1] = (diag + usize::from(ca != *cb)).min(up + 1).min(row[j] + 1);
+            diag = up;
+        }
+    }
+    row[b.len()]
+}
+
+/// `; did you mean `x`?` for the keys of `known` nearest to `key` (by the
+/// whole dotted path, or by the last part alone, which finds a key given
+/// without or under the wrong section), or nothing if none is close.
+fn suggestion(key: &str, known: &[String]) -> String {
+    let leaf = |k: &str| k.rsplit('.').next().unwrap_or(k).to_string();
+    let score = |c: &str| {
+        let (lk, lc) = (leaf(key), leaf(c));
+        // a key cut short (`budget` for `budget_obs`) is as near as a typo
+        let prefix = lk.len() >= 4 && lc.starts_with(&lk);
+        let d = levenshtein(key, c).min(levenshtein(&lk, &lc) + 1);
+        if prefix {
+            d.min(2)
+        } else {
+            d
+        }
+    };
+    let Some(best) = known.iter().map(|c| score(c)).min() else {
+        return String::new();
+    };
+    if best > (leaf(key).chars().count() / 3).max(2) {
+        return String::new();
+    }
+    let near: Vec<String> = known
+        .iter()
+        .filter(|c| score(c) == best)
+        .take(3)
+        .map(|c| format!("`{c}`"))
+        .collect();
+    format!("; did you mean {}?", near.join(" or "))
+}
+
 /// Merge one `key=value` (dotted key) into `tree`; `origin` names it in errors.
-fn apply_set(tree: &mut toml::Table, s: &str, origin: &str) -> Result<()> {
+fn apply_set(tree: &mut toml::Table, s: &str, origin: &str, known: &[String]) -> Result<()> {
     let (key, raw) = s
         .split_once('=')
         .ok_or_else(|| anyhow!("--set `{s}`: expected key=value"))?;
@@ -313,7 +393,7 @@ fn apply_set(tree: &mut toml::Table, s: &str, origin: &str) -> Result<()> {
     }
     let mut t = toml::Table::new();
     t.insert(parts[0].to_string(), v);
-    merge(tree, &t, "", origin)
+    merge(tree, &t, "", origin, known)
 }
 
 impl Config {
@@ -338,8 +418,10 @@ impl Config {
         sets: &[String],
     ) -> Result<Self> {
         let mut tree = toml::Table::try_from(Config::default()).context("serialising defaults")?;
+        let mut known = Vec::new();
+        leaf_keys(&tree, "", &mut known);
         for s in preset {
-            apply_set(&mut tree, s, &format!("preset {s}"))?;
+            apply_set(&mut tree, s, &format!("preset {s}"), &known)?;
         }
         if let Some(path) = file {
             let text = std::fs::read_to_string(path)
@@ -347,14 +429,28 @@ impl Config {
             let t: toml::Table = text
                 .parse()
                 .with_context(|| format!("config file {} is not valid TOML", path.display()))?;
-            merge(&mut tree, &t, "", &path.display().to_string())?;
+            merge(&mut tree, &t, "", &path.display().to_string(), &known)?;
         }
         for s in sets {
-            apply_set(&mut tree, s, &format!("--set {s}"))?;
+            apply_set(&mut tree, s, &format!("--set {s}"), &known)?;
         }
-        let cfg: Config = toml::Value::Table(tree)
-            .try_into()
-            .map_err(|e: toml::de::Error| anyhow!("invalid config: {}", e.message()))?;
+        // serde_path_to_error names the key whose value did not fit.
+        let cfg: Config = serde_path_to_error::deserialize(toml::Value::Table(tree)).map_err(
+            |e: serde_path_to_error::Error<toml::de::Error>| {
+                let key = e.path().to_string();
+                let origin = sets
+                    .iter()
+                    .rev()
+                    .find(|s| s.split_once('=').is_some_and(|(k, _)| k.trim() == key))
+                    .map(|s| format!("--set {s}"))
+                    .or_else(|| file.map(|f| format!("{} or the preset", f.display())))
+                    .unwrap_or_else(|| "the preset".into());
+                anyhow!(
+                    "invalid config: key `{key}` ({origin}): {}",
+                    e.inner().message()
+                )
+            },
+        )?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -476,6 +572,168 @@ impl Config {
     /// The config as TOML text (written into the run folder).
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("a Config always serialises")
+    }
+}
+
+/// `ether config` arguments.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ConfigArgs {
+    /// List every key with its value and meaning (else print the config as TOML).
+    #[arg(long)]
+    pub list: bool,
+    /// Show the values of this agent's preset [default: r2d2].
+    #[arg(long, value_enum)]
+    pub agent: Option<crate::her::AgentKind>,
+    /// Agent preset.
+    #[arg(long, value_enum, default_value_t = crate::her::Preset::Paper)]
+    pub preset: crate::her::Preset,
+    /// HIGhER++'s number of contrastive negatives n.
+    #[arg(long = "n-neg")]
+    pub n_neg: Option<usize>,
+    /// TOML file merged into the defaults.
+    #[arg(long)]
+    pub config: Option<std::path::PathBuf>,
+    /// Override a key, `--set r2d2.batch_size=32` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+}
+
+/// `ether config [--list]`: the config `ether train` would run with these
+/// arguments, as TOML or as the key list of [`key_list`].
+///
+/// # Errors
+/// A bad file, key or value (named).
+pub fn run_config_cmd(args: &ConfigArgs) -> Result<()> {
+    let agent = args.agent.unwrap_or(crate::her::AgentKind::R2d2);
+    let pre = crate::her::preset_sets(agent, args.preset, args.n_neg)?;
+    let cfg = Config::load_with_preset(&pre, args.config.as_deref(), &args.sets)?;
+    if args.list {
+        print!("{}", key_list(&cfg));
+    } else {
+        print!("{}", cfg.to_toml());
+    }
+    Ok(())
+}
+
+/// The doc comments of the config structs' fields, read from this crate's
+/// source at compile time: (struct name, field, doc, type) in source order,
+/// and (struct name, doc) of each struct.
+struct SourceDocs {
+    fields: Vec<(String, String, String, String)>,
+    structs: Vec<(String, String)>,
+}
+
+impl SourceDocs {
+    fn read() -> Self {
+        let sources = [
+            include_str!("config.rs"),
+            include_str!("her/config.rs"),
+            include_str!("rg/config.rs"),
+        ];
+        let (mut fields, mut structs) = (Vec::new(), Vec::new());
+        for src in sources {
+            let (mut doc, mut current): (Vec<&str>, Option<String>) = (Vec::new(), None);
+            for line in src.lines() {
+                let t = line.trim();
+                if let Some(d) = t.strip_prefix("///") {
+                    doc.push(d.trim());
+                    continue;
+                }
+                if t.starts_with("#[") {
+                    continue;
+                }
+                if let Some(rest) = t.strip_prefix("pub struct ") {
+                    let name: String = rest
+                        .chars()
+                        .take_while(|c| c.is_alphanumeric() || *c == '_')
+                        .collect();
+                    structs.push((name.clone(), doc.join(" ")));
+                    current = rest.trim_end().ends_with('{').then_some(name);
+                } else if line.starts_with('}') {
+                    current = None;
+                } else if let (Some(st), Some(rest)) = (&current, t.strip_prefix("pub ")) {
+                    if let Some((field, ty)) = rest.split_once(':') {
+                        let ty = ty.trim().trim_end_matches(',').to_string();
+                        fields.push((st.clone(), field.trim().into(), doc.join(" "), ty));
+                    }
+                }
+                doc.clear();
+            }
+        }
+        Self { fields, structs }
+    }
+
+    /// The struct a field of type `ty` holds (`crate::rg::RgConfig` → `RgConfig`).
+    fn struct_of(ty: &str) -> &str {
+        ty.rsplit("::").next().unwrap_or(ty)
+    }
+}
+
+/// `ether config --list`: every key of `cfg` with its value (the default
+/// for [`Config::default`]) and its doc comment, section by section in the
+/// structs' field order.
+pub fn key_list(cfg: &Config) -> String {
+    let tree = toml::Table::try_from(cfg).expect("a Config always serialises");
+    let docs = SourceDocs::read();
+    let mut out = String::from(
+        "# Every config key with its value and meaning: set one with \
+         `--set KEY=VALUE` or in a TOML file (`[section]` then `key = value`).\n",
+    );
+    list_table(&docs, "Config", &tree, "", &mut out);
+    out
+}
+
+fn list_table(docs: &SourceDocs, st: &str, t: &toml::Table, prefix: &str, out: &mut String) {
+    let mut order: Vec<(&str, &str, &str)> = docs
+        .fields
+        .iter()
+        .filter(|f| f.0 == st)
+        .map(|f| (f.1.as_str(), f.2.as_str(), f.3.as_str()))
+        .collect();
+    // keys the source scan missed still get listed, without a doc
+    for k in t.keys() {
+        if !order.iter().any(|o| o.0 == k) {
+            order.push((k.as_str(), "", ""));
+        }
+    }
+    let path = |k: &str| {
+        if prefix.is_empty() {
+            k.to_string()
+        } else {
+            format!("{prefix}.{k}")
+        }
+    };
+    // values first, then the sections
+    for (k, doc, _) in &order {
+        match t.get(*k) {
+            Some(toml::Value::Table(_)) => {}
+            Some(v) => {
+                let line = format!("{} = {v}", path(k));
+                let _ = writeln!(out, "{}", format!("{line:<44} {doc}").trim_end());
+            }
+            None => {
+                let _ = writeln!(
+                    out,
+                    "{}",
+                    format!("{:<44} (unset) {doc}", path(k)).trim_end()
+                );
+            }
+        }
+    }
+    for (k, doc, ty) in &order {
+        if let Some(toml::Value::Table(inner)) = t.get(*k) {
+            let inner_st = SourceDocs::struct_of(ty);
+            let doc = if doc.is_empty() {
+                docs.structs
+                    .iter()
+                    .find(|s| s.0 == inner_st)
+                    .map_or("", |s| s.1.as_str())
+            } else {
+                doc
+            };
+            let _ = writeln!(out, "\n{}", format!("[{}] {doc}", path(k)).trim_end());
+            list_table(docs, inner_st, inner, &path(k), out);
+        }
     }
 }
 

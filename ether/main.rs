@@ -8,6 +8,9 @@ use clap::{Parser, Subcommand};
 use ether::env::cli::EnvCmd;
 
 /// ETHER (Emergent Textual Hindsight Experience Replay), from scratch in Rust.
+///
+/// Without a subcommand, `ether` trains ETHER+ with the paper preset into a
+/// new folder under runs/ (as `ether train --agent ether+ --preset paper`).
 #[derive(Debug, Parser)]
 #[command(name = "ether", version)]
 struct Cli {
@@ -28,6 +31,12 @@ enum Command {
     Train(ether::r2d2::train::TrainArgs),
     /// Colours and shapes seen per goal over whole trajectories (paper §3.3).
     Cooccurrence(ether::rg::cli::CooccurrenceArgs),
+    /// A plan of training runs (agents × presets × n × seeds): print it
+    /// (--dry-run), run it here (--local --jobs N) or as a Slurm array (--slurm).
+    Sweep(ether::sweep::SweepArgs),
+    /// The run config: every key with its default and meaning (--list), or
+    /// the TOML `ether train` would write for an agent and preset.
+    Config(ether::config::ConfigArgs),
 }
 
 fn main() -> Result<()> {
@@ -38,6 +47,8 @@ fn main() -> Result<()> {
         Some(Command::Rg(args)) => ether::rg::cli::run(args),
         Some(Command::Train(args)) => ether::r2d2::train::run(&args),
         Some(Command::Cooccurrence(args)) => ether::rg::cli::run_cooccurrence(args),
+        Some(Command::Sweep(args)) => ether::sweep::run(&args),
+        Some(Command::Config(args)) => ether::config::run_config_cmd(&args),
         None => {
             // The main job: ETHER+ with the paper preset into a fresh run
             // folder under runs/.

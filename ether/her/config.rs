@@ -12,25 +12,33 @@
 use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 
-/// Which agent `ether train` runs.
-#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+/// Which agent `ether train` runs (`--agent`: a clap `ValueEnum`, so
+/// `--help` lists the values with these doc lines).
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, clap::ValueEnum)]
 pub enum AgentKind {
+    /// The R2D2 baseline, no relabelling (§7.2).
     #[serde(rename = "r2d2")]
+    #[value(name = "r2d2")]
     R2d2,
     /// Instruction generator trained on successes, oracle predicate (§7.3).
     #[serde(rename = "higher")]
+    #[value(name = "higher")]
     Higher,
     /// HIGhER with the derived predicate (§7.4).
     #[serde(rename = "higher+")]
+    #[value(name = "higher+")]
     HigherPlus,
     /// HIGhER+ with n contrastive all-EoS negatives (§7.5).
     #[serde(rename = "higher++")]
+    #[value(name = "higher++")]
     HigherPlusPlus,
     /// Referential-game speaker as instruction generator, listener predicate (§7.6).
     #[serde(rename = "ether")]
+    #[value(name = "ether")]
     Ether,
     /// ETHER with the semantic co-occurrence loss (§7.7).
     #[serde(rename = "ether+")]
+    #[value(name = "ether+")]
     EtherPlus,
 }
 
@@ -84,11 +92,23 @@ impl AgentKind {
 
 /// `paper`: the algorithm as the paper describes it; `repro`: what the
 /// original code ran (spec §3.6).
-#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Preset {
+    /// The algorithm as the paper's text describes it (goal bug fixed; [O] where silent).
     Paper,
+    /// What the original code ran, its bugs included.
     Repro,
+}
+
+impl Preset {
+    /// The `--preset` spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Paper => "paper",
+            Preset::Repro => "repro",
+        }
+    }
 }
 
 impl Preset {

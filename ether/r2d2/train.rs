@@ -57,14 +57,14 @@ use std::time::Instant;
 /// `ether train` arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct TrainArgs {
-    /// Agent to train: r2d2 (default), higher, higher+, higher++, ether,
-    /// ether+. With `--resume` it must match the run's (or be left out).
-    #[arg(long)]
-    pub agent: Option<String>,
-    /// Agent preset: `paper` (the algorithm as the paper describes it, goal
-    /// bug fixed) or `repro` (what the original code ran).
-    #[arg(long, default_value = "paper", conflicts_with = "resume")]
-    pub preset: String,
+    /// Agent to train [default: r2d2; bare `ether`, without a subcommand,
+    /// trains ether+ with the paper preset]. With `--resume` it must match
+    /// the run's (or be left out).
+    #[arg(long, value_enum)]
+    pub agent: Option<AgentKind>,
+    /// Agent preset.
+    #[arg(long, value_enum, default_value_t = Preset::Paper, conflicts_with = "resume")]
+    pub preset: Preset,
     /// HIGhER++'s number of contrastive negatives n (default 1).
     #[arg(long = "n-neg", conflicts_with = "resume")]
     pub n_neg: Option<usize>,
@@ -96,8 +96,8 @@ impl TrainArgs {
     /// into `runs/ether+-seed10-<unix time>`.
     pub fn paper_default() -> Self {
         Self {
-            agent: Some("ether+".into()),
-            preset: "paper".into(),
+            agent: Some(AgentKind::EtherPlus),
+            preset: Preset::Paper,
             n_neg: None,
             config: None,
             sets: Vec::new(),
@@ -385,9 +385,9 @@ pub fn commit_mismatch(text: &str) -> Option<String> {
 /// Bad config or arguments, an existing or unwritable output folder, an
 /// unreadable or corrupt checkpoint, or an I/O failure while logging.
 pub fn run(args: &TrainArgs) -> Result<()> {
-    let given = args.agent.as_deref().map(AgentKind::parse).transpose()?;
+    let given = args.agent;
     let agent = given.unwrap_or(AgentKind::R2d2);
-    let preset = Preset::parse(&args.preset)?;
+    let preset = args.preset;
     if let Some(dir) = &args.resume {
         let cp = dir.join("config.toml");
         let mut cfg = Config::load(Some(&cp), &[])
