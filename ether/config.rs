@@ -780,7 +780,80 @@ mod tests {
         assert!(err(&["r2d2=3"]).contains("is a section"));
         assert!(err(&["seed"]).contains("expected key=value"));
         assert!(err(&["rg.blur_kernel=4"]).contains("rg.blur_kernel"));
+        // a value of the wrong type names the key, the --set and the type expected
+        let e = err(&["r2d2.batch_size=abc"]);
+        assert!(
+            e.contains("key `r2d2.batch_size` (--set r2d2.batch_size=abc)"),
+            "{e}"
+        );
+        assert!(e.contains("expected usize"), "{e}");
+        let e = err(&["r2d2.target_update=soft"]);
+        assert!(
+            e.contains("`r2d2.target_update`") && e.contains("`polyak` or `hard`"),
+            "{e}"
+        );
+        // an integer for a float key is taken as the float
+        let c = Config::load(None, &sets(&["r2d2.learning_rate=1"])).unwrap();
+        assert_eq!(c.r2d2.learning_rate, 1.0);
         let missing = Config::load(Some(Path::new("/nonexistent/x.toml")), &[]).unwrap_err();
         assert!(format!("{missing:#}").contains("/nonexistent/x.toml"));
+    }
+
+    #[test]
+    fn unknown_keys_suggest_the_nearest() {
+        let err = |s: &str| Config::load(None, &sets(&[s])).unwrap_err().to_string();
+        assert!(err("r2d2.batchsize=8").ends_with("did you mean `r2d2.batch_size`?"));
+        // a key without its section finds the sections that have it
+        let e = err("batch_size=8");
+        assert!(
+            e.ends_with("did you mean `r2d2.batch_size` or `rg.batch_size`?"),
+            "{e}"
+        );
+        assert!(err("budget=8").ends_with("did you mean `budget_obs`?"));
+        assert!(err("rg.lerning_rate=1").ends_with("did you mean `rg.learning_rate`?"));
+        // nothing near: no suggestion
+        assert!(err("zzzzzzzz=1").ends_with("unknown config key `zzzzzzzz`"));
+        assert_eq!(levenshtein("kitten", "sitting"), 3);
+        assert_eq!(levenshtein("", "abc"), 3);
+    }
+
+    #[test]
+    fn key_list_has_every_key_with_its_default_and_doc() {
+        let text = key_list(&Config::default());
+        let tree = toml::Table::try_from(Config::default()).unwrap();
+        let mut keys = Vec::new();
+        leaf_keys(&tree, "", &mut keys);
+        assert!(keys.len() > 100, "{}", keys.len());
+        for k in &keys {
+            assert!(
+                text.lines().any(|l| l.starts_with(&format!("{k} = "))),
+                "{k} missing"
+            );
+        }
+        let line = |k: &str| {
+            text.lines()
+                .find(|l| l.starts_with(&format!("{k} = ")))
+                .unwrap()
+                .to_string()
+        };
+        assert!(
+            line("r2d2.batch_size").contains("= 64 ")
+                && line("r2d2.batch_size").contains("Sequences per learner update")
+        );
+        assert!(line("seed").contains("Master seed"));
+        // docs of the her and rg structs are found too
+        let docs = SourceDocs::read();
+        for st in ["HerConfig", "RgConfig", "R2d2Config"] {
+            assert!(
+                docs.fields
+                    .iter()
+                    .filter(|f| f.0 == st && !f.2.is_empty())
+                    .count()
+                    > 3,
+                "{st}"
+            );
+        }
+        assert!(text.contains("\n[her] "), "sections carry their doc");
+        assert!(!text.lines().any(|l| l.ends_with(' ')));
     }
 }

@@ -38,4 +38,5 @@ mod rg_augment;
 mod rg_cli;
 mod rg_game;
 mod rg_models;
+mod sweep_cli;
 mod train_cli;
