@@ -164,6 +164,12 @@ if [ "${REQUEUE:-1}" = 1 ]; then
   done
   say "job $job has a checkpoint at $(tail -1 "$dir/metrics.jsonl" | sed -n 's/.*"step":\([0-9]*\).*/\1/p') observations; scontrol requeue $job"
   scontrol requeue "$job"
+  # Slurm holds a requeued job back (BeginTime) for a while; start it now
+  for _ in $(seq 100); do
+    squeue -h -j "$job" -o %T 2>/dev/null | grep -q PENDING && break
+    sleep 0.2
+  done
+  scontrol update JobId="$job" StartTime=now || true
   while squeue -h -j "$job" 2>/dev/null | grep -q .; do
     if [ $(($(date +%s) - submitted)) -gt 900 ]; then
       say "job $job still queued or running after 900 s"; squeue -j "$job"; exit 1
