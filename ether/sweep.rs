@@ -839,4 +839,61 @@ mod tests {
         assert_eq!(shell_word("it's"), r"'it'\''s'");
         assert_eq!(shell_word(""), "''");
     }
+
+    #[test]
+    fn finished_is_read_from_summary_json_else_from_the_metrics() {
+        let d = std::env::temp_dir().join(format!("ether-sweep-state-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        assert_eq!(run_state(&d, None), RunState::New);
+        std::fs::create_dir_all(&d).unwrap();
+        assert_eq!(run_state(&d, None), RunState::Partial);
+        // no summary.json: the last metrics row against config.toml's budget
+        std::fs::write(
+            d.join("config.toml"),
+            "# git commit abc\nbudget_obs = 480\n",
+        )
+        .unwrap();
+        std::fs::write(d.join("metrics.jsonl"), "{\"step\":240}\n").unwrap();
+        assert_eq!(run_state(&d, None), RunState::Partial);
+        std::fs::create_dir_all(d.join("checkpoint")).unwrap();
+        std::fs::write(d.join("checkpoint/state.json"), "{}").unwrap();
+        assert_eq!(run_state(&d, None), RunState::Resumable(240));
+        std::fs::write(d.join("metrics.jsonl"), "{\"step\":240}\n{\"step\":480}\n").unwrap();
+        assert_eq!(run_state(&d, None), RunState::Finished(480));
+        // a larger plan budget makes it resumable again
+        assert_eq!(run_state(&d, Some(960)), RunState::Resumable(480));
+        // summary.json, when there, decides
+        let summary = |fin: bool, obs: u64| {
+            let text = format!("{{\"schema\": 1, \"finished\": {fin}, \"observations\": {obs}, \"budget_obs\": 480}}");
+            std::fs::write(d.join("summary.json"), text).unwrap();
+        };
+        summary(false, 480);
+        assert_eq!(run_state(&d, None), RunState::Resumable(480));
+        summary(true, 500);
+        assert_eq!(run_state(&d, None), RunState::Finished(500));
+        assert_eq!(run_state(&d, Some(960)), RunState::Resumable(500));
+        // a finished run whose checkpoint was deleted stays finished
+        std::fs::remove_dir_all(d.join("checkpoint")).unwrap();
+        assert_eq!(run_state(&d, None), RunState::Finished(500));
+        std::fs::remove_dir_all(&d).unwrap();
+    }
+
+    #[test]
+    fn moving_aside_takes_the_first_free_number() {
+        let base = std::env::temp_dir().join(format!("ether-sweep-aside-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&base);
+        let d = base.join("r2d2-repro-s10");
+        for k in 1..=2 {
+            std::fs::create_dir_all(&d).unwrap();
+            std::fs::write(d.join("x"), k.to_string()).unwrap();
+            let to = move_aside(&d).unwrap();
+            assert_eq!(to, base.join(format!("r2d2-repro-s10.partial-{k}")));
+            assert_eq!(
+                std::fs::read_to_string(to.join("x")).unwrap(),
+                k.to_string()
+            );
+            assert!(!d.exists());
+        }
+        std::fs::remove_dir_all(&base).unwrap();
+    }
 }

@@ -99,7 +99,12 @@ fn bad_agent_arguments_name_the_problem() {
     let d = tmp("bad");
     let o = smoke_train("ether++", &d, &[]);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("unknown agent"), "{}", stderr(&o));
+    // clap's ValueEnum refuses it and lists the agents
+    let e = stderr(&o);
+    assert!(
+        e.contains("invalid value 'ether++' for '--agent") && e.contains("higher++, ether, ether+"),
+        "{e}"
+    );
     let o = smoke_train("ether", &d, &["--n-neg", "2"]);
     assert!(
         stderr(&o).contains("--n-neg is only for --agent higher++"),
@@ -108,7 +113,7 @@ fn bad_agent_arguments_name_the_problem() {
     );
     let o = smoke_train("higher", &d, &["--preset", "papers"]);
     assert!(
-        stderr(&o).contains("expected `paper` or `repro`"),
+        stderr(&o).contains("[possible values: paper, repro]"),
         "{}",
         stderr(&o)
     );

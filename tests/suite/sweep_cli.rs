@@ -148,7 +148,7 @@ fn sigterm_stops_the_runs_names_them_and_the_same_command_resumes() {
         "--local", "--jobs", "2", "--agents", "r2d2", "--preset", "repro", "--seeds", "10,20",
         "--budget", "4800",
     ];
-    let mut child = sweep(&args, &d)
+    let child = sweep(&args, &d)
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
