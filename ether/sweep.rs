@@ -896,4 +896,65 @@ mod tests {
         }
         std::fs::remove_dir_all(&base).unwrap();
     }
+
+    #[test]
+    fn a_plan_file_gives_the_keys_and_flags_replace_them() {
+        let base = std::env::temp_dir().join(format!("ether-sweep-plan-{}", std::process::id()));
+        std::fs::create_dir_all(&base).unwrap();
+        let file = base.join("plan.toml");
+        std::fs::write(
+            &file,
+            "agents = [\"r2d2\", \"higher++\"]\npresets = [\"repro\"]\nn_neg = [2, 4]\n\
+             seeds = [10, 20]\nset = [\"r2d2.batch_size=8\"]\nbudget = 960\nout = \"sw\"\n",
+        )
+        .unwrap();
+        let mut args = SweepArgs {
+            plan: Some(file.clone()),
+            agents: vec![],
+            seeds: vec![30],
+            presets: vec![],
+            n_neg: vec![],
+            config: None,
+            sets: vec![],
+            budget: None,
+            out: None,
+            dry_run: true,
+            local: false,
+            jobs: 1,
+            slurm: false,
+            partition: None,
+            time: None,
+            cpus: None,
+        };
+        let plan = Plan::from_args(&args).unwrap();
+        let h = {
+            let h = fnv1a(b"r2d2.batch_size=8");
+            (h ^ (h >> 32)) as u32
+        };
+        let names: Vec<String> = plan.runs.iter().map(PlannedRun::name).collect();
+        assert_eq!(
+            names,
+            [
+                format!("r2d2-repro-s30-{h:08x}"),
+                format!("higher++-n2-repro-s30-{h:08x}"),
+                format!("higher++-n4-repro-s30-{h:08x}"),
+            ]
+        );
+        assert_eq!(plan.out, PathBuf::from("sw"));
+        assert!(plan.runs.iter().all(|r| r.budget == Some(960)));
+        // an unknown key names the file; a bad --set names the run and key
+        std::fs::write(&file, "agent = [\"r2d2\"]\n").unwrap();
+        let e = format!("{:#}", Plan::from_args(&args).unwrap_err());
+        assert!(e.contains("plan.toml") && e.contains("agent"), "{e}");
+        args.plan = None;
+        args.agents = vec![AgentKind::R2d2];
+        args.out = Some("sw".into());
+        args.sets = vec!["r2d2.batch_size=x".into()];
+        let e = format!("{:#}", Plan::from_args(&args).unwrap_err());
+        assert!(
+            e.contains("run r2d2-paper-s30-") && e.contains("`r2d2.batch_size`"),
+            "{e}"
+        );
+        std::fs::remove_dir_all(&base).unwrap();
+    }
 }
