@@ -34,6 +34,8 @@ if [ -z "${ETHER:-}" ]; then
   cargo build --release --bin ether
 fi
 ETHER=$(realpath "$ETHER")
+say "install and build took $(($(date +%s) - start_time)) s"
+start_time=$(date +%s)
 
 T=$(mktemp -d /tmp/ether-slurm-check.XXXXXX)
 chmod 755 "$T"
