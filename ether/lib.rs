@@ -13,3 +13,4 @@ pub mod r2d2;
 pub mod rg;
 pub mod run_folder;
 pub mod signals;
+pub mod sweep;

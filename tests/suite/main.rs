@@ -39,6 +39,7 @@ mod rg_augment;
 mod rg_cli;
 mod rg_game;
 mod rg_models;
+mod sweep_cli;
 mod train_cli;
 mod train_cycles;
 mod train_stop;
