@@ -11,3 +11,4 @@ pub mod nets;
 pub mod r2d2;
 pub mod rg;
 pub mod run_folder;
+pub mod run_summary;
