@@ -5,10 +5,12 @@
 pub mod alloc;
 pub mod config;
 pub mod env;
+pub mod eval;
 pub mod her;
 pub mod logging;
 pub mod nets;
 pub mod r2d2;
+pub mod report;
 pub mod rg;
 pub mod run_folder;
 pub mod run_summary;

@@ -28,6 +28,12 @@ enum Command {
     Train(ether::r2d2::train::TrainArgs),
     /// Colours and shapes seen per goal over whole trajectories (paper §3.3).
     Cooccurrence(ether::rg::cli::CooccurrenceArgs),
+    /// Greedy evaluation of a run's latest checkpoint (success, wrong
+    /// pickup, timeout with 95 % Wilson intervals) into `eval-<name>.json`.
+    Eval(ether::eval::EvalArgs),
+    /// Tables and a figure from run folders, beside the paper's values:
+    /// `results/README.md`, `results/summary.csv`.
+    Report(ether::report::ReportArgs),
 }
 
 fn main() -> Result<()> {
@@ -38,6 +44,8 @@ fn main() -> Result<()> {
         Some(Command::Rg(args)) => ether::rg::cli::run(args),
         Some(Command::Train(args)) => ether::r2d2::train::run(&args),
         Some(Command::Cooccurrence(args)) => ether::rg::cli::run_cooccurrence(args),
+        Some(Command::Eval(args)) => ether::eval::run(&args).map(|_| ()),
+        Some(Command::Report(args)) => ether::report::run(&args),
         None => {
             // The main job: ETHER+ with the paper preset into a fresh run
             // folder under runs/.

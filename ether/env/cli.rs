@@ -323,10 +323,11 @@ pub fn baseline(policy: Policy, episodes: usize, seed: u64) -> Result<Baseline> 
 }
 
 /// Gap in pixels between the room and the agent's view.
-const GAP: usize = 8;
+pub const GAP: usize = 8;
 
-/// One RGB picture (HWC): the full room frame, a gap, the partial view.
-fn picture(env: &PaperEnv, atlas: &TileAtlas) -> Vec<u8> {
+/// One RGB picture (HWC, `(2 * view_px + 8) x view_px`): the full room
+/// frame, a gap, the partial view.
+pub fn picture(env: &PaperEnv, atlas: &TileAtlas) -> Vec<u8> {
     let s = atlas.view_px();
     let mut full = vec![0u8; atlas.view_bytes()];
     atlas.render_full_hwc(&env.level().world, true, &mut full);
@@ -342,7 +343,12 @@ fn picture(env: &PaperEnv, atlas: &TileAtlas) -> Vec<u8> {
     pic
 }
 
-fn write_gif(out: &Path, frames: &[Vec<u8>], w: usize, h: usize) -> Result<()> {
+/// Write `frames` (HWC RGB, `w x h`) as a looping animated GIF, 0.4 s a
+/// frame and 1.5 s on the last.
+///
+/// # Errors
+/// The file cannot be created or written.
+pub fn write_gif(out: &Path, frames: &[Vec<u8>], w: usize, h: usize) -> Result<()> {
     use image::codecs::gif::{GifEncoder, Repeat};
     use image::{Delay, Frame, RgbaImage};
     let file =

@@ -241,18 +241,39 @@ fn read_lines(path: &Path) -> Result<Vec<(usize, String)>> {
         .collect())
 }
 
+impl LayoutRec {
+    fn to_layout(&self) -> Result<Layout> {
+        if (self.width, self.height) != (7, 7) {
+            bail!(
+                "layout is {}x{}, PickupDist is 7x7",
+                self.width,
+                self.height
+            );
+        }
+        Ok(Layout {
+            grid: hex(&self.grid_hex).context("layout.grid_hex")?,
+            agent_pos: pos(self.agent_pos),
+            agent_dir: self.agent_dir,
+            mission: self.mission.clone(),
+        })
+    }
+}
+
+/// One JSON `layout` record of the fixtures' format (extra fields such as
+/// `seed` or `objects` are ignored) as a [`Layout`] and the record's
+/// `matching_objects`, for `ether eval --layouts`.
+///
+/// # Errors
+/// Not JSON, a missing or mistyped field, a size other than 7 x 7 or bad
+/// grid hex (the caller adds file and line).
+pub fn layout_from_json(text: &str) -> Result<(Layout, Vec<[i32; 2]>)> {
+    let rec: LayoutRec = serde_json::from_str(text).map_err(|e| anyhow!("{e}"))?;
+    Ok((rec.to_layout()?, rec.matching_objects))
+}
+
 impl Episode {
     fn from_rec(r: EpisodeRec, line: usize) -> Result<Episode> {
-        let l = &r.layout;
-        if (l.width, l.height) != (7, 7) {
-            bail!("layout is {}x{}, PickupDist is 7x7", l.width, l.height);
-        }
-        let layout = Layout {
-            grid: hex(&l.grid_hex).context("layout.grid_hex")?,
-            agent_pos: pos(l.agent_pos),
-            agent_dir: l.agent_dir,
-            mission: l.mission.clone(),
-        };
+        let layout = r.layout.to_layout()?;
         let rs = &r.reset;
         let reset = ResetRecord {
             obs: view_hex(&rs.obs_hex).context("reset.obs_hex")?,

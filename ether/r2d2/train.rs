@@ -31,14 +31,13 @@
 use super::epsilon::epsilon;
 use super::feedback::feedbacks;
 use super::learner::Learner;
-use super::network::{distinct_goals, AgentNet, GOAL_LEN, N_ACTIONS};
+use super::network::{AgentNet, GOAL_LEN, N_ACTIONS};
 use super::replay::{Replay, SequenceDeque, Transition};
 use super::snapshot::{read_snapshot, write_snapshot};
 use crate::config::Config;
 use crate::env::vec_env::{stream_seed, VecEnv};
 use crate::env::wrappers::{Outcome, PaperConfig};
 use crate::her::{preset_sets, AgentKind, Hindsight, Preset};
-use crate::logging::plot::{line_chart_svg, Series};
 use crate::logging::Logger;
 use crate::run_folder::{
     checkpoint_dir, cut_back, rng_from, rng_state, swap_in_checkpoint, write_atomic, RngState,
@@ -181,118 +180,30 @@ pub fn git_commit() -> &'static str {
     env!("ETHER_GIT_COMMIT")
 }
 
-/// Goal encodings of the current goals, each distinct goal encoded once and
-/// cached until the parameters change.
-struct GoalCache {
-    map: HashMap<[u8; GOAL_LEN], Vec<f32>>,
-    tape: Tape,
-}
-
-impl GoalCache {
-    fn rows(&mut self, net: &AgentNet, params: &Params, goals: &[[u8; GOAL_LEN]]) -> Tensor {
-        let missing: Vec<[u8; GOAL_LEN]> = goals
-            .iter()
-            .filter(|g| !self.map.contains_key(*g))
-            .copied()
-            .collect();
-        // One goal per call: a row's value then never depends on which other
-        // goals happened to miss the cache (GEMM paths differ with the row
-        // count), which an exact resume with an empty cache relies on.
-        let (list, _) = distinct_goals(&missing);
-        for g in list {
-            self.tape.clear();
-            let e = net.encode_goals(&mut self.tape, params, &[g]);
-            self.map.insert(g, self.tape.value(e).data().to_vec());
-            self.tape.clear();
-        }
-        let d = net.cfg.goal_out;
-        let mut data = Vec::with_capacity(goals.len() * d);
-        for g in goals {
-            data.extend_from_slice(&self.map[g]);
-        }
-        Tensor::from_vec(&[goals.len(), d], data)
-    }
-}
+// Moved to crate::eval::greedy (issue 28 part 2, `ether eval`): GoalCache,
+// the greedy episode loop, goal_u8, argmax, zero_row. Same episodes, same
+// order, same numbers as before.
+use crate::eval::greedy::{argmax, goal_u8, play, zero_row, GoalCache, NetPolicy, Source};
 
 /// Greedy evaluation (ε = 0, BN eval mode) on `episodes` fresh episodes.
 fn evaluate(cfg: &Config, net: &AgentNet, params: &Params, index: u64, episodes: usize) -> Block {
     let n = cfg.env.num_actors.min(episodes);
-    let mut env = VecEnv::new(paper_config(cfg), n, stream_seed(cfg.seed, "eval", index));
-    let mut cache = GoalCache {
-        map: HashMap::new(),
-        tape: Tape::no_grad(),
+    let source = Source::Generated {
+        seed: stream_seed(cfg.seed, "eval", index),
+        episodes,
     };
-    let mut tape = Tape::no_grad();
-    let hsz = net.cfg.lstm_hidden;
-    let (mut h, mut c) = (Tensor::zeros(&[n, hsz]), Tensor::zeros(&[n, hsz]));
-    // Shared with the acting tape, which is cleared before the next write.
-    let mut obs = Arc::new(Tensor::zeros(&net.obs_shape(n)));
-    let (mut goals, mut pa, mut pr) = (vec![0u32; n * GOAL_LEN], vec![0u8; n], vec![0.0f32; n]);
+    let played = play(
+        &paper_config(cfg),
+        n,
+        &source,
+        &mut NetPolicy::new(net, params, n),
+        0,
+    );
     let mut block = Block::default();
-    // Each env contributes its episodes in turn until the quota is met, so
-    // the set does not depend on which env finishes first.
-    let quota: Vec<usize> = (0..n)
-        .map(|i| episodes / n + usize::from(i < episodes % n))
-        .collect();
-    let mut done_count = vec![0usize; n];
-    while block.n < episodes {
-        env.write_obs(Arc::make_mut(&mut obs).data_mut());
-        env.write_goals(&mut goals);
-        env.write_prev_actions(&mut pa);
-        env.write_prev_rewards(&mut pr);
-        let g: Vec<[u8; GOAL_LEN]> = goals.chunks_exact(GOAL_LEN).map(goal_u8).collect();
-        let e = cache.rows(net, params, &g);
-        let pa_us: Vec<usize> = pa.iter().map(|&a| a as usize).collect();
-        let (q, h2, c2) = net.act(
-            &mut tape,
-            params,
-            &obs,
-            &e,
-            &pa_us,
-            &pr,
-            (&h, &c),
-            Mode::Eval,
-        );
-        tape.clear();
-        let actions: Vec<usize> = q.data().chunks_exact(N_ACTIONS).map(argmax).collect();
-        h = h2;
-        c = c2;
-        let st = env.step(&actions).clone();
-        for i in 0..n {
-            if st.done[i] {
-                if done_count[i] < quota[i] {
-                    block.add(st.outcome[i], st.episode_len[i]);
-                }
-                done_count[i] += 1;
-                zero_row(&mut h, i);
-                zero_row(&mut c, i);
-            }
-        }
+    for e in &played.episodes {
+        block.add(Some(e.outcome), e.length);
     }
     block
-}
-
-fn goal_u8(g: &[u32]) -> [u8; GOAL_LEN] {
-    let mut out = [0u8; GOAL_LEN];
-    for (o, &t) in out.iter_mut().zip(g) {
-        *o = t as u8;
-    }
-    out
-}
-
-fn argmax(q: &[f32]) -> usize {
-    let mut best = 0;
-    for (i, &v) in q.iter().enumerate() {
-        if v > q[best] {
-            best = i;
-        }
-    }
-    best
-}
-
-fn zero_row(t: &mut Tensor, i: usize) {
-    let w = t.shape()[1];
-    t.data_mut()[i * w..(i + 1) * w].fill(0.0);
 }
 
 /// Write a checkpoint into `dir/checkpoint` (a fresh folder swapped in by
@@ -855,45 +766,11 @@ fn progress(
 }
 
 /// The learning curve (training and greedy success ratios against
-/// observations) from `metrics.jsonl`, as `learning_curve.svg`: at every
-/// checkpoint and at the end, through [`write_atomic`], so a viewer never
-/// reads half a plot.
+/// observations) from `metrics.jsonl`, as `learning_curve.svg` and `.png`:
+/// at every checkpoint and at the end, each through a rename, so a viewer
+/// never reads half a plot. (Moved to crate::report, issue 30 part 2.)
 fn write_plot(dir: &Path, agent: AgentKind) -> Result<()> {
-    let mp = dir.join("metrics.jsonl");
-    let text =
-        std::fs::read_to_string(&mp).with_context(|| format!("cannot read {}", mp.display()))?;
-    let (mut train, mut eval) = (Vec::new(), Vec::new());
-    for (i, line) in text.lines().enumerate() {
-        let v: serde_json::Value = serde_json::from_str(line)
-            .with_context(|| format!("{} line {}: not JSON", mp.display(), i + 1))?;
-        let step = v["step"].as_f64().unwrap_or(0.0);
-        if let Some(s) = v["train/success_ratio"].as_f64() {
-            train.push((step, s));
-        }
-        if let Some(s) = v["eval/success_ratio"].as_f64() {
-            eval.push((step, s));
-        }
-    }
-    let title = match agent {
-        AgentKind::R2d2 => "R2D2 success ratio".to_string(),
-        a => format!("{} success ratio", a.name()),
-    };
-    let svg = line_chart_svg(
-        &title,
-        "observations",
-        "success ratio",
-        &[
-            Series {
-                name: "train (ε-greedy, blocks of episodes)",
-                points: &train,
-            },
-            Series {
-                name: "greedy eval",
-                points: &eval,
-            },
-        ],
-    );
-    write_atomic(&dir.join("learning_curve.svg"), svg.as_bytes())
+    crate::report::write_learning_curve(dir, agent)
 }
 
 #[cfg(test)]

@@ -14,7 +14,7 @@ use crate::env::tokenizer::Tokenizer;
 use crate::env::vec_env::stream_seed;
 use crate::env::wrappers::Shared;
 use crate::env::{Action, PaperConfig, PaperEnv};
-use crate::logging::plot::{line_chart_svg, Series};
+use crate::logging::plot::{write_chart, Chart, Series};
 use crate::logging::Logger;
 use crate::rg::cooccurrence::policy_name;
 use crate::rg::data::{Split, Stimuli};
@@ -427,24 +427,18 @@ fn eta(epoch: usize, epochs: usize, per_epoch: f64) -> String {
     }
 }
 
-/// `accuracy.svg`: train and validation accuracy against the epoch.
+/// `accuracy.svg` and `accuracy.png`: train and validation accuracy against the epoch.
 fn write_curves(out: &Path, name: &str, train: &[(f64, f64)], val: &[(f64, f64)]) -> Result<()> {
-    let svg = line_chart_svg(
-        &format!("referential game ({name} stimuli)"),
-        "epoch",
-        "accuracy",
-        &[
-            Series {
-                name: "train",
-                points: train,
-            },
-            Series {
-                name: "validation",
-                points: val,
-            },
-        ],
-    );
-    write_atomic(&out.join("accuracy.svg"), svg.as_bytes())
+    write_chart(
+        &out.join("accuracy"),
+        &Chart {
+            title: &format!("referential game ({name} stimuli)"),
+            x_label: "epoch",
+            y_label: "accuracy",
+            series: &[Series::new("train", train), Series::new("validation", val)],
+            refs: &[],
+        },
+    )
 }
 
 /// Create the run folder; refuse a path that is a file.
