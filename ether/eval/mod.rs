@@ -290,12 +290,14 @@ pub fn run(args: &EvalArgs) -> Result<EvalFile> {
         },
     };
     let pcfg = paper_config(&lr.cfg);
-    let mut policy = NetPolicy::new(
-        &lr.net,
-        &lr.params,
-        lr.cfg.env.num_actors.min(levels.len().max(args.episodes)),
-    );
-    let played = play(&pcfg, lr.cfg.env.num_actors, &source, &mut policy, args.gif);
+    let total = match &source {
+        Source::Layouts(l) => l.len(),
+        Source::Generated { episodes, .. } => *episodes,
+    };
+    // As many envs as training had actors (one batch through the network).
+    let n = lr.cfg.env.num_actors.min(total);
+    let mut policy = NetPolicy::new(&lr.net, &lr.params, n);
+    let played = play(&pcfg, n, &source, &mut policy, args.gif);
     let file = eval_file(args, &lr, &name, &played);
     let out = args.run.join(format!("eval-{name}.json"));
     let text = serde_json::to_string_pretty(&file).expect("an eval file always serialises");

@@ -180,7 +180,7 @@ fn gifs_decode_with_one_frame_per_state() {
 
 /// Missing run, run without checkpoint, malformed layout line, a layout
 /// whose matching objects contradict its mission: each refused, naming
-/// the folder or file and line.
+/// the folder or file and line (and a short valid file plays).
 #[test]
 fn bad_input_is_refused_naming_the_file_and_line() {
     let eval = |run: &Path, extra: &[&str]| {
@@ -205,6 +205,18 @@ fn bad_input_is_refused_naming_the_file_and_line() {
     assert!(o.status.success(), "{}", stderr(&o));
     let text = std::fs::read_to_string(layouts_file()).unwrap();
     let lines: Vec<&str> = text.lines().take(3).collect();
+    // Fewer layouts than actors (3 < 4) play fine, one episode each.
+    let few = run.join("few.jsonl");
+    std::fs::write(&few, lines.join("\n")).unwrap();
+    let o = ether()
+        .args(["eval", "--run"])
+        .arg(&*run)
+        .arg("--layouts")
+        .arg(&few)
+        .output()
+        .expect("runs");
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(read_eval(&run.join("eval-few.json")).episodes, 3);
     let bad = run.join("bad.jsonl");
     std::fs::write(&bad, format!("{}\n{{\"width\": 7,\n", lines[0])).unwrap();
     let e = eval(&run, &["--layouts", bad.to_str().unwrap()]);
