@@ -627,11 +627,14 @@ fn section_overrides(s: &mut String, groups: &[Group]) {
     s.push('\n');
 }
 
+/// `(x, low, high)` points of a band.
+pub type Band = Vec<(f64, f64, f64)>;
+
 /// Mean and min–max band over the runs' curves on a common grid of 61
 /// points: at each grid point, the runs whose curve spans it, each
 /// interpolated linearly between its block points. One run: its own points
 /// and no band. Ratios in %.
-pub fn mean_band(curves: &[&[(f64, f64)]]) -> (Vec<(f64, f64)>, Vec<(f64, f64, f64)>) {
+pub fn mean_band(curves: &[&[(f64, f64)]]) -> (Vec<(f64, f64)>, Band) {
     let spans: Vec<(f64, f64)> = curves
         .iter()
         .filter(|c| !c.is_empty())
