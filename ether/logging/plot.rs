@@ -138,7 +138,8 @@ fn ranges(chart: &Chart) -> ((f64, f64), (f64, f64)) {
     if y1 <= y0 {
         y1 = y0 + 1.0;
     }
-    ((x0, x1), (y0, y1 + 0.05 * (y1 - y0)))
+    // A little room right and above, so edge dots are not cut in half.
+    ((x0, x1 + 0.02 * (x1 - x0)), (y0, y1 + 0.05 * (y1 - y0)))
 }
 
 /// `200k` style ticks above 10 000.

@@ -198,7 +198,12 @@ pub fn read_run(dir: &Path) -> Result<Run> {
     }
     let timing = read_jsonl(&dir.join("timing.jsonl"))?;
     let sps = timing.iter().rev().find_map(|r| r["time/sps"].as_f64());
-    let observations = s.map_or(last_step, |s| s.observations);
+    // Without a summary: the later of the last metrics row and the checkpoint.
+    let ck_obs = std::fs::read_to_string(crate::run_folder::checkpoint_dir(dir).join("state.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["observations"].as_u64());
+    let observations = s.map_or(last_step.max(ck_obs.unwrap_or(0)), |s| s.observations);
     let finished = s.map_or(observations >= budget_obs, |s| s.finished);
     let final_train = s
         .and_then(|s| s.last_block.as_ref().map(|b| b.success))

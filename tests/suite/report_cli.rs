@@ -52,6 +52,9 @@ fn report_groups_smoke_runs_and_keeps_unfinished_ones_apart() {
         "{cfg}"
     );
     std::fs::write(u.join("config.toml"), cfg).unwrap();
+    // Its checkpoint is further on than its last metrics row.
+    std::fs::create_dir_all(u.join("checkpoint")).unwrap();
+    std::fs::write(u.join("checkpoint/state.json"), "{\"observations\": 720}").unwrap();
     // `b` has a summary.json (wall time by phase) and a greedy evaluation.
     let summary = ether::run_summary::RunSummary {
         schema: 1,
@@ -106,7 +109,7 @@ fn report_groups_smoke_runs_and_keeps_unfinished_ones_apart() {
         "## Cost",
         "16.54 ± 1.37 (T1)",
         "unfinished (seed 3)",
-        "480 of 100\u{202f}000",
+        "720 of 100\u{202f}000",
         "Test CPU, 2 threads",
         "r2d2.discount=0.9",
         "seed0-n4 (4 episodes)",
@@ -134,7 +137,7 @@ fn report_groups_smoke_runs_and_keeps_unfinished_ones_apart() {
     );
     assert!(
         rows.iter()
-            .any(|r| r.starts_with("u,G1,") && r.contains(",false,100000,480,")),
+            .any(|r| r.starts_with("u,G1,") && r.contains(",false,100000,720,")),
         "{csv}"
     );
     assert!(png_dims(&out.join("success.png")).0 > 640);
