@@ -5,12 +5,15 @@
 pub mod alloc;
 pub mod config;
 pub mod env;
+pub mod eval;
 pub mod her;
 pub mod kernels;
 pub mod logging;
 pub mod nets;
 pub mod r2d2;
+pub mod report;
 pub mod rg;
 pub mod run_folder;
+pub mod run_summary;
 pub mod signals;
 pub mod sweep;

@@ -37,6 +37,12 @@ enum Command {
     /// The run config: every key with its default and meaning (--list), or
     /// the TOML `ether train` would write for an agent and preset.
     Config(ether::config::ConfigArgs),
+    /// Greedy evaluation of a run's latest checkpoint (success, wrong
+    /// pickup, timeout with 95 % Wilson intervals) into `eval-<name>.json`.
+    Eval(ether::eval::EvalArgs),
+    /// Tables and a figure from run folders, beside the paper's values:
+    /// `results/README.md`, `results/summary.csv`.
+    Report(ether::report::ReportArgs),
 }
 
 fn main() -> Result<()> {
@@ -57,6 +63,8 @@ fn main() -> Result<()> {
         }
         Some(Command::Sweep(args)) => ether::sweep::run(&args),
         Some(Command::Config(args)) => ether::config::run_config_cmd(&args),
+        Some(Command::Eval(args)) => ether::eval::run(&args).map(|_| ()),
+        Some(Command::Report(args)) => ether::report::run(&args),
         None => {
             // The main job: ETHER+ with the paper preset into a fresh run
             // folder under runs/.

@@ -253,6 +253,10 @@ mod tests {
             rg: 2.0,
         };
         let v = build(&dir, &facts("ether+", &wall, 100)).unwrap();
+        // What `ether report` and `ether sweep` read.
+        let typed: crate::run_summary::RunSummary =
+            serde_json::from_value(v.clone()).expect("the report's schema");
+        assert!(typed.finished && typed.hindsight.is_some());
         assert_eq!(v["finished"], true);
         assert_eq!(v["last_block"]["observations"], 20);
         assert_eq!(v["last_block"]["success"], 0.5);
