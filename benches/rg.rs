@@ -3,7 +3,9 @@
 //! ⟨logits, G2⟩), `listener/fwd_bwd/32x32` (32 games × 32 stimuli, impatient
 //! hinge, gradients to parameters and message) and `rg_update/32x32` (speaker,
 //! listener, hinge, 1e-5 lazy and co-occurrence, backward, Adam), all at
-//! paper sizes in train mode.
+//! paper sizes in train mode; `rg_update_batch/32x32` is that update with
+//! `rg.candidates = "batch"` (the listener encodes the batch's 32 copies and
+//! scores every message against all 32: `Listener::forward_shared`).
 //!
 //! Run: `cargo bench --bench rg` (2 threads by default).
 
@@ -94,36 +96,55 @@ fn benches(c: &mut Criterion) {
     let goals: Vec<[u32; GOAL_LEN]> = (0..GAMES)
         .map(|_| std::array::from_fn(|_| r.random_range(0..VOCAB as u32)))
         .collect();
-    c.bench_function("rg_update/32x32", |b| {
-        b.iter(|| {
-            let mut t = Tape::new();
-            let noise = Speaker::draw_noise(GAMES, &mut r);
-            let xv = t.input(x.clone());
-            let out = mu.speaker.forward(
-                &mut t,
-                &mu.params,
-                &mu.encoder,
-                xv,
-                Mode::Train,
-                MessageMode::Stgs(&noise),
-                None,
-                &mut r,
-            );
-            let sv = t.input(stimuli.clone());
-            let s = mu
-                .listener
-                .forward(&mut t, &mu.params, out.message, sv, Mode::Train);
-            let h = losses::impatient_hinge(&mut t, s, &target);
-            let lazy = losses::lazy_loss(&mut t, &out.probs);
-            let lazy = t.scale(lazy, 1e-5);
-            let (tg, mk) = losses::cooccurrence_targets(&goals, CoMode::Dual, 0.2, &mut r);
-            let co = losses::cooccurrence_loss(&mut t, out.cos.expect("prior on"), tg, mk, 100.0);
-            let a = t.add(h, lazy);
-            let loss = t.add(a, co);
-            let grads = t.backward(loss);
-            mu.adam.step(&mut mu.params, &grads);
-        })
-    });
+    let copies = obs(GAMES, 6);
+    let own: Vec<usize> = (0..GAMES).collect();
+    for (id, shared) in [("rg_update/32x32", false), ("rg_update_batch/32x32", true)] {
+        c.bench_function(id, |b| {
+            b.iter(|| {
+                let mut t = Tape::new();
+                let noise = Speaker::draw_noise(GAMES, &mut r);
+                let xv = t.input(x.clone());
+                let out = mu.speaker.forward(
+                    &mut t,
+                    &mu.params,
+                    &mu.encoder,
+                    xv,
+                    Mode::Train,
+                    MessageMode::Stgs(&noise),
+                    None,
+                    &mut r,
+                );
+                let (s, label) = if shared {
+                    let sv = t.input(copies.clone());
+                    let s = mu.listener.forward_shared(
+                        &mut t,
+                        &mu.params,
+                        None,
+                        out.message,
+                        sv,
+                        Mode::Train,
+                    );
+                    (s, &own)
+                } else {
+                    let sv = t.input(stimuli.clone());
+                    let s = mu
+                        .listener
+                        .forward(&mut t, &mu.params, out.message, sv, Mode::Train);
+                    (s, &target)
+                };
+                let h = losses::impatient_hinge(&mut t, s, label);
+                let lazy = losses::lazy_loss(&mut t, &out.probs);
+                let lazy = t.scale(lazy, 1e-5);
+                let (tg, mk) = losses::cooccurrence_targets(&goals, CoMode::Dual, 0.2, &mut r);
+                let co =
+                    losses::cooccurrence_loss(&mut t, out.cos.expect("prior on"), tg, mk, 100.0);
+                let a = t.add(h, lazy);
+                let loss = t.add(a, co);
+                let grads = t.backward(loss);
+                mu.adam.step(&mut mu.params, &grads);
+            })
+        });
+    }
 }
 
 criterion_group! {

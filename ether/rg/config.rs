@@ -19,6 +19,24 @@ pub enum CoMode {
     PositivesOnly,
 }
 
+/// Where a training game's K distractors come from (`rg.candidates`).
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Candidates {
+    /// K distractors drawn per game from the split, each stimulus of each
+    /// game augmented on its own (the original code: the listener encodes
+    /// G·(K+1) images per update).
+    Sampled,
+    /// The batch's own targets: each message is scored against the
+    /// listener's copies of all G targets of the batch (drawn without
+    /// replacement from the split, so for each game the other G − 1 are a
+    /// uniform draw without replacement that excludes the target; K = G − 1,
+    /// `rg.k_train` unused). The listener encodes G images per update; each
+    /// listener copy is one augmentation draw per image per batch, shared by
+    /// the G games. Validation keeps per-game sampling with `rg.k_val`.
+    Batch,
+}
+
 /// Referential-game settings.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -102,6 +120,9 @@ pub struct RgConfig {
     /// runs): the listener gets an independently augmented copy of the
     /// speaker's frame.
     pub object_centric: bool,
+    /// Training candidates: `sampled` (per-game distractors, the original
+    /// code) or `batch` (the batch's other targets, see [`Candidates`]).
+    pub candidates: Candidates,
     /// Co-occurrence loss mode (ETHER+).
     pub cooccurrence: CoMode,
     /// λ of the co-occurrence loss.
@@ -163,6 +184,7 @@ impl Default for RgConfig {
             jitter_saturation: 0.8,
             jitter_hue: 0.1,
             object_centric: false,
+            candidates: Candidates::Sampled,
             cooccurrence: CoMode::Off,
             co_lambda: 100.0,
             co_eps_max: 0.2,
@@ -278,6 +300,15 @@ impl RgConfig {
             (
                 (0.0..1.0).contains(&self.co_eps_max),
                 "rg.co_eps_max must be in [0, 1)".into(),
+            ),
+            (
+                self.candidates == Candidates::Sampled
+                    || !(self.descriptive || self.object_centric),
+                "rg.candidates = \"batch\" scores the batch's own listener copies; \
+                 it has no descriptive replacement or object-centric copy \
+                 (set rg.descriptive = false and rg.object_centric = false, \
+                 or rg.candidates = \"sampled\")"
+                    .into(),
             ),
         ];
         for (ok, msg) in checks {

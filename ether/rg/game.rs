@@ -10,7 +10,7 @@
 use crate::env::tokenizer::{Tokenizer, GOAL_LEN, VOCAB};
 use crate::nets::encoder::Encoder;
 use crate::rg::augment::augment;
-use crate::rg::config::{CoMode, RgConfig};
+use crate::rg::config::{Candidates, CoMode, RgConfig};
 use crate::rg::data::{Split, Stimuli};
 use crate::rg::listener::Listener;
 use crate::rg::losses;
@@ -194,8 +194,11 @@ impl PassStats {
 pub struct Batch {
     /// Speaker inputs [G, C, S, S].
     pub speaker_x: Tensor,
-    /// Listener stimuli [G·(K+1), C, S, S], game-major.
+    /// Listener stimuli [G·(K+1), C, S, S], game-major; with `shared`, the
+    /// G listener copies [G, C, S, S] every game is scored against.
     pub stimuli: Tensor,
+    /// Candidates from the batch (`rg.candidates = "batch"`): label i is game i's own copy.
+    pub shared: bool,
     /// Label per game (position of the target, or K+1 when it was removed).
     pub label: Vec<usize>,
     /// Slots of the targets.
@@ -296,7 +299,40 @@ impl RgModel {
         Batch {
             speaker_x: Tensor::from_vec(&[g, c, sd, sd], sx),
             stimuli: Tensor::from_vec(&[g * (k + 1), c, sd, sd], st),
+            shared: false,
             label,
+            targets: targets.to_vec(),
+        }
+    }
+
+    /// Assemble the games of `rg.candidates = "batch"` for `targets` (drawn
+    /// without replacement from the split): the speaker's copy and the
+    /// listener's copy of every target, each augmented independently, once
+    /// per batch; game i scores its message against all G listener copies,
+    /// its own at position i (label i). Consumes no RNG besides the augmentations.
+    pub fn assemble_shared<R: Rng + ?Sized>(
+        &self,
+        data: &Stimuli,
+        targets: &[usize],
+        rng: &mut R,
+    ) -> Batch {
+        let n = data.obs_len;
+        let g = targets.len();
+        let mut sx = vec![0.0f32; g * n];
+        let mut st = vec![0.0f32; g * n];
+        for (gi, &t) in targets.iter().enumerate() {
+            for buf in [&mut sx, &mut st] {
+                let o = &mut buf[gi * n..(gi + 1) * n];
+                data.write_obs(t, o);
+                augment(o, self.side, &self.cfg, rng);
+            }
+        }
+        let (c, sd) = (self.channels, self.side);
+        Batch {
+            speaker_x: Tensor::from_vec(&[g, c, sd, sd], sx),
+            stimuli: Tensor::from_vec(&[g, c, sd, sd], st),
+            shared: true,
+            label: (0..g).collect(),
             targets: targets.to_vec(),
         }
     }
@@ -355,9 +391,13 @@ impl RgModel {
             .speaker
             .forward(&mut tape, p, &self.encoder, x, mode, msg_mode, None, rng);
         let stim = tape.input(b.stimuli.clone());
-        let scores =
+        let scores = if b.shared {
             self.listener
-                .forward_with(&mut tape, p, Some(&self.encoder), out.message, stim, mode);
+                .forward_shared(&mut tape, p, Some(&self.encoder), out.message, stim, mode)
+        } else {
+            self.listener
+                .forward_with(&mut tape, p, Some(&self.encoder), out.message, stim, mode)
+        };
         let hinge = losses::impatient_hinge(&mut tape, scores, &b.label);
         let mut total = hinge;
         let info = losses::information_loss(&mut tape, &out.probs);
@@ -381,7 +421,11 @@ impl RgModel {
             total = tape.add(total, l);
         }
         let goals: Vec<[u32; GOAL_LEN]> = b.targets.iter().map(|&t| *data.goal(t)).collect();
-        if let (Some(cos), true) = (out.cos, self.cfg.cooccurrence != CoMode::Off) {
+        if self.cfg.cooccurrence != CoMode::Off {
+            // the speaker builds λ_w, A and Bv whenever the loss is on
+            let cos = out
+                .cos
+                .expect("RgModel::batch: rg.cooccurrence is on but the speaker has no cosines");
             let (t, m) = losses::cooccurrence_targets(
                 &goals,
                 self.cfg.cooccurrence,
@@ -487,8 +531,15 @@ impl RgModel {
         let mut order: Vec<usize> = data.targets(split).collect();
         order.shuffle(rng);
         let train = split == Split::Train;
+        // candidates from the batch: K = G − 1 (rg.k_train unused)
+        let shared = train && self.cfg.candidates == Candidates::Batch;
+        let k = if shared {
+            self.cfg.batch_size.min(order.len()).saturating_sub(1)
+        } else {
+            self.k(split)
+        };
         let mut stats = PassStats {
-            k: self.k(split),
+            k,
             ..PassStats::default()
         };
         let total = order
@@ -502,7 +553,11 @@ impl RgModel {
             // the lazy gate reads the running accuracy of this epoch so far
             let lazy_on = train && stats.accuracy() > self.cfg.lazy_gate_acc;
             let t0 = std::time::Instant::now();
-            let b = self.assemble(data, split, chunk, rng);
+            let b = if shared {
+                self.assemble_shared(data, chunk, rng)
+            } else {
+                self.assemble(data, split, chunk, rng)
+            };
             self.batch(data, tok, &b, train, lazy_on, &mut stats, rng);
             stats.seconds += t0.elapsed().as_secs_f64();
             progress(stats.batches, total, &stats);

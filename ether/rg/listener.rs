@@ -226,6 +226,47 @@ impl Listener {
         self.forward_with(tape, params, None, message, stimuli, mode)
     }
 
+    /// Scores [G, 10, G] of every message of `message` [G, 10, 64] against
+    /// every one of the G `stimuli` [G, C, H, W] (`rg.candidates = "batch"`):
+    /// game i's candidates are the batch's G listener copies in order, its
+    /// own at position i. The same function as [`Listener::forward_with`] on
+    /// the G·G stimuli that repeat the G copies for every game (batch-norm
+    /// statistics included: each copy then appears G times), with G images
+    /// encoded instead of G². Not for the descriptive variant.
+    ///
+    /// # Panics
+    /// If the message is not [G, 10, 64] for the G stimuli, or the listener is descriptive.
+    #[track_caller]
+    pub fn forward_shared(
+        &self,
+        tape: &mut Tape,
+        params: &Params,
+        encoder: Option<&Encoder>,
+        message: Var,
+        stimuli: Var,
+        mode: Mode,
+    ) -> Var {
+        let ms = tape.shape(message).to_vec();
+        let g = tape.shape(stimuli)[0];
+        assert!(
+            ms.len() == 3 && ms[0] == g && ms[1] == GOAL_LEN && ms[2] == VOCAB,
+            "Listener::forward_shared: message {ms:?} must be [{g}, 10, 64] for {g} stimuli"
+        );
+        assert!(
+            self.nu.is_none(),
+            "Listener::forward_shared: the descriptive listener needs per-game candidates"
+        );
+        let f = self.features(tape, params, encoder, stimuli, mode);
+        let d = tape.shape(f)[1];
+        let flat = tape.reshape(message, &[g * GOAL_LEN, VOCAB]);
+        let e = self.msg_emb.forward(tape, params, flat);
+        let e = tape.reshape(e, &[g, GOAL_LEN, self.msg_emb.cfg.out_features]);
+        let (h, _) = self.lstm.forward(tape, params, e, None);
+        let h = tape.reshape(h, &[g * GOAL_LEN, d]);
+        let s = tape.matmul_t(h, false, f, true);
+        tape.reshape(s, &[g, GOAL_LEN, g])
+    }
+
     /// [`Listener::forward`] with the shared encoder (needed when the
     /// listener shares it).
     #[track_caller]

@@ -30,7 +30,7 @@ pub mod losses;
 pub mod metrics;
 pub mod speaker;
 
-pub use config::{CoMode, RgConfig};
+pub use config::{Candidates, CoMode, RgConfig};
 pub use data::{Split, Stimuli};
 pub use game::{PassStats, RgModel};
 pub use listener::Listener;

@@ -14,7 +14,7 @@
 
 use crate::env::tokenizer::{EOS, GOAL_LEN, SOS, VOCAB};
 use crate::nets::encoder::Encoder;
-use crate::rg::config::RgConfig;
+use crate::rg::config::{CoMode, RgConfig};
 use autodiff::ops::random::gumbel_noise;
 use autodiff::{Params, Tape, Tensor, Var};
 use nn::{
@@ -49,7 +49,8 @@ pub struct SpeakerOutput {
     pub tau: Vec<Var>,
     /// Greedy ids, row-major [B][10], every position after the first EoS set to EoS.
     pub ids: Vec<[u32; GOAL_LEN]>,
-    /// Cosines c_w = ⟨norm(A λ_w), norm(Bv v)⟩ [B, 64] (semantic prior on).
+    /// Cosines c_w = ⟨norm(A λ_w), norm(Bv v)⟩ [B, 64] (semantic prior or
+    /// co-occurrence loss on).
     pub cos: Option<Var>,
 }
 
@@ -64,7 +65,12 @@ pub struct Speaker {
     pub decoder: Mlp,
     pub decoder_out: Linear,
     pub temperature: Linear,
+    /// The word embeddings λ_w and their projections A, Bv: built when the
+    /// semantic prior is mixed in or the co-occurrence loss reads the
+    /// cosines (ETHER+ with `rg.semantic_prior = false`, the paper's loss).
     pub prior: Option<Prior>,
+    /// Mix π(v) = softmax(cos) into p_l (`rg.semantic_prior`).
+    pub mix_prior: bool,
     pub hidden: usize,
 }
 
@@ -120,7 +126,8 @@ impl Speaker {
             &p("temperature"),
             rng,
         );
-        let prior = cfg.semantic_prior.then(|| Prior {
+        let cosines = cfg.semantic_prior || cfg.cooccurrence != CoMode::Off;
+        let prior = cosines.then(|| Prior {
             emb: Embedding::new(
                 &EmbeddingConfig::new(VOCAB, d),
                 params,
@@ -150,6 +157,7 @@ impl Speaker {
             decoder_out,
             temperature,
             prior,
+            mix_prior: cfg.semantic_prior,
             hidden: h,
         }
     }
@@ -209,8 +217,8 @@ impl Speaker {
         let (cos, prior) = match &self.prior {
             Some(pr) => {
                 let c = self.prior_cosine(tape, params, pr, v);
-                let pi = tape.softmax(c, 1);
-                (Some(c), Some(pi))
+                let pi = self.mix_prior.then(|| tape.softmax(c, 1));
+                (Some(c), pi)
             }
             None => (None, None),
         };

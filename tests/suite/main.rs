@@ -35,6 +35,7 @@ mod nn_layers;
 mod nn_modules;
 mod nn_optim;
 mod rg_augment;
+mod rg_candidates;
 mod rg_cli;
 mod rg_game;
 mod rg_models;
