@@ -132,6 +132,24 @@ pub struct Hindsight {
     /// Wall clock spent in supervised and RG training (not checkpointed).
     pub sup_seconds: f64,
     pub rg_seconds: f64,
+    /// Where the supervised calls spend it (not checkpointed).
+    pub sup_profile: SupProfile,
+}
+
+/// The supervised calls' cost by part (wall clock, seconds; images
+/// encoded), logged under `time/sup_*` with every supervised row.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SupProfile {
+    /// Validation passes (one before a call's first update, one after each)
+    /// and the D_sup validation images they encoded (eval mode, no tape).
+    pub val_passes: u64,
+    pub val_images: u64,
+    pub val_seconds: f64,
+    /// Teacher-forced training passes (forward + backward + step) and their images.
+    pub update_images: u64,
+    pub update_seconds: f64,
+    /// Keep-best snapshots and restores of the weights and the optimiser.
+    pub snapshot_seconds: f64,
 }
 
 fn to_byte(v: f32) -> u8 {
@@ -250,6 +268,7 @@ impl Hindsight {
             enc_map,
             sup_seconds: 0.0,
             rg_seconds: 0.0,
+            sup_profile: SupProfile::default(),
         })
     }
 
@@ -276,10 +295,17 @@ impl Hindsight {
 
     /// Is relabelling allowed now?
     pub fn gate_open(&self) -> bool {
+        self.gate_reading()
+            .is_none_or(|a| a >= self.cfg.gate_threshold)
+    }
+
+    /// The accuracy the gate reads (`her.gate`): the generator's or the
+    /// RG's validation accuracy; None for `always`.
+    pub fn gate_reading(&self) -> Option<f64> {
         match self.cfg.gate {
-            Gate::Always => true,
-            Gate::SupValAcc => self.state.sup_val_acc >= self.cfg.gate_threshold,
-            Gate::RgValAcc => self.state.rg_val_acc >= self.cfg.gate_threshold,
+            Gate::Always => None,
+            Gate::SupValAcc => Some(self.state.sup_val_acc),
+            Gate::RgValAcc => Some(self.state.rg_val_acc),
         }
     }
 
@@ -457,17 +483,40 @@ impl Hindsight {
     /// Generator's validation accuracy on the whole validation side (0
     /// until it holds more than `sup_val_min` pairs).
     pub fn val_accuracy(&self) -> f64 {
+        match self.val_inputs() {
+            Some(v) => self.val_accuracy_on(&v),
+            None => 0.0,
+        }
+    }
+
+    /// The validation side as encoder inputs (chunks of 256: stimuli
+    /// `[B, C, S, S]` and their goals `[B·10]`), or None while it holds
+    /// `sup_val_min` pairs or fewer. A training call builds them once: the
+    /// side cannot change during the call.
+    fn val_inputs(&self) -> Option<Vec<(Tensor, Vec<u32>)>> {
         let val = self.dsup.val();
         if val.len() <= self.cfg.sup_val_min {
-            return 0.0;
+            return None;
         }
+        Some(
+            val.chunks(256)
+                .map(|chunk| {
+                    let obs: Vec<&[u8]> = chunk.iter().map(|it| it.obs.as_slice()).collect();
+                    let goals: Vec<u32> = chunk.iter().flat_map(|it| it.goal).collect();
+                    (self.batch_input(&obs), goals)
+                })
+                .collect(),
+        )
+    }
+
+    /// [`Self::val_accuracy`] on inputs from [`Self::val_inputs`].
+    fn val_accuracy_on(&self, val: &[(Tensor, Vec<u32>)]) -> f64 {
         let (mut hit, mut n) = (0usize, 0usize);
         let mut unused = ChaCha8Rng::seed_from_u64(0);
-        for chunk in val.chunks(256) {
-            let obs: Vec<&[u8]> = chunk.iter().map(|it| it.obs.as_slice()).collect();
-            let goals: Vec<u32> = chunk.iter().flat_map(|it| it.goal).collect();
+        for (input, goals) in val {
+            let b = input.shape()[0];
             let mut tape = Tape::no_grad();
-            let x = tape.input(self.batch_input(&obs));
+            let x = tape.input(input.clone());
             let out = self.model.speaker.forward(
                 &mut tape,
                 &self.model.params,
@@ -475,11 +524,11 @@ impl Hindsight {
                 x,
                 Mode::Eval,
                 MessageMode::Greedy,
-                Some(&goals),
+                Some(goals),
                 &mut unused,
             );
-            let ids = greedy_rows(&tape, &out.logp, chunk.len());
-            let (h, k) = losses::token_hits(&ids, &goals);
+            let ids = greedy_rows(&tape, &out.logp, b);
+            let (h, k) = losses::token_hits(&ids, goals);
             hit += h;
             n += k;
         }
@@ -598,32 +647,54 @@ impl Hindsight {
         }
         let t0 = Instant::now();
         self.state.sup_calls += 1;
-        let valid = self.dsup.val().len() > self.cfg.sup_val_min;
-        let mut best_acc = self.val_accuracy();
+        // the validation side does not change during a call: its inputs are made once
+        let val = self.val_inputs();
+        let valid = val.is_some();
+        let images = self.dsup.val().len() as u64;
+        let validate = |hs: &mut Self| -> f64 {
+            let Some(v) = &val else { return 0.0 };
+            let t = Instant::now();
+            let a = hs.val_accuracy_on(v);
+            let p = &mut hs.sup_profile;
+            p.val_passes += 1;
+            p.val_images += images;
+            p.val_seconds += t.elapsed().as_secs_f64();
+            a
+        };
+        let mut best_acc = validate(self);
+        let t = Instant::now();
         let mut best = (self.cfg.keep_best && valid)
             .then(|| (self.model.params.clone(), self.sup_adam.clone()));
+        self.sup_profile.snapshot_seconds += t.elapsed().as_secs_f64();
         for _ in 0..self.cfg.sup_max_updates {
             if valid && best_acc >= self.cfg.sup_stop_acc {
                 break;
             }
+            let t = Instant::now();
             let (loss, acc) = self.sup_update();
+            self.sup_profile.update_seconds += t.elapsed().as_secs_f64();
+            self.sup_profile.update_images += (self.cfg.sup_accum * self.cfg.sup_batch) as u64;
             self.state.sup_updates += 1;
             self.state.sup_loss = loss;
             self.state.sup_train_acc = acc;
-            let a = self.val_accuracy();
+            let a = validate(self);
+            let t = Instant::now();
+            // the parameters are copy-on-write (a clone shares them); the
+            // optimiser's moments are copied into the buffers already held
             match &mut best {
                 Some((p, o)) if a < best_acc => {
                     self.model.params = p.clone();
-                    self.sup_adam = o.clone();
+                    self.sup_adam.clone_from(o);
                     self.state.sup_restores += 1;
                 }
                 Some((p, o)) => {
                     *p = self.model.params.clone();
-                    *o = self.sup_adam.clone();
+                    o.clone_from(&self.sup_adam);
                     best_acc = a;
                 }
                 None => best_acc = a,
             }
+            self.sup_profile.snapshot_seconds += t.elapsed().as_secs_f64();
         }
         self.state.sup_val_acc = best_acc;
         self.sup_seconds += t0.elapsed().as_secs_f64();
@@ -685,6 +756,13 @@ impl Hindsight {
         log.record("her/dsup_train", self.dsup.train_len() as f64);
         log.record("her/dsup_val", self.dsup.val().len() as f64);
         log.record("time/sup_seconds", self.sup_seconds);
+        let p = &self.sup_profile;
+        log.record("time/sup_val_seconds", p.val_seconds);
+        log.record("time/sup_update_seconds", p.update_seconds);
+        log.record("time/sup_snapshot_seconds", p.snapshot_seconds);
+        log.record("time/sup_val_passes", p.val_passes as f64);
+        log.record("time/sup_val_images", p.val_images as f64);
+        log.record("time/sup_update_images", p.update_images as f64);
     }
 
     /// AFTER_TRANSITION hooks, once per loop iteration that took the env
@@ -746,6 +824,9 @@ impl Hindsight {
             log.record("her/goal_length", frac(b.goal_len_sum, b.copies));
         }
         log.record("her/gate_open", f64::from(u8::from(self.gate_open())));
+        if let Some(a) = self.gate_reading() {
+            log.record("her/gate_reading", a);
+        }
         log.record("her/dsup_train", self.dsup.train_len() as f64);
         log.record("her/dsup_val", self.dsup.val().len() as f64);
         log.record("her/sup_val_acc", self.state.sup_val_acc);

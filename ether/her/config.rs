@@ -225,7 +225,9 @@ impl Default for HerConfig {
             listener_margin: 1e-4,
             terminal_at_cut: true,
             gate: Gate::RgValAcc,
-            gate_threshold: 0.75,
+            // [O]: twice chance at K_val = 7; the paper's game was measured
+            // to plateau near 0.61, so 0.75 would keep the gate shut
+            gate_threshold: 0.25,
             n_neg: 0,
             rectify_contrastive: false,
             share_encoder: true,
@@ -378,6 +380,16 @@ pub fn preset_sets(agent: AgentKind, preset: Preset, n_neg: Option<usize>) -> Re
                     "her.predicate=\"final_only\"",
                     "her.gate=\"always\"",
                     "her.gate_threshold=0.0",
+                ]);
+            } else {
+                add(&[
+                    // Algorithm 2 relabels every unsuccessful episode [P]
+                    "her.relabel_timeouts=true",
+                    // the prior is the original code's; the paper's λ_w are
+                    // in ETHER+'s co-occurrence loss only [P]
+                    "rg.semantic_prior=false",
+                    // the batch's other targets as distractors [O]
+                    "rg.candidates=\"batch\"",
                 ]);
             }
             if agent == AgentKind::EtherPlus {

@@ -62,7 +62,7 @@ impl AdamConfig {
 /// Per-parameter Adam state: moments and the number of steps this parameter
 /// has taken (per parameter, as in PyTorch, so a parameter that misses some
 /// updates keeps its own bias correction).
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Debug, PartialEq)]
 pub struct AdamState {
     /// First moment m, same length as the parameter.
     pub m: Vec<f32>,
@@ -70,6 +70,25 @@ pub struct AdamState {
     pub v: Vec<f32>,
     /// Steps taken so far (t in the bias corrections).
     pub step: u64,
+}
+
+impl Clone for AdamState {
+    fn clone(&self) -> Self {
+        Self {
+            m: self.m.clone(),
+            v: self.v.clone(),
+            step: self.step,
+        }
+    }
+
+    /// Copies into the existing moment buffers (no allocation when the
+    /// sizes match): the keep-best snapshots of the supervised path copy
+    /// the optimiser after every update.
+    fn clone_from(&mut self, source: &Self) {
+        self.m.clone_from(&source.m);
+        self.v.clone_from(&source.v);
+        self.step = source.step;
+    }
 }
 
 impl AdamState {
@@ -88,10 +107,25 @@ impl AdamState {
 ///
 /// State is created lazily the first time a parameter receives a gradient and
 /// is indexed by [`ParamId`], so one `Adam` belongs to one [`Params`].
-#[derive(Clone, Debug)]
+#[derive(Debug)]
 pub struct Adam {
     config: AdamConfig,
     state: Vec<Option<AdamState>>,
+}
+
+impl Clone for Adam {
+    fn clone(&self) -> Self {
+        Self {
+            config: self.config,
+            state: self.state.clone(),
+        }
+    }
+
+    /// Reuses the moment buffers already held (see [`AdamState`]'s `clone_from`).
+    fn clone_from(&mut self, source: &Self) {
+        self.config = source.config;
+        self.state.clone_from(&source.state);
+    }
 }
 
 impl Adam {

@@ -14,9 +14,11 @@ use ether::env::vec_env::VecEnv;
 use ether::env::world::Obj;
 use ether::env::wrappers::{Outcome, PaperConfig};
 use ether::her::relabel::{self, Oracle};
-use ether::her::{preset_sets, AgentKind, Hindsight, Preset};
+use ether::her::{preset_sets, AgentKind, Gate, Hindsight, Preset};
+use ether::logging::Logger;
 use ether::r2d2::network::AgentNet;
 use ether::r2d2::replay::Transition;
+use ether::rg::{Candidates, CoMode};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::path::PathBuf;
@@ -323,4 +325,87 @@ fn higher_pp_negatives_go_to_the_training_side() {
         "a negative in validation"
     );
     assert_eq!(hs.dsup.len(), successes + want_neg);
+}
+
+fn preset_cfg(agent: AgentKind, preset: Preset, file: bool, sets: &[&str]) -> Config {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/smoke.toml");
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    let pre = preset_sets(agent, preset, None).unwrap();
+    Config::load_with_preset(&pre, file.then_some(p.as_path()), &sets).unwrap()
+}
+
+#[test]
+fn paper_preset_keys_of_issue_29_and_repro_unchanged() {
+    for agent in [AgentKind::Ether, AgentKind::EtherPlus] {
+        let paper = preset_cfg(agent, Preset::Paper, false, &[]);
+        assert_eq!(paper.her.gate, Gate::RgValAcc);
+        assert_eq!(paper.her.gate_threshold, 0.25);
+        assert!(paper.her.relabel_timeouts);
+        assert!(!paper.rg.semantic_prior);
+        assert_eq!(paper.rg.candidates, Candidates::Batch);
+        let repro = preset_cfg(agent, Preset::Repro, false, &[]);
+        assert_eq!(repro.her.gate, Gate::Always);
+        assert!(!repro.her.relabel_timeouts);
+        assert!(repro.rg.semantic_prior);
+        assert_eq!(repro.rg.candidates, Candidates::Sampled);
+        assert_eq!(
+            paper.rg.cooccurrence != CoMode::Off,
+            agent == AgentKind::EtherPlus
+        );
+    }
+    // the HIGhER family keeps its own gate and no timeouts
+    let h = preset_cfg(AgentKind::Higher, Preset::Paper, false, &[]);
+    assert_eq!((h.her.gate, h.her.gate_threshold), (Gate::SupValAcc, 0.2));
+    assert!(!h.her.relabel_timeouts);
+}
+
+#[test]
+fn paper_gate_opens_at_the_threshold_and_is_logged_per_block() {
+    // the smoke file sets the threshold to 0; put the paper's back
+    let cfg = smoke_cfg(AgentKind::Ether, &["her.gate_threshold=0.25"]);
+    let (mut hs, _) = hindsight(&cfg);
+    hs.state.rg_val_acc = 0.2499;
+    hs.state.sup_val_acc = 1.0;
+    assert!(!hs.gate_open(), "gate open below 0.25");
+    assert_eq!(hs.gate_reading(), Some(0.2499));
+    hs.state.rg_val_acc = 0.25;
+    assert!(hs.gate_open(), "gate shut at 0.25");
+    let dir = std::env::temp_dir().join(format!("ether-gate-log-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut log = Logger::open(&dir, false).unwrap();
+    hs.record_block(&hs.state.block.clone(), &mut log);
+    log.dump(7).unwrap();
+    let row = &log.history().last().unwrap().1;
+    assert_eq!(row["her/gate_open"], 1.0);
+    assert_eq!(row["her/gate_reading"], 0.25);
+    assert_eq!(row["her/rg_val_acc"], 0.25);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn timeouts_are_relabelled_in_paper_and_not_in_repro() {
+    for (preset, want) in [(Preset::Paper, true), (Preset::Repro, false)] {
+        // gate open in both (smoke threshold 0 for paper, `always` in repro)
+        let cfg = preset_cfg(AgentKind::Ether, preset, true, &[]);
+        let (mut hs, online) = hindsight(&cfg);
+        let mut rec = hindsight(&cfg).0;
+        let eps = episodes(&cfg, &mut rec, 6, 13);
+        let mut copies = 0;
+        for e in &eps {
+            for p in &e.picked {
+                hs.record_step(0, &[0u8; ether::env::view::VIEW_BYTES], *p);
+            }
+            let c = hs.end_of_episode(0, &e.ep, &e.fin, false, Some(Outcome::Timeout), &online);
+            copies += c.len();
+        }
+        let b = &hs.state.block;
+        assert_eq!(b.episodes, 6);
+        if want {
+            assert_eq!((b.eligible, b.relabelled), (6, 6), "{preset:?}");
+            assert!(copies >= 6, "{preset:?}: {copies} copies");
+        } else {
+            assert_eq!((b.eligible, copies), (0, 0), "{preset:?}");
+        }
+    }
 }
