@@ -38,6 +38,7 @@ mod nn_modules;
 mod nn_optim;
 mod report_cli;
 mod rg_augment;
+mod rg_candidates;
 mod rg_cli;
 mod rg_game;
 mod rg_models;
