@@ -766,6 +766,18 @@ fn list_table(docs: &SourceDocs, st: &str, t: &toml::Table, prefix: &str, out: &
     }
 }
 
+/// The paper's wrappers (§2 of the env spec) as a run config sets them: the
+/// step limit, the observation size and the original runs' goal bug. One
+/// definition for training, evaluation and the referential game's stimuli.
+pub fn paper_config(cfg: &Config) -> crate::env::wrappers::PaperConfig {
+    crate::env::wrappers::PaperConfig {
+        time_limit: Some(cfg.env.max_steps),
+        obs_size: cfg.env.obs_size,
+        truncate_last_goal_word: cfg.env.truncate_last_goal_word,
+        ..crate::env::wrappers::PaperConfig::default()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

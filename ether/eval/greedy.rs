@@ -78,16 +78,7 @@ pub fn goal_u8(g: &[u32]) -> [u8; GOAL_LEN] {
     out
 }
 
-/// Index of the first maximum.
-pub fn argmax(q: &[f32]) -> usize {
-    let mut best = 0;
-    for (i, &v) in q.iter().enumerate() {
-        if v > q[best] {
-            best = i;
-        }
-    }
-    best
-}
+pub use tensor::reduce::argmax;
 
 /// Zero row `i` of a `[N, W]` tensor.
 pub fn zero_row(t: &mut Tensor, i: usize) {

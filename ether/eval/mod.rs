@@ -19,7 +19,7 @@ use crate::env::level::PickupDist;
 use crate::env::render::TileAtlas;
 use crate::env::tokenizer::Tokenizer;
 use crate::env::vec_env::stream_seed;
-use crate::env::wrappers::{Outcome, PaperConfig};
+use crate::env::wrappers::Outcome;
 use crate::r2d2::network::AgentNet;
 use crate::run_folder::checkpoint_dir;
 use anyhow::{bail, Context, Result};
@@ -128,15 +128,7 @@ pub fn wilson(k: usize, n: usize, z: f64) -> (f64, f64) {
     ((c - h).max(0.0), (c + h).min(1.0))
 }
 
-/// The wrappers of a run's config (as training builds them).
-pub fn paper_config(cfg: &Config) -> PaperConfig {
-    PaperConfig {
-        time_limit: Some(cfg.env.max_steps),
-        obs_size: cfg.env.obs_size,
-        truncate_last_goal_word: cfg.env.truncate_last_goal_word,
-        ..PaperConfig::default()
-    }
-}
+pub use crate::config::paper_config;
 
 /// A run's policy network loaded from its latest checkpoint.
 pub struct LoadedRun {

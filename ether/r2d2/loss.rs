@@ -51,15 +51,7 @@ pub struct SequenceLoss {
     pub mean_abs_td: f64,
 }
 
-fn argmax(q: &[f32]) -> usize {
-    let mut best = 0;
-    for (i, &v) in q.iter().enumerate() {
-        if v > q[best] {
-            best = i;
-        }
-    }
-    best
-}
+use tensor::reduce::argmax;
 
 /// Double-Q, mixed n-step targets, masks, loss, gradient and priorities.
 ///

@@ -36,9 +36,9 @@ use super::progress::Progress;
 use super::replay::{Replay, SequenceDeque, Transition};
 use super::snapshot::{read_snapshot, write_snapshot};
 use super::summary::{RunFacts, WallTimes};
-use crate::config::Config;
+use crate::config::{paper_config, Config};
 use crate::env::vec_env::{stream_seed, VecEnv};
-use crate::env::wrappers::{Outcome, PaperConfig};
+use crate::env::wrappers::Outcome;
 use crate::her::{preset_sets, AgentKind, Hindsight, Preset};
 use crate::logging::Logger;
 use crate::run_folder::{
@@ -194,15 +194,6 @@ impl Block {
         log.record(&format!("{area}/wrong_pickup_ratio"), self.wrong as f64 / n);
         log.record(&format!("{area}/timeout_ratio"), self.timeout as f64 / n);
         log.record(&format!("{area}/episode_length"), self.len_sum as f64 / n);
-    }
-}
-
-fn paper_config(cfg: &Config) -> PaperConfig {
-    PaperConfig {
-        time_limit: Some(cfg.env.max_steps),
-        obs_size: cfg.env.obs_size,
-        truncate_last_goal_word: cfg.env.truncate_last_goal_word,
-        ..PaperConfig::default()
     }
 }
 

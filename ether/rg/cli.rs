@@ -79,15 +79,7 @@ struct RgState {
     metrics_bytes: u64,
 }
 
-/// The wrapper settings of a run config.
-pub fn paper_config(cfg: &Config) -> PaperConfig {
-    PaperConfig {
-        time_limit: Some(cfg.env.max_steps),
-        obs_size: cfg.env.obs_size,
-        truncate_last_goal_word: cfg.env.truncate_last_goal_word,
-        ..PaperConfig::default()
-    }
-}
+pub use crate::config::paper_config;
 
 /// Play `episodes` episodes under `policy` and call `on_step(env, done)` after
 /// every step (the env then shows the successor frame; on `done` it is reset

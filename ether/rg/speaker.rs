@@ -287,16 +287,7 @@ impl Speaker {
     }
 }
 
-/// Index of the first maximum.
-pub fn argmax(row: &[f32]) -> usize {
-    let mut best = 0;
-    for (i, &v) in row.iter().enumerate() {
-        if v > row[best] {
-            best = i;
-        }
-    }
-    best
-}
+pub use tensor::reduce::argmax;
 
 /// Every position after the first EoS becomes EoS.
 pub fn mask_after_eos(ids: &mut [u32]) {

@@ -18,6 +18,19 @@
 //! `outer` with [`par_rows`]; unit test against a scalar loop below.
 
 use crate::elementwise::{exp8, map_seq, zip_seq};
+
+/// Index of the first maximum of `row` (0 for an empty row; NaN never wins).
+/// The one argmax of the project: greedy actions, double-Q targets, greedy
+/// tokens and the straight-through one-hots all break ties towards the first.
+pub fn argmax(row: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &v) in row.iter().enumerate() {
+        if v > row[best] {
+            best = i;
+        }
+    }
+    best
+}
 use crate::par::{CHUNK, ELEMENTWISE_MIN};
 use rayon::prelude::*;
 use wide::f32x8;

@@ -54,16 +54,7 @@ fn softmax_row(out: &mut [f32], z: &[f32]) {
     }
 }
 
-/// Index of the first maximum of a row.
-fn argmax(row: &[f32]) -> usize {
-    let mut best = 0;
-    for (j, &v) in row.iter().enumerate() {
-        if v > row[best] {
-            best = j;
-        }
-    }
-    best
-}
+use tensor::reduce::argmax;
 
 impl Tape {
     /// Straight-through Gumbel-softmax: logits `[N, C]`, fixed Gumbel noise
