@@ -752,7 +752,11 @@ dir=$OUT/$name
 exec >>"$LOGS/$name.log" 2>&1
 export RAYON_NUM_THREADS=${SLURM_CPUS_PER_TASK:-1}
 echo "sweep: task $SLURM_ARRAY_JOB_ID.$SLURM_ARRAY_TASK_ID (restart ${SLURM_RESTART_COUNT:-0}) on $(hostname) at $(date -u +%FT%TZ)"
-if grep -qs '"finished": *true' "$dir/summary.json"; then
+# Finished for this plan: summary.json says so and, when the plan gives a
+# budget, the run's (top-level, 2-space-indented) observations reach it.
+budget=$(printf '%s\n' "$resume" | sed -n 's/.*--budget \([0-9][0-9]*\).*/\1/p')
+obs=$(sed -n 's/^  "observations": *\([0-9][0-9]*\).*/\1/p' "$dir/summary.json" 2>/dev/null | head -n 1)
+if grep -qs '"finished": *true' "$dir/summary.json" && { [ -z "$budget" ] || [ "${obs:-0}" -ge "$budget" ]; }; then
   echo "sweep: $name is finished"; exit 0
 fi
 if [ -f "$dir/checkpoint/state.json" ] || [ -f "$dir/checkpoint.old/state.json" ]; then

@@ -76,7 +76,12 @@ fn keep_best_never_lowers_validation_accuracy() {
         "after 40 updates: val accuracy {a1:.3}, restores {}",
         hs.state.sup_restores
     );
-    assert!(a1 > 0.2, "the generator did not learn: {a1}");
+    // The validation side holds 5 pairs, so accuracy moves in steps of 0.2
+    // and which step 40 tiny updates reach depends on the last bits (0.4
+    // with Adam's f32 1 − β₂, 0.2 with PyTorch's 0.001; 0.0 without the
+    // guard either way). Any pair right is something the wrecking step below
+    // could lose, which is all this test needs.
+    assert!(a1 > 0.0, "the generator did not learn: {a1}");
     assert_eq!(a1, hs.state.sup_val_acc);
     // A wrecking step size: every worse update must be undone.
     hs.sup_adam.set_lr(5.0);

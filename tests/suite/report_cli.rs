@@ -127,8 +127,20 @@ fn report_groups_smoke_runs_and_keeps_unfinished_ones_apart() {
             .any(|l| l.starts_with("| G2 |") && l.contains("1 (1)")),
         "{md}"
     );
-    // Cost of b: 4.8 s / 480 obs = 10 s per 1000; learner 5, acting 2.5.
-    assert!(md.contains("| 10.0 | 5.0 | 2.5 |"), "{md}");
+    // Cost of G1: the mean over a (its summary.json as training wrote it)
+    // and b (4.8 s / 480 obs = 10 s per 1000; learner 5, acting 2.5).
+    let sa = ether::run_summary::RunSummary::read(&a)
+        .unwrap()
+        .expect("training writes summary.json");
+    let per = |x: f64| 1000.0 * x / sa.observations as f64;
+    let w = &sa.wall_seconds;
+    let want = format!(
+        "| {:.1} | {:.1} | {:.1} |",
+        (per(w.total) + 10.0) / 2.0,
+        (per(w.learner) + 5.0) / 2.0,
+        (per(w.acting) + 2.5) / 2.0
+    );
+    assert!(md.contains(&want), "no cost row {want}:\n{md}");
     let csv = std::fs::read_to_string(out.join("summary.csv")).unwrap();
     let rows: Vec<&str> = csv.lines().collect();
     assert_eq!(rows.len(), 5, "{csv}");

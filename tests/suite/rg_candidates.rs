@@ -354,5 +354,40 @@ fn cooccurrence_loss_without_the_prior_is_computed_and_gradient_checked() {
         eps: 1e-4,
         ..CheckOptions::default()
     };
-    check_directional(&m.params, &inputs, f, &opts).assert_ok("co-occurrence, prior off");
+    let rep = check_directional(&m.params, &inputs, f, &opts);
+    // The loss reaches the visual features and the prior's λ_w, A, Bv only:
+    // the decoder, GRU, temperature and listener have no gradient from it,
+    // and every tensor on its path must have one and match.
+    let on_path = |n: &str| {
+        ["speaker.prior_", "speaker.mlp", "enc"]
+            .iter()
+            .any(|p| n.starts_with(p))
+    };
+    let lost: Vec<&String> = rep.missing.iter().filter(|n| on_path(n)).collect();
+    assert!(
+        lost.is_empty(),
+        "co-occurrence, prior off: no gradient for {lost:?}"
+    );
+    for t in ["speaker.prior_emb", "speaker.prior_a", "speaker.prior_b"] {
+        assert!(
+            rep.per_tensor.iter().any(|(n, _)| n.contains(t)),
+            "co-occurrence, prior off: {t} not compared: {rep:?}"
+        );
+    }
+    eprintln!(
+        "GRADCHECK co-occurrence, prior off {:.3e} ({} comparisons)",
+        rep.max_rel_err, rep.comparisons
+    );
+    // Explicit tolerances (measured: prior and MLP tensors ≤ 4.5e-3, the
+    // encoder's ≤ 6.6e-3, the input direction 8.4e-2): the input and the
+    // encoder's directions cross the conv + BN + ReLU kinks at eps 1e-4, as
+    // in the encoder checks; the loss's own tensors are held to 1e-2.
+    for (n, e) in &rep.per_tensor {
+        let tol = if n.contains("speaker.") { 1e-2 } else { 0.1 };
+        assert!(
+            *e < tol,
+            "gradcheck `co-occurrence, prior off` failed on {n}: {e:.3e} >= {tol:.0e}; {rep:?}"
+        );
+    }
+    assert!(rep.comparisons > 0);
 }

@@ -310,12 +310,13 @@ fn game_gradient_directional_speaker_listener_hinge() {
         // non-finite one, one off by a factor 2 and a small one off by more
         // than 2.5e-3. Weak, and said so: the op checks carry the precision.
         //
-        // OPEN: the temperature head (`speaker.temperature.*`) disagrees —
-        // analytic −6.8e-4 against numeric −1.5e-3 (seed 1), 4.1e-4 against
-        // −2.7e-3 (seed 2, the sign differs) — which the single direction
-        // over all 10⁴ parameters diluted away. It is held out of the
-        // assertion by name (and printed) until the τ path is looked into;
-        // every other tensor must pass.
+        // The temperature head (`speaker.temperature.*`) is held out of this
+        // assertion by name (and printed): its directional derivatives here
+        // (analytic −6.8e-4 against numeric −1.5e-3 for seed 1, 4.1e-4
+        // against −2.7e-3 for seed 2) are of the size of the kinks' and
+        // f32's numeric error after the listener. Its gradient is checked
+        // alone, at the default tolerance, in
+        // `temperature_head_gradient_matches_finite_differences`.
         let opts = CheckOptions {
             seed,
             eps: 1e-4,
@@ -336,13 +337,65 @@ fn game_gradient_directional_speaker_listener_hinge() {
         let held_out = |n: &str| n.starts_with("param speaker.temperature");
         for (name, e) in &rep.per_tensor {
             if held_out(name) {
-                eprintln!("GRADCHECK {what} OPEN {name} {e:.3e}");
+                eprintln!("GRADCHECK {what} held out (checked alone) {name} {e:.3e}");
             } else {
                 assert!(
                     *e < opts.tol,
                     "gradcheck `{what}` failed on {name}: {e:.3e}; {rep:?}"
                 );
             }
+        }
+    }
+}
+
+/// The temperature head alone, where nothing else is in the way: teacher-forced
+/// soft Gumbel messages scored by a fixed linear read-out (smooth in τ, no
+/// ReLU or hinge after the message). The whole-game check above holds this
+/// head out, because its directional derivatives (~1e-3) are of the size of
+/// the kinks' and f32's numeric error there; here its gradient must match
+/// finite differences at the default tolerance.
+#[test]
+fn temperature_head_gradient_matches_finite_differences() {
+    let teacher: Vec<u32> = (0..3 * GOAL_LEN).map(|k| 2 + (k as u32 * 7) % 50).collect();
+    for seed in [1u64, 2, 3] {
+        let g = game(&tiny_cfg(), 16);
+        let noise = Speaker::draw_noise(3, &mut ChaCha8Rng::seed_from_u64(seed));
+        let readout = Tensor::uniform(
+            &[3, GOAL_LEN, VOCAB],
+            -1.0,
+            1.0,
+            &mut ChaCha8Rng::seed_from_u64(seed + 100),
+        );
+        let f = |t: &mut Tape, p: &Params, v: &[Var]| {
+            let mut rng = ChaCha8Rng::seed_from_u64(11);
+            let out = g.sp.forward(
+                t,
+                p,
+                &g.enc,
+                v[0],
+                Mode::Train,
+                MessageMode::Soft(&noise),
+                Some(&teacher),
+                &mut rng,
+            );
+            let w = t.input(readout.clone());
+            let y = t.mul(out.message, w);
+            t.sum_all(y)
+        };
+        let opts = CheckOptions {
+            seed,
+            ..CheckOptions::default()
+        };
+        let rep = check_directional(&g.p, &[rnd(&[3, 12, 16, 16], 4)], f, &opts);
+        let temp: Vec<_> = rep
+            .per_tensor
+            .iter()
+            .filter(|(n, _)| n.starts_with("param speaker.temperature"))
+            .collect();
+        assert_eq!(temp.len(), 1, "the head's weight (it has no bias): {rep:?}");
+        for (name, e) in temp {
+            eprintln!("temperature head, seed {seed}: {name} rel err {e:.3e}");
+            assert!(*e < opts.tol, "{name}: {e:.3e} (seed {seed}); {rep:?}");
         }
     }
 }
