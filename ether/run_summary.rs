@@ -60,6 +60,11 @@ pub struct WallSeconds {
     pub acting: f64,
     pub supervised: f64,
     pub rg: f64,
+    /// Observations at which the clock began (0 but for a run resumed from
+    /// a binary that kept no wall times): per-1 000 figures divide by the
+    /// observations since.
+    #[serde(default)]
+    pub from_obs: u64,
 }
 
 /// Outcome ratios of a block of training episodes.

@@ -20,11 +20,16 @@ use std::path::Path;
 /// training phases: acting, env steps, greedy evaluations, logging and
 /// checkpoints.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
 pub struct WallTimes {
     pub total: f64,
     pub learner: f64,
     pub supervised: f64,
     pub rg: f64,
+    /// Observations at which the clock began: 0, or where a run from a
+    /// binary that kept no wall times was resumed (per-1 000 figures divide
+    /// by the observations since).
+    pub from_obs: u64,
 }
 
 impl WallTimes {
@@ -195,6 +200,7 @@ pub fn build(dir: &Path, f: &RunFacts) -> Result<Value> {
             "acting": f.wall.acting(),
             "supervised": f.wall.supervised,
             "rg": f.wall.rg,
+            "from_obs": f.wall.from_obs,
         },
         "last_block": r.last_block,
         "final_eval": r.last_eval,
@@ -237,7 +243,7 @@ mod tests {
 
     #[test]
     fn reads_the_last_block_eval_and_relabelling_means() {
-        let dir = std::env::temp_dir().join(format!("ether-summary-{}", std::process::id()));
+        let dir = std::env::temp_dir().join(format!("ether-r2d2-summary-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let rows = [
             r#"{"step":10,"train/success_ratio":0.25,"train/wrong_pickup_ratio":0.5,"train/timeout_ratio":0.25,"her/relabelled_frac":0.2,"her/eligible_frac":0.4,"her/gate_open":0.0}"#,
@@ -251,6 +257,7 @@ mod tests {
             learner: 4.0,
             supervised: 1.0,
             rg: 2.0,
+            from_obs: 40,
         };
         let v = build(&dir, &facts("ether+", &wall, 100)).unwrap();
         // What `ether report` and `ether sweep` read.
@@ -263,6 +270,7 @@ mod tests {
         assert_eq!(v["final_eval"]["success"], 0.75);
         assert_eq!(v["final_eval"]["mean_length"], 12.0);
         assert_eq!(v["wall_seconds"]["acting"], 3.0);
+        assert_eq!(typed.wall_seconds.from_obs, 40);
         let h = &v["hindsight"];
         assert!((h["relabelled_frac"].as_f64().unwrap() - 0.3).abs() < 1e-12);
         assert!((h["relabelled_of_eligible"].as_f64().unwrap() - 0.75).abs() < 1e-12);

@@ -559,6 +559,10 @@ pub fn train(
     }
     // Wall time up to the last checkpoint (earlier processes included), and
     // this process's learner seconds since that checkpoint.
+    if resume && state.wall.total == 0.0 && state.observations > 0 {
+        // A checkpoint of a binary that kept no wall times: time from here.
+        state.wall.from_obs = state.observations;
+    }
     let wall_base = state.wall.clone();
     let mut learner_secs = 0.0f64;
     let mut last_checkpoint = Instant::now();
@@ -817,6 +821,7 @@ pub fn train(
                 learner: wall_base.learner + learner_secs,
                 supervised: wall_base.supervised + sup,
                 rg: wall_base.rg + rg,
+                from_obs: wall_base.from_obs,
             };
             // The curve so far, so that a long run's folder shows it before
             // the end (and after a kill, from its last checkpoint).

@@ -564,7 +564,8 @@ fn section_cost(s: &mut String, groups: &[Group]) {
                     r.wall
                         .as_ref()
                         .filter(|_| r.observations > 0)
-                        .map(|w| 1000.0 * f(w) / r.observations as f64)
+                        .filter(|w| r.observations > w.from_obs)
+                        .map(|w| 1000.0 * f(w) / (r.observations - w.from_obs) as f64)
                 })
                 .collect();
             if v.is_empty() {
@@ -810,9 +811,10 @@ pub fn csv(runs: &[Run], groups: &[Group]) -> String {
             }
             row.push(f(r.any_colour));
             row.push(f(r.any_shape));
-            let per = |x: f64| (r.observations > 0).then(|| 1000.0 * x / r.observations as f64);
             match &r.wall {
                 Some(w) => {
+                    let timed = r.observations.saturating_sub(w.from_obs);
+                    let per = |x: f64| (timed > 0).then(|| 1000.0 * x / timed as f64);
                     for x in [w.total, w.learner, w.acting, w.supervised, w.rg] {
                         row.push(f(per(x)));
                     }

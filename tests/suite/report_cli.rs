@@ -74,6 +74,7 @@ fn report_groups_smoke_runs_and_keeps_unfinished_ones_apart() {
             acting: 1.2,
             supervised: 0.0,
             rg: 0.0,
+            from_obs: 0,
         },
         last_block: Some(ether::run_summary::BlockSummary {
             observations: 400,
@@ -132,8 +133,8 @@ fn report_groups_smoke_runs_and_keeps_unfinished_ones_apart() {
     let sa = ether::run_summary::RunSummary::read(&a)
         .unwrap()
         .expect("training writes summary.json");
-    let per = |x: f64| 1000.0 * x / sa.observations as f64;
     let w = &sa.wall_seconds;
+    let per = |x: f64| 1000.0 * x / (sa.observations - w.from_obs) as f64;
     let want = format!(
         "| {:.1} | {:.1} | {:.1} |",
         (per(w.total) + 10.0) / 2.0,
