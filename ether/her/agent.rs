@@ -129,7 +129,8 @@ pub struct Hindsight {
     pub state: HerState,
     /// (agent id, generator id) of the shared encoder's tensors.
     enc_map: Vec<(ParamId, ParamId)>,
-    /// Wall clock spent in supervised and RG training (not checkpointed).
+    /// Wall clock spent in supervised and RG training (not checkpointed);
+    /// `rg_seconds` leaves out the supervised calls inside RG epochs.
     pub sup_seconds: f64,
     pub rg_seconds: f64,
     /// Where the supervised calls spend it (not checkpointed).
@@ -707,6 +708,8 @@ impl Hindsight {
     /// epoch's passes (accuracy, losses, lengths, alignment) as one row.
     fn train_rg(&mut self, log: &mut Logger, step: u64) -> Result<()> {
         let t0 = Instant::now();
+        // The in-epoch supervised calls count as supervised time, not RG.
+        let sup0 = self.sup_seconds;
         let mut last = None;
         let epochs = if self.cfg.rg_epochs > 0 {
             self.cfg.rg_epochs
@@ -735,7 +738,7 @@ impl Hindsight {
         self.state.rg_updates += 1;
         self.state.rg_train_acc = tr.accuracy();
         self.state.rg_val_acc = va.accuracy();
-        self.rg_seconds += t0.elapsed().as_secs_f64();
+        self.rg_seconds += t0.elapsed().as_secs_f64() - (self.sup_seconds - sup0);
         for (k, v) in tr.rows("rg").into_iter().chain(va.rows("rg_val")) {
             log.record(&k, v);
         }
