@@ -7,7 +7,6 @@
 use autodiff::gradcheck::{check_directional, CheckOptions};
 use autodiff::{Params, Tape, Tensor, Var};
 use ether::env::tokenizer::{Tokenizer, GOAL_LEN, VOCAB};
-use ether::env::view::VIEW_BYTES;
 use ether::rg::{
     losses, Candidates, CoMode, MessageMode, PassStats, RgConfig, RgModel, Split, Stimuli,
 };
@@ -15,34 +14,9 @@ use nn::Mode;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-fn buffer(n: usize, obs_len: usize) -> Stimuli {
-    let mut s = Stimuli::new(obs_len, n, 0.75);
-    for i in 0..n {
-        let obs: Vec<f32> = (0..obs_len)
-            .map(|j| ((i * 7 + j) % 256) as f32 / 255.0)
-            .collect();
-        s.push(&obs, [2 + (i % 40) as u32; GOAL_LEN], [0; VIEW_BYTES]);
-    }
-    s
-}
-
 /// Tiny game sizes (12 × 16 × 16 stimuli, K = 3 / 2, batch 4), 24 stimuli.
 fn tiny(extra: RgConfig) -> (RgModel, Stimuli, Tokenizer, ChaCha8Rng) {
-    let cfg = RgConfig {
-        speaker_mlp: vec![8, 6],
-        token_embed: 5,
-        speaker_hidden: 8,
-        listener_channels: [2, 3, 3],
-        listener_converter: [5, 4, 6],
-        listener_embed: 4,
-        k_train: 3,
-        k_val: 2,
-        batch_size: 4,
-        ..extra
-    };
-    let mut rng = ChaCha8Rng::seed_from_u64(4);
-    let m = RgModel::new(&cfg, 12, 16, [2, 2, 3], &mut rng);
-    (m, buffer(24, 12 * 16 * 16), Tokenizer::new(false), rng)
+    crate::rg_game::tiny_game_with(extra, 24)
 }
 
 /// FNV-1a over f32 / f64 bit patterns.

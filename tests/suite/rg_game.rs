@@ -21,7 +21,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::HashSet;
 
-fn buffer(n: usize, obs_len: usize) -> Stimuli {
+/// `n` synthetic stimuli of `obs_len` values (also used by `rg_candidates`).
+pub(crate) fn buffer(n: usize, obs_len: usize) -> Stimuli {
     let mut s = Stimuli::new(obs_len, n, 0.75);
     for i in 0..n {
         let obs: Vec<f32> = (0..obs_len)
@@ -423,6 +424,14 @@ fn alignment_on_hand_made_utterances() {
 /// Tiny game sizes (12 × 16 × 16 stimuli, K = 3 / 2, batch 4) with `extra`'s
 /// other fields; the model from seed 4, 16 stimuli, the tokenizer.
 fn tiny_game(extra: RgConfig) -> (RgModel, Stimuli, Tokenizer, ChaCha8Rng) {
+    tiny_game_with(extra, 16)
+}
+
+/// [`tiny_game`] with `n` stimuli (also used by `rg_candidates`).
+pub(crate) fn tiny_game_with(
+    extra: RgConfig,
+    n: usize,
+) -> (RgModel, Stimuli, Tokenizer, ChaCha8Rng) {
     let cfg = RgConfig {
         speaker_mlp: vec![8, 6],
         token_embed: 5,
@@ -437,7 +446,7 @@ fn tiny_game(extra: RgConfig) -> (RgModel, Stimuli, Tokenizer, ChaCha8Rng) {
     };
     let mut rng = ChaCha8Rng::seed_from_u64(4);
     let m = RgModel::new(&cfg, 12, 16, [2, 2, 3], &mut rng);
-    (m, buffer(16, 12 * 16 * 16), Tokenizer::new(false), rng)
+    (m, buffer(n, 12 * 16 * 16), Tokenizer::new(false), rng)
 }
 
 #[test]
