@@ -107,6 +107,22 @@ pub fn resume_warning(dir: &Path, now: &KernelPolicy) -> Option<String> {
     })
 }
 
+/// The benches' and examples' kernel policy: `ETHER_KERNELS` (the
+/// `--kernels` grammar of `tensor::KernelPolicy::parse`; unset = `auto`),
+/// set before anything runs and printed, then the allocator setting it
+/// names. Exits with status 2 on a bad value. Training and `ether rg` take
+/// `--kernels` / `compute.kernels` through [`install`] instead.
+pub fn set_from_env() {
+    let spec = std::env::var("ETHER_KERNELS").unwrap_or_else(|_| "auto".into());
+    let p = KernelPolicy::parse(&spec).unwrap_or_else(|e| {
+        eprintln!("ETHER_KERNELS: {e}");
+        std::process::exit(2)
+    });
+    KernelPolicy::set(p.clone());
+    crate::alloc::keep_freed_memory();
+    eprintln!("kernels: {p}");
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -91,7 +91,15 @@ pub struct EvalSummary {
 /// The hindsight agents' statistics (each null when not measured yet).
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
 pub struct HindsightSummary {
+    /// Training blocks the figures average over.
+    #[serde(default)]
+    pub blocks: u64,
     pub relabelled_frac: Option<f64>,
+    /// Eligible failures per episode, and the relabelled share of them.
+    #[serde(default)]
+    pub eligible_frac: Option<f64>,
+    #[serde(default)]
+    pub relabelled_of_eligible: Option<f64>,
     pub gate_open_frac: Option<f64>,
     pub relabel_correct: Option<f64>,
     pub rg_val_acc: Option<f64>,

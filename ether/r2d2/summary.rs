@@ -9,10 +9,10 @@
 //! the last greedy evaluation, and for the hindsight agents the relabelling
 //! figures over all blocks and the last RG validation pass.
 
-use crate::run_folder::write_atomic;
+use crate::run_summary::{BlockSummary, EvalSummary, HindsightSummary, RunSummary, WallSeconds};
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
-use serde_json::{json, Value};
+use serde_json::Value;
 use std::path::Path;
 
 /// Wall-clock seconds by phase, summed over every process of the run
@@ -59,24 +59,11 @@ pub struct RunFacts<'a> {
     pub wall: &'a WallTimes,
 }
 
-/// The CPU's model name from /proc/cpuinfo ("unknown" elsewhere).
-pub fn cpu_model() -> String {
-    std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| {
-            t.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split_once(':'))
-                .map(|(_, v)| v.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown".into())
-}
-
 /// Figures read from `metrics.jsonl`.
 #[derive(Default)]
 struct Read {
-    last_block: Option<Value>,
-    last_eval: Option<Value>,
+    last_block: Option<BlockSummary>,
+    last_eval: Option<EvalSummary>,
     relabelled: Mean,
     eligible: Mean,
     gate_open: Mean,
@@ -116,13 +103,13 @@ fn read_metrics(path: &Path, f: &RunFacts) -> Result<Read> {
         let num = |k: &str| v.get(k).and_then(Value::as_f64);
         let step = num("step").unwrap_or(0.0);
         if let Some(s) = num("train/success_ratio") {
-            r.last_block = Some(json!({
-                "observations": step as u64,
-                "episodes": f.block_episodes,
-                "success": s,
-                "wrong_pickup": num("train/wrong_pickup_ratio"),
-                "timeout": num("train/timeout_ratio"),
-            }));
+            r.last_block = Some(BlockSummary {
+                observations: step as u64,
+                episodes: f.block_episodes as u64,
+                success: s,
+                wrong_pickup: num("train/wrong_pickup_ratio").unwrap_or(f64::NAN),
+                timeout: num("train/timeout_ratio").unwrap_or(f64::NAN),
+            });
             if num("her/relabelled_frac").is_some() {
                 r.her_rows += 1;
                 r.relabelled.add(num("her/relabelled_frac"));
@@ -132,14 +119,14 @@ fn read_metrics(path: &Path, f: &RunFacts) -> Result<Read> {
             }
         }
         if let Some(s) = num("eval/success_ratio") {
-            r.last_eval = Some(json!({
-                "observations": step as u64,
-                "episodes": f.eval_episodes,
-                "success": s,
-                "wrong_pickup": num("eval/wrong_pickup_ratio"),
-                "timeout": num("eval/timeout_ratio"),
-                "mean_length": num("eval/episode_length"),
-            }));
+            r.last_eval = Some(EvalSummary {
+                observations: step as u64,
+                episodes: f.eval_episodes as u64,
+                success: s,
+                wrong_pickup: num("eval/wrong_pickup_ratio").unwrap_or(f64::NAN),
+                timeout: num("eval/timeout_ratio").unwrap_or(f64::NAN),
+                mean_length: num("eval/episode_length").unwrap_or(f64::NAN),
+            });
         }
         if let Some(a) = num("rg_val/accuracy") {
             r.rg_val = Some((a, num("rg_val/any_colour"), num("rg_val/any_shape")));
@@ -148,64 +135,61 @@ fn read_metrics(path: &Path, f: &RunFacts) -> Result<Read> {
     Ok(r)
 }
 
-/// The summary as JSON (schema 1; see the module doc), from the facts and
-/// the folder's `metrics.jsonl`.
+/// The summary (the `ether::run_summary` schema; see the module doc), from
+/// the facts and the folder's `metrics.jsonl`.
 ///
 /// # Errors
 /// If `metrics.jsonl` exists but cannot be read or holds a line that is not
 /// JSON (named with its line number).
-pub fn build(dir: &Path, f: &RunFacts) -> Result<Value> {
+pub fn build(dir: &Path, f: &RunFacts) -> Result<RunSummary> {
     let r = read_metrics(&dir.join("metrics.jsonl"), f)?;
-    let hindsight = (f.agent != "r2d2").then(|| {
-        let of_eligible = match (r.relabelled.get(), r.eligible.get()) {
+    let hindsight = (f.agent != "r2d2").then(|| HindsightSummary {
+        blocks: r.her_rows as u64,
+        relabelled_frac: r.relabelled.get(),
+        eligible_frac: r.eligible.get(),
+        relabelled_of_eligible: match (r.relabelled.get(), r.eligible.get()) {
             (Some(a), Some(b)) if b > 0.0 => Some(a / b),
             _ => None,
-        };
-        json!({
-            "blocks": r.her_rows,
-            "relabelled_frac": r.relabelled.get(),
-            "eligible_frac": r.eligible.get(),
-            "relabelled_of_eligible": of_eligible,
-            "gate_open_frac": r.gate_open.get(),
-            "relabel_correct": r.correct.get(),
-            "rg_val_acc": r.rg_val.map(|v| v.0),
-            "any_colour": r.rg_val.and_then(|v| v.1),
-            "any_shape": r.rg_val.and_then(|v| v.2),
-        })
+        },
+        gate_open_frac: r.gate_open.get(),
+        relabel_correct: r.correct.get(),
+        rg_val_acc: r.rg_val.map(|v| v.0),
+        any_colour: r.rg_val.and_then(|v| v.1),
+        any_shape: r.rg_val.and_then(|v| v.2),
     });
     let name = dir
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    Ok(json!({
-        "schema": 1,
-        "name": name,
-        "agent": f.agent,
-        "preset": f.preset,
-        "n_neg": f.n_neg,
-        "seed": f.seed,
-        "overrides": f.overrides,
-        "commit": f.commit,
-        "cpu": cpu_model(),
-        "kernels": f.kernels,
-        "threads": rayon::current_num_threads(),
-        "finished": f.observations >= f.budget_obs,
-        "budget_obs": f.budget_obs,
-        "observations": f.observations,
-        "updates": f.updates,
-        "episodes": f.episodes,
-        "wall_seconds": {
-            "total": f.wall.total,
-            "learner": f.wall.learner,
-            "acting": f.wall.acting(),
-            "supervised": f.wall.supervised,
-            "rg": f.wall.rg,
-            "from_obs": f.wall.from_obs,
+    Ok(RunSummary {
+        schema: 1,
+        name,
+        agent: f.agent.into(),
+        preset: f.preset.into(),
+        n_neg: f.n_neg,
+        seed: f.seed,
+        overrides: f.overrides.to_vec(),
+        commit: f.commit.into(),
+        cpu: tensor::KernelPolicy::current().cpu.model.clone(),
+        kernels: f.kernels.clone(),
+        threads: rayon::current_num_threads(),
+        finished: f.observations >= f.budget_obs,
+        budget_obs: f.budget_obs,
+        observations: f.observations,
+        updates: f.updates,
+        episodes: f.episodes,
+        wall_seconds: WallSeconds {
+            total: f.wall.total,
+            learner: f.wall.learner,
+            acting: f.wall.acting(),
+            supervised: f.wall.supervised,
+            rg: f.wall.rg,
+            from_obs: f.wall.from_obs,
         },
-        "last_block": r.last_block,
-        "final_eval": r.last_eval,
-        "hindsight": hindsight,
-    }))
+        last_block: r.last_block,
+        final_eval: r.last_eval,
+        hindsight,
+    })
 }
 
 /// Write `summary.json` into `dir` (atomically: a reader never sees half).
@@ -213,9 +197,7 @@ pub fn build(dir: &Path, f: &RunFacts) -> Result<Value> {
 /// # Errors
 /// As [`build`], or if the file cannot be written.
 pub fn write(dir: &Path, f: &RunFacts) -> Result<()> {
-    let v = build(dir, f)?;
-    let text = serde_json::to_string_pretty(&v).expect("a JSON value serialises");
-    write_atomic(&dir.join("summary.json"), format!("{text}\n").as_bytes())
+    build(dir, f)?.write(dir)
 }
 
 #[cfg(test)]
@@ -259,7 +241,7 @@ mod tests {
             rg: 2.0,
             from_obs: 40,
         };
-        let v = build(&dir, &facts("ether+", &wall, 100)).unwrap();
+        let v = serde_json::to_value(build(&dir, &facts("ether+", &wall, 100)).unwrap()).unwrap();
         // What `ether report` and `ether sweep` read.
         let typed: crate::run_summary::RunSummary =
             serde_json::from_value(v.clone()).expect("the report's schema");
@@ -279,7 +261,7 @@ mod tests {
         assert_eq!(h["rg_val_acc"], 0.5);
         assert_eq!(h["any_colour"], 12.5);
         assert_eq!(h["blocks"], 2);
-        let r = build(&dir, &facts("r2d2", &wall, 99)).unwrap();
+        let r = serde_json::to_value(build(&dir, &facts("r2d2", &wall, 99)).unwrap()).unwrap();
         assert_eq!(r["finished"], false);
         assert!(r["hindsight"].is_null());
         std::fs::write(dir.join("metrics.jsonl"), "{\"step\":1}\nnot json\n").unwrap();

@@ -17,17 +17,8 @@ pub fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// The process's kernel policy from `ETHER_KERNELS` (the `--kernels`
-/// grammar of `tensor::KernelPolicy::parse`; unset = `auto`), read only by
-/// the benches and examples, set before anything runs and printed; then
-/// the allocator setting it names (`ether::alloc`).
+/// The process's kernel policy from `ETHER_KERNELS`
+/// ([`ether::kernels::set_from_env`]).
 pub fn set_kernels() {
-    let spec = std::env::var("ETHER_KERNELS").unwrap_or_else(|_| "auto".into());
-    let p = tensor::KernelPolicy::parse(&spec).unwrap_or_else(|e| {
-        eprintln!("ETHER_KERNELS: {e}");
-        std::process::exit(2)
-    });
-    tensor::KernelPolicy::set(p.clone());
-    ether::alloc::keep_freed_memory();
-    eprintln!("kernels: {p}");
+    ether::kernels::set_from_env();
 }

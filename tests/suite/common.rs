@@ -242,3 +242,29 @@ pub fn assert_same_checkpoint(a: &Path, b: &Path, what: &str) {
         names.len()
     );
 }
+
+/// Gradient check of `f` on `inputs` (no parameters) at the checker's
+/// default options, asserting it passes (the op files' shared helper).
+pub fn gradcheck<F>(what: &str, inputs: impl Into<Vec<autodiff::Tensor>>, f: F)
+where
+    F: Fn(&mut autodiff::Tape, &autodiff::Params, &[autodiff::Var]) -> autodiff::Var,
+{
+    gradcheck_tol(
+        what,
+        inputs,
+        f,
+        autodiff::gradcheck::CheckOptions::default().tol,
+    );
+}
+
+/// [`gradcheck`] at tolerance `tol`.
+pub fn gradcheck_tol<F>(what: &str, inputs: impl Into<Vec<autodiff::Tensor>>, f: F, tol: f64)
+where
+    F: Fn(&mut autodiff::Tape, &autodiff::Params, &[autodiff::Var]) -> autodiff::Var,
+{
+    let opts = autodiff::gradcheck::CheckOptions {
+        tol,
+        ..autodiff::gradcheck::CheckOptions::default()
+    };
+    autodiff::gradcheck::check(&autodiff::Params::new(), &inputs.into(), f, &opts).assert_ok(what);
+}

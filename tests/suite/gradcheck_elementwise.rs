@@ -1,8 +1,8 @@
 //! Gradient checks of the elementwise family (every op, every input), and
 //! tape-level behaviour of the family (broadcast shapes, reuse of a Var).
 
-use autodiff::gradcheck::{check, CheckOptions};
-use autodiff::{Params, Tape, Tensor, Var};
+use crate::common::{gradcheck, gradcheck_tol};
+use autodiff::{Tape, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -21,24 +21,6 @@ fn away_from_zero(shape: &[usize], seed: u64) -> Tensor {
 
 fn positive(shape: &[usize], seed: u64) -> Tensor {
     Tensor::uniform(shape, 0.5, 2.0, &mut ChaCha8Rng::seed_from_u64(seed))
-}
-
-fn gradcheck<F>(what: &str, inputs: impl Into<Vec<Tensor>>, f: F)
-where
-    F: Fn(&mut Tape, &Params, &[Var]) -> Var,
-{
-    gradcheck_tol(what, inputs, f, CheckOptions::default().tol);
-}
-
-fn gradcheck_tol<F>(what: &str, inputs: impl Into<Vec<Tensor>>, f: F, tol: f64)
-where
-    F: Fn(&mut Tape, &Params, &[Var]) -> Var,
-{
-    let opts = CheckOptions {
-        tol,
-        ..CheckOptions::default()
-    };
-    check(&Params::new(), &inputs.into(), f, &opts).assert_ok(what);
 }
 
 #[test]

@@ -1,8 +1,8 @@
 //! Gradient checks of the reduction family (sum / mean over all and per
 //! axis, max, softmax, log_softmax), and determinism across thread counts.
 
-use autodiff::gradcheck::{check, CheckOptions};
-use autodiff::{Params, Tape, Tensor, Var};
+use crate::common::{gradcheck, gradcheck_tol};
+use autodiff::{Tape, Tensor};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -17,24 +17,6 @@ fn distinct(shape: &[usize], seed: u64) -> Tensor {
     let mut v: Vec<f32> = (0..n).map(|i| i as f32 * 0.1 - n as f32 * 0.05).collect();
     v.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
     Tensor::from_vec(shape, v)
-}
-
-fn gradcheck<F>(what: &str, inputs: impl Into<Vec<Tensor>>, f: F)
-where
-    F: Fn(&mut Tape, &Params, &[Var]) -> Var,
-{
-    gradcheck_tol(what, inputs, f, CheckOptions::default().tol);
-}
-
-fn gradcheck_tol<F>(what: &str, inputs: impl Into<Vec<Tensor>>, f: F, tol: f64)
-where
-    F: Fn(&mut Tape, &Params, &[Var]) -> Var,
-{
-    let opts = CheckOptions {
-        tol,
-        ..CheckOptions::default()
-    };
-    check(&Params::new(), &inputs.into(), f, &opts).assert_ok(what);
 }
 
 /// Softmax rows of O(1) with gradients down to 1e-4: the outputs' rounding

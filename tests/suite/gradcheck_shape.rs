@@ -2,21 +2,14 @@
 //! index_select, gather, embedding, broadcast_to) and property tests of
 //! their round trips.
 
-use autodiff::gradcheck::{check, CheckOptions};
-use autodiff::{Params, Tape, Tensor, Var};
+use crate::common::gradcheck;
+use autodiff::{Tape, Tensor};
 use proptest::prelude::*;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 fn rnd(shape: &[usize], seed: u64) -> Tensor {
     Tensor::uniform(shape, -1.0, 1.0, &mut ChaCha8Rng::seed_from_u64(seed))
-}
-
-fn gradcheck<F>(what: &str, inputs: impl Into<Vec<Tensor>>, f: F)
-where
-    F: Fn(&mut Tape, &Params, &[Var]) -> Var,
-{
-    check(&Params::new(), &inputs.into(), f, &CheckOptions::default()).assert_ok(what);
 }
 
 #[test]
