@@ -9,7 +9,8 @@
 //! - [`tensor`]: the type, constructors and materialising shape ops
 //!   (reshape, permute, narrow, concat, index_select).
 //! - [`matmul`]: GEMM on row-major slices (no copies): [`sgemm`] or faer, per shape and CPU.
-//! - [`sgemm`]: our blocked single-precision GEMM (AVX-512 and AVX2 + FMA kernels).
+//! - [`sgemm`]: our blocked GEMM (fp32: AVX-512 and AVX2 + FMA kernels; bf16 operands: AVX512-BF16 and portable kernels).
+//! - [`bf16`]: bf16 rounding and the k-pair operand layout of the bf16 GEMM.
 //! - [`elementwise`]: SIMD (`wide::f32x8`) maps and zips.
 //! - [`reduce`]: deterministic sums / means / maxima, softmax families.
 //! - [`conv`]: 2-d convolution forward, input-gradient and weight-gradient.
@@ -25,6 +26,7 @@
 //! To add a kernel: put it in its family file with `#[track_caller]` shape
 //! asserts and a unit test at the bottom of that file.
 
+pub mod bf16;
 pub mod conv;
 pub mod direct;
 pub mod elementwise;
