@@ -40,7 +40,7 @@
 
 #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
 use crate::lanes::{lane_mask, load_lanes, store_lanes};
-use crate::matmul::{gemm_with, Acc};
+use crate::matmul::{gemm_in, Acc};
 use rayon::prelude::*;
 use wide::f32x8;
 
@@ -120,11 +120,14 @@ impl Conv2dGeom {
     /// with AVX-512F ([`Conv2dGeom::direct`]).
     ///
     /// # Panics
-    /// If this CPU cannot execute `kernels.gemm`, or `conv_cols` is 0.
+    /// If this CPU cannot execute `kernels.gemm` or its precision's
+    /// kernel, or `conv_cols` is 0.
     #[track_caller]
     pub fn with_kernels(self, kernels: crate::policy::Kernels) -> Self {
         assert!(
-            crate::policy::cpu_runs(kernels.gemm) && kernels.conv_cols >= 1,
+            crate::policy::cpu_runs(kernels.gemm)
+                && kernels.isa().is_none_or(crate::sgemm::cpu_runs_isa)
+                && kernels.conv_cols >= 1,
             "Conv2dGeom::with_kernels({kernels}): this CPU cannot execute it"
         );
         Self { kernels, ..self }
@@ -1049,8 +1052,8 @@ pub fn conv2d_forward_pre(
                     None => Acc::Replace,
                 };
                 let (m, k, n) = (g.o, g.ck(), g.hw_out());
-                gemm_with(
-                    g.kernels.gemm,
+                gemm_in(
+                    g.kernels,
                     y,
                     acc,
                     w,
@@ -1088,8 +1091,8 @@ fn forward_groups(
         let (col, stage_o) = (&mut col[..ck * cols], &mut stage_o[..g.o * cols]);
         let xs = staged(xs, stage, pre, g);
         group_columns(col, xs, ph, g);
-        gemm_with(
-            g.kernels.gemm,
+        gemm_in(
+            g.kernels,
             stage_o,
             Acc::Replace,
             w,
@@ -1260,8 +1263,8 @@ fn backward_chunk(
                 c
             };
             // dW [o, ck] += dY[n] [o, hw] · colᵀ [hw, ck]
-            gemm_with(
-                g.kernels.gemm,
+            gemm_in(
+                g.kernels,
                 p,
                 Acc::Add,
                 dyi,
@@ -1279,24 +1282,13 @@ fn backward_chunk(
             let dxi = &mut dx[i * in_img..(i + 1) * in_img];
             // dcol [ck, hw] = Wᵀ [ck, o] · dY[n] [o, hw]
             if g.pointwise() {
-                gemm_with(
-                    g.kernels.gemm,
-                    dxi,
-                    *acc,
-                    w,
-                    true,
-                    dyi,
-                    false,
-                    ck,
-                    o,
-                    hw,
-                    1.0,
-                    seq,
+                gemm_in(
+                    g.kernels, dxi, *acc, w, true, dyi, false, ck, o, hw, 1.0, seq,
                 );
             } else {
                 let (c, ph) = col.split_at_mut(ck * hw);
-                gemm_with(
-                    g.kernels.gemm,
+                gemm_in(
+                    g.kernels,
                     c,
                     Acc::Replace,
                     w,
@@ -1348,8 +1340,8 @@ fn backward_groups(
         if let Some(p) = part.as_deref_mut() {
             group_columns(col, staged(xs, x_stage, pre, g), ph, g);
             // dW [o, ck] += dY_G [o, G·hw] · col_Gᵀ [G·hw, ck]
-            gemm_with(
-                g.kernels.gemm,
+            gemm_in(
+                g.kernels,
                 p,
                 Acc::Add,
                 dy_g,
@@ -1366,8 +1358,8 @@ fn backward_groups(
         if let Some((dx, acc)) = dx.as_mut() {
             let dxs = &mut dx[gi * gr * in_img..][..xs.len()];
             // dcol_G [ck, G·hw] = Wᵀ [ck, o] · dY_G [o, G·hw]
-            gemm_with(
-                g.kernels.gemm,
+            gemm_in(
+                g.kernels,
                 col,
                 Acc::Replace,
                 w,

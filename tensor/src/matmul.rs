@@ -5,7 +5,7 @@
 //! its transpose is the same memory read column-major, so every transpose
 //! combination is a zero-copy view.
 
-use crate::policy::Gemm;
+use crate::policy::{Gemm, Kernels, Precision};
 use faer::mat::{MatMut, MatRef};
 use faer::Accum;
 
@@ -46,17 +46,29 @@ pub const SGEMM_MIN_N: usize = 96;
 /// ours or faster (0.91–1.00× at `[1280, 3136]·[3136, 256]`, `[640, 1024]·
 /// [1024, 4096]ᵀ`). Products with an A packed once for many calls (LSTM/GRU
 /// W_hh) use ours on either ISA, in `crate::rnn`.
+///
+/// Under `precision=bf16` every product above the thresholds goes to our
+/// bf16 kernel, whatever `gemm` (faer has no bf16 products).
 pub fn uses_sgemm(m: usize, k: usize, n: usize, ta: bool) -> bool {
-    uses_sgemm_with(crate::policy::Kernels::current().gemm, m, k, n, ta)
+    uses_sgemm_in(Kernels::current(), m, k, n, ta)
 }
 
-/// [`uses_sgemm`] under the GEMM choice `kind` instead of the process's.
+/// [`uses_sgemm`] under the f32 GEMM choice `kind` instead of the process's.
 pub fn uses_sgemm_with(kind: Gemm, m: usize, k: usize, n: usize, ta: bool) -> bool {
     let big = m * n * k >= SGEMM_MIN && n >= SGEMM_MIN_N;
     match kind {
         Gemm::Avx512 => big,
         Gemm::Avx2 => big && ta,
         Gemm::Faer => false,
+    }
+}
+
+/// [`uses_sgemm`] under the kernel choices `k` (GEMM and precision).
+pub fn uses_sgemm_in(k: Kernels, m: usize, kk: usize, n: usize, ta: bool) -> bool {
+    if k.precision.is_bf16() {
+        m * n * kk >= SGEMM_MIN && n >= SGEMM_MIN_N
+    } else {
+        uses_sgemm_with(k.gemm, m, kk, n, ta)
     }
 }
 
@@ -82,12 +94,24 @@ pub fn gemm(
     alpha: f32,
     par: faer::Par,
 ) {
-    let kind = crate::policy::Kernels::current().gemm;
-    gemm_with(kind, dst, acc, a, ta, b, tb, m, k, n, alpha, par)
+    gemm_in(
+        Kernels::current(),
+        dst,
+        acc,
+        a,
+        ta,
+        b,
+        tb,
+        m,
+        k,
+        n,
+        alpha,
+        par,
+    )
 }
 
-/// [`gemm`] under the GEMM choice `kind` ([`uses_sgemm_with`]) instead of
-/// the process's policy.
+/// [`gemm`] in f32 under the GEMM choice `kind` ([`uses_sgemm_with`])
+/// instead of the process's policy.
 ///
 /// # Panics
 /// As [`gemm`], and if this CPU cannot execute `kind`.
@@ -95,6 +119,37 @@ pub fn gemm(
 #[track_caller]
 pub fn gemm_with(
     kind: Gemm,
+    dst: &mut [f32],
+    acc: Acc,
+    a: &[f32],
+    ta: bool,
+    b: &[f32],
+    tb: bool,
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    par: faer::Par,
+) {
+    let kernels = Kernels {
+        gemm: kind,
+        winograd: false,
+        direct: false,
+        conv_cols: crate::conv::GROUP_COLS,
+        precision: Precision::Fp32,
+    };
+    gemm_in(kernels, dst, acc, a, ta, b, tb, m, k, n, alpha, par)
+}
+
+/// [`gemm`] under the kernel choices `kernels` (its GEMM and precision,
+/// [`uses_sgemm_in`]) instead of the process's policy.
+///
+/// # Panics
+/// As [`gemm`], and if this CPU cannot execute the chosen kernel.
+#[allow(clippy::too_many_arguments)]
+#[track_caller]
+pub fn gemm_in(
+    kernels: Kernels,
     dst: &mut [f32],
     acc: Acc,
     a: &[f32],
@@ -128,8 +183,8 @@ pub fn gemm_with(
     if m == 0 || n == 0 {
         return;
     }
-    if uses_sgemm_with(kind, m, k, n, ta) {
-        let isa = kind.isa().expect("uses_sgemm_with is false for faer");
+    if uses_sgemm_in(kernels, m, k, n, ta) {
+        let isa = kernels.isa().expect("uses_sgemm_in is false for f32 faer");
         let threads = crate::par::par_threads(par);
         let (ars, acs) = if ta { (1, m) } else { (k, 1) };
         let (brs, bcs) = if tb { (1, k) } else { (n, 1) };

@@ -18,6 +18,17 @@
 //! | `conv` | `auto`, `im2col`, `winograd`, `direct`, `winograd+direct` | Winograd for 3×3/1, and the direct 3×3/2 forward where `gemm` is `avx512` |
 //! | `cols` | `auto` or a whole number ≥ 1 | [`crate::conv::GROUP_COLS`] columns per im2col GEMM |
 //! | `malloc` | `auto`, `keep`, `system` | `keep` (freed memory stays in the heap) |
+//! | `precision` | `auto`, `fp32`, `bf16`, `bf16-portable` | `fp32`; `auto` is `bf16` where the CPU has AVX512-BF16 |
+//!
+//! `precision=bf16` multiplies bf16 operands (rounded to nearest even when
+//! packed) with f32 accumulation in every product our GEMM runs (those
+//! above [`crate::matmul::SGEMM_MIN`], the LSTM/GRU products with a packed
+//! A, the im2col and Winograd-domain convolution products), on the
+//! AVX512-BF16 kernel where the CPU has it and on the portable kernel (same
+//! numerics, slow) where it does not (the CLI warns). Smaller products
+//! (faer), the direct 3×3/2 forward, reductions, normalisation and the
+//! optimiser stay f32. `gemm` still picks the f32 kernel; `gemm=faer` with
+//! bf16 is refused (faer has no bf16 products).
 //!
 //! The process-wide policy is [`KernelPolicy::set`] once, before the first
 //! kernel runs, or else [`KernelPolicy::detect`] on first use
@@ -67,9 +78,51 @@ impl Gemm {
     }
 }
 
+/// The operand precision of the products our GEMM runs (module doc).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Precision {
+    /// f32 operands (the default).
+    #[default]
+    #[serde(rename = "fp32")]
+    Fp32,
+    /// bf16 operands, f32 accumulation, on the AVX512-BF16 kernel.
+    #[serde(rename = "bf16")]
+    Bf16,
+    /// The same on the portable kernel (any CPU; bit-identical results on
+    /// inputs without denormals, far slower).
+    #[serde(rename = "bf16-portable")]
+    Bf16Portable,
+}
+
+impl Precision {
+    /// The grammar's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::Fp32 => "fp32",
+            Precision::Bf16 => "bf16",
+            Precision::Bf16Portable => "bf16-portable",
+        }
+    }
+
+    /// Whether products multiply bf16 operands.
+    pub fn is_bf16(self) -> bool {
+        self != Precision::Fp32
+    }
+
+    /// `bf16` on the kernel this CPU runs: AVX512-BF16 where it has it,
+    /// else the portable one.
+    pub fn bf16_for(cpu: &Cpu) -> Precision {
+        if cpu.avx512f && cpu.avx512bf16 {
+            Precision::Bf16
+        } else {
+            Precision::Bf16Portable
+        }
+    }
+}
+
 /// The kernel choices that change results (everything but the allocator):
 /// small and `Copy`, carried by a [`crate::conv::Conv2dGeom`] and passed to
-/// the `_with` entry points.
+/// the `_with` / `_in` entry points.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub struct Kernels {
     pub gemm: Gemm,
@@ -79,12 +132,67 @@ pub struct Kernels {
     pub direct: bool,
     /// Output columns an im2col GEMM gets at least ([`crate::conv::GROUP_COLS`]).
     pub conv_cols: usize,
+    /// Operand precision of our GEMM's products (absent in a `kernels.json`
+    /// written before it existed: fp32).
+    #[serde(default)]
+    pub precision: Precision,
+}
+
+/// [`set_precision_override`]'s value: 0 none, else 1 + the index of the
+/// [`Precision`].
+static PRECISION_OVERRIDE: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+
+/// Replaces the policy's precision in every later [`Kernels::current`], or
+/// (`None`) stops doing so: for benches that time the f32 and bf16 variants
+/// of one workload side by side in one process. Process-wide and not
+/// scoped, so nothing that records a run or runs beside other work (the
+/// `ether` binary, tests) calls it.
+///
+/// # Panics
+/// If this CPU cannot execute the precision's kernel.
+pub fn set_precision_override(p: Option<Precision>) {
+    use std::sync::atomic::Ordering;
+    let v = match p {
+        None => 0,
+        Some(p) => {
+            assert!(
+                p != Precision::Bf16 || crate::bf16::cpu_has_avx512bf16(),
+                "set_precision_override(bf16): this CPU has no AVX512-BF16"
+            );
+            1 + p as u8
+        }
+    };
+    PRECISION_OVERRIDE.store(v, Ordering::SeqCst);
 }
 
 impl Kernels {
-    /// The kernels of the process-wide policy.
+    /// The kernels of the process-wide policy (with the precision of
+    /// [`set_precision_override`] if one is set).
     pub fn current() -> Kernels {
-        KernelPolicy::current().kernels
+        let mut k = KernelPolicy::current().kernels;
+        match PRECISION_OVERRIDE.load(std::sync::atomic::Ordering::Relaxed) {
+            0 => {}
+            1 => k.precision = Precision::Fp32,
+            2 => k.precision = Precision::Bf16,
+            _ => k.precision = Precision::Bf16Portable,
+        }
+        k
+    }
+
+    /// Our register kernel for these choices: the bf16 kernel of
+    /// `precision` when it is not fp32 (whatever `gemm`), else `gemm`'s
+    /// (`None` for faer).
+    pub fn isa(&self) -> Option<crate::sgemm::Isa> {
+        match self.precision {
+            Precision::Fp32 => self.gemm.isa(),
+            Precision::Bf16 => Some(crate::sgemm::Isa::Avx512Bf16),
+            Precision::Bf16Portable => Some(crate::sgemm::Isa::Bf16Portable),
+        }
+    }
+
+    /// These choices with another precision.
+    pub fn with_precision(self, precision: Precision) -> Kernels {
+        Kernels { precision, ..self }
     }
 
     /// The automatic choice on a CPU with these features.
@@ -95,6 +203,7 @@ impl Kernels {
             winograd: true,
             direct: gemm == Gemm::Avx512,
             conv_cols: crate::conv::GROUP_COLS,
+            precision: Precision::Fp32,
         }
     }
 
@@ -136,14 +245,27 @@ impl Kernels {
                     winograd,
                     direct,
                     conv_cols: crate::conv::GROUP_COLS,
+                    precision: Precision::Fp32,
                 });
             }
         }
         v
     }
+
+    /// The bf16 precisions this CPU executes, hardware first.
+    pub fn bf16_variants(cpu: &Cpu) -> Vec<Precision> {
+        let mut v = Vec::new();
+        if Precision::bf16_for(cpu) == Precision::Bf16 {
+            v.push(Precision::Bf16);
+        }
+        v.push(Precision::Bf16Portable);
+        v
+    }
 }
 
 impl fmt::Display for Kernels {
+    /// The grammar; `precision` only when it is not fp32, so f32 policies
+    /// read as they did before the key existed.
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
@@ -151,7 +273,11 @@ impl fmt::Display for Kernels {
             self.gemm.name(),
             self.conv_name(),
             self.conv_cols
-        )
+        )?;
+        if self.precision.is_bf16() {
+            write!(f, ",precision={}", self.precision.name())?;
+        }
+        Ok(())
     }
 }
 
@@ -314,7 +440,7 @@ impl fmt::Display for PolicyError {
 impl std::error::Error for PolicyError {}
 
 /// The keys of the grammar, for error messages.
-const KEYS: &str = "gemm, conv, cols, malloc";
+const KEYS: &str = "gemm, conv, cols, malloc, precision";
 
 static POLICY: OnceLock<KernelPolicy> = OnceLock::new();
 
@@ -354,7 +480,8 @@ impl KernelPolicy {
         if spec_t.is_empty() || spec_t == "auto" {
             return Ok(p);
         }
-        let (mut gemm, mut conv, mut cols, mut malloc) = (None, None, None, None);
+        let (mut gemm, mut conv, mut cols, mut malloc, mut precision) =
+            (None, None, None, None, None);
         for tok in spec_t.split(',').map(str::trim) {
             let Some((key, value)) = tok.split_once('=') else {
                 return err(format!(
@@ -367,6 +494,7 @@ impl KernelPolicy {
                 "conv" => conv.replace(value).is_some(),
                 "cols" => cols.replace(value).is_some(),
                 "malloc" => malloc.replace(value).is_some(),
+                "precision" => precision.replace(value).is_some(),
                 _ => return err(format!("unknown key {key:?} in {tok:?} (keys: {KEYS})")),
             };
             if slot_taken {
@@ -444,7 +572,35 @@ impl KernelPolicy {
                 }
             };
         }
+        if let Some(v) = precision {
+            p.kernels.precision = match v {
+                "fp32" => Precision::Fp32,
+                "auto" if p.kernels.gemm == Gemm::Faer => Precision::Fp32,
+                "auto" => match Precision::bf16_for(&p.cpu) {
+                    Precision::Bf16 => Precision::Bf16,
+                    _ => Precision::Fp32,
+                },
+                "bf16" => Precision::bf16_for(&p.cpu),
+                "bf16-portable" => Precision::Bf16Portable,
+                _ => return err(format!(
+                    "\"precision={v}\": unknown precision (valid: auto, fp32, bf16, bf16-portable)"
+                )),
+            };
+            if p.kernels.precision.is_bf16() && gemm == Some("faer") {
+                return err(format!(
+                    "\"precision={v}\" with \"gemm=faer\": faer has no bf16 products \
+                     (drop gemm=faer, or use precision=fp32)"
+                ));
+            }
+        }
         Ok(p)
+    }
+
+    /// `true` when `precision` is bf16 but this CPU lacks AVX512-BF16, so
+    /// the portable kernel runs: what the CLI warns about.
+    pub fn bf16_is_portable(&self) -> bool {
+        self.kernels.precision == Precision::Bf16Portable
+            && Precision::bf16_for(&self.cpu) != Precision::Bf16
     }
 
     /// The policy as the grammar writes it: `parse_for(cpu, &p.spec())`
@@ -520,11 +676,12 @@ impl fmt::Display for KernelPolicy {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "gemm={} conv={} cols={} malloc={} on {} [{}]",
+            "gemm={} conv={} cols={} malloc={} precision={} on {} [{}]",
             self.kernels.gemm.name(),
             self.kernels.conv_name(),
             self.kernels.conv_cols,
             self.malloc.name(),
+            self.kernels.precision.name(),
             self.cpu.model,
             self.cpu.features()
         )
@@ -577,7 +734,8 @@ mod tests {
                 gemm: Gemm::Avx2,
                 winograd: true,
                 direct: false,
-                conv_cols: 1
+                conv_cols: 1,
+                precision: Precision::Fp32,
             }
         );
         assert_eq!(p.malloc, Malloc::System);
@@ -598,7 +756,7 @@ mod tests {
             .to_string();
         assert_eq!(
             s,
-            "gemm=avx512 conv=im2col cols=256 malloc=keep on test cpu \
+            "gemm=avx512 conv=im2col cols=256 malloc=keep precision=fp32 on test cpu \
              [avx2 fma avx512f avx512bw avx512dq avx512vl]"
         );
     }
@@ -633,6 +791,77 @@ mod tests {
         assert!(m.contains("AVX-512F"), "{m}");
         let m = e(cpu(false, false), "gemm=avx2");
         assert!(m.contains("cannot execute"), "{m}");
+    }
+
+    #[test]
+    fn precision_parses_per_cpu_and_round_trips() {
+        let mut z5 = cpu(true, true);
+        z5.avx512bf16 = true;
+        let prec = |c: &Cpu, s: &str| {
+            KernelPolicy::parse_for(c.clone(), s)
+                .unwrap()
+                .kernels
+                .precision
+        };
+        // fp32 stays the default; auto is bf16 only with the instructions.
+        assert_eq!(prec(&z5, "auto"), Precision::Fp32);
+        assert_eq!(prec(&z5, "precision=auto"), Precision::Bf16);
+        assert_eq!(prec(&cpu(true, true), "precision=auto"), Precision::Fp32);
+        assert_eq!(prec(&z5, "precision=bf16"), Precision::Bf16);
+        // bf16 without AVX512-BF16: the portable kernel, flagged for a warning.
+        let p = KernelPolicy::parse_for(cpu(true, true), "precision=bf16").unwrap();
+        assert_eq!(p.kernels.precision, Precision::Bf16Portable);
+        assert!(p.bf16_is_portable());
+        let p = KernelPolicy::parse_for(z5.clone(), "precision=bf16-portable").unwrap();
+        assert!(!p.bf16_is_portable(), "asked for explicitly on a bf16 CPU");
+        assert_eq!(
+            prec(&cpu(false, false), "precision=bf16"),
+            Precision::Bf16Portable
+        );
+        assert_eq!(
+            KernelPolicy::parse_for(cpu(false, false), "precision=bf16")
+                .unwrap()
+                .kernels
+                .isa(),
+            Some(crate::sgemm::Isa::Bf16Portable),
+            "bf16 runs our portable kernel even where the f32 GEMM is faer"
+        );
+        // The spec names precision only when it is not fp32, and round-trips.
+        let p = KernelPolicy::parse_for(z5.clone(), "precision=bf16,conv=im2col").unwrap();
+        assert_eq!(
+            p.spec(),
+            "gemm=avx512,conv=im2col,cols=256,precision=bf16,malloc=keep"
+        );
+        assert_eq!(KernelPolicy::parse_for(z5.clone(), &p.spec()).unwrap(), p);
+        let json = serde_json::to_string(&p).unwrap();
+        assert!(json.contains("\"precision\":\"bf16\""), "{json}");
+        assert_eq!(serde_json::from_str::<KernelPolicy>(&json).unwrap(), p);
+        assert!(p.to_string().contains("precision=bf16 on test cpu"), "{p}");
+        // A kernels.json from before the key reads as fp32.
+        let old = json.replace(",\"precision\":\"bf16\"", "");
+        assert_eq!(
+            serde_json::from_str::<KernelPolicy>(&old)
+                .unwrap()
+                .kernels
+                .precision,
+            Precision::Fp32
+        );
+        let e = |s: &str| KernelPolicy::parse_for(z5.clone(), s).unwrap_err().0;
+        let m = e("precision=fp16");
+        assert!(
+            m.contains("precision=fp16") && m.contains("fp32, bf16, bf16-portable"),
+            "{m}"
+        );
+        let m = e("gemm=faer,precision=bf16");
+        assert!(m.contains("faer has no bf16"), "{m}");
+        assert_eq!(prec(&z5, "gemm=faer,precision=auto"), Precision::Fp32);
+    }
+
+    #[test]
+    fn the_detected_policy_is_fp32() {
+        // Tests (gradient checks included) run on the detected policy: f32.
+        assert_eq!(KernelPolicy::detect().kernels.precision, Precision::Fp32);
+        assert_eq!(KernelPolicy::current().kernels.precision, Precision::Fp32);
     }
 
     #[test]

@@ -48,6 +48,20 @@ pub enum Isa {
     Avx512,
     /// 6×16 tile in ymm registers (AVX2 + FMA).
     Avx2,
+    /// bf16 operands, f32 accumulation: 12×32 tile in zmm registers,
+    /// `vdpbf16ps` on k-pairs (AVX512-BF16).
+    Avx512Bf16,
+    /// The same numerics as [`Isa::Avx512Bf16`] in portable code (two f32
+    /// FMAs per k-pair, [`crate::bf16::dot2`]): bit-identical results on
+    /// inputs without denormals, on any CPU, far slower.
+    Bf16Portable,
+}
+
+impl Isa {
+    /// Whether this kernel multiplies bf16 operands (packed as k-pairs).
+    pub fn is_bf16(self) -> bool {
+        matches!(self, Isa::Avx512Bf16 | Isa::Bf16Portable)
+    }
 }
 
 /// Tile and block sizes of a kernel: MR × NR register tile, KC-deep blocks
@@ -80,10 +94,24 @@ impl Geom {
         nc: 16 * 16,
     };
 
+    /// bf16 (both kernels: the same KC, so the same rounding of C per
+    /// block): an A panel (KC/2 · MR words = 12 KiB) in L1, a packed B
+    /// block (KC/2 · NC words = 512 KiB) in L2.
+    const BF16_AVX512: Geom = Geom {
+        isa: Isa::Avx512Bf16,
+        ..Geom::AVX512
+    };
+    const BF16_PORTABLE: Geom = Geom {
+        isa: Isa::Bf16Portable,
+        ..Geom::AVX512
+    };
+
     fn of(isa: Isa) -> Geom {
         match isa {
             Isa::Avx512 => Geom::AVX512,
             Isa::Avx2 => Geom::AVX2,
+            Isa::Avx512Bf16 => Geom::BF16_AVX512,
+            Isa::Bf16Portable => Geom::BF16_PORTABLE,
         }
     }
 }
@@ -100,7 +128,7 @@ const PF_A: usize = 48;
 /// The kernel of the process's policy ([`crate::policy::Kernels::current`]),
 /// `None` where faer does every product (no AVX2 + FMA, or `gemm=faer`).
 pub fn isa() -> Option<Isa> {
-    crate::policy::Kernels::current().gemm.isa()
+    crate::policy::Kernels::current().isa()
 }
 
 /// Whether this process runs one of our kernels.
@@ -112,14 +140,20 @@ pub fn available() -> bool {
 /// did not come through the policy, which admits only what the CPU runs).
 #[track_caller]
 fn check_runs(op: &str, isa: Isa) {
-    let gemm = match isa {
-        Isa::Avx512 => crate::policy::Gemm::Avx512,
-        Isa::Avx2 => crate::policy::Gemm::Avx2,
-    };
     assert!(
-        crate::policy::cpu_runs(gemm),
+        cpu_runs_isa(isa),
         "sgemm::{op}: this CPU cannot execute the {isa:?} kernel"
     );
+}
+
+/// Whether this CPU can execute a register kernel.
+pub fn cpu_runs_isa(isa: Isa) -> bool {
+    match isa {
+        Isa::Avx512 => crate::policy::cpu_runs(crate::policy::Gemm::Avx512),
+        Isa::Avx2 => crate::policy::cpu_runs(crate::policy::Gemm::Avx2),
+        Isa::Avx512Bf16 => crate::bf16::cpu_has_avx512bf16(),
+        Isa::Bf16Portable => true,
+    }
 }
 
 /// A strided read-only matrix: element `(i, j)` at `ptr[i·rs + j·cs]`.
@@ -143,14 +177,16 @@ unsafe impl Sync for OutPtr {}
 thread_local! {
     static A_BUF: Cell<Vec<f32>> = const { Cell::new(Vec::new()) };
     static B_BUF: Cell<Vec<f32>> = const { Cell::new(Vec::new()) };
+    static A16_BUF: Cell<Vec<u32>> = const { Cell::new(Vec::new()) };
+    static B16_BUF: Cell<Vec<u32>> = const { Cell::new(Vec::new()) };
 }
 
 /// Runs `f` with this thread's buffer taken out of `slot` (a nested call on
 /// the same thread, e.g. from a task rayon steals while we wait, finds an
 /// empty buffer and allocates its own instead of aliasing ours).
-fn with_buf<R>(
-    slot: &'static std::thread::LocalKey<Cell<Vec<f32>>>,
-    f: impl FnOnce(&mut Vec<f32>) -> R,
+fn with_buf<T, R>(
+    slot: &'static std::thread::LocalKey<Cell<Vec<T>>>,
+    f: impl FnOnce(&mut Vec<T>) -> R,
 ) -> R {
     let mut v = slot.with(|c| c.take());
     let r = f(&mut v);
@@ -158,10 +194,10 @@ fn with_buf<R>(
     r
 }
 
-/// A 64-byte aligned window of at least `len` floats inside `v`.
-fn aligned(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
+/// A 64-byte aligned window of at least `len` 4-byte values inside `v`.
+fn aligned<T: Copy + Default>(v: &mut Vec<T>, len: usize) -> &mut [T] {
     if v.len() < len + 16 {
-        v.resize(len + 16, 0.0);
+        v.resize(len + 16, T::default());
     }
     let off = v.as_ptr().align_offset(64).min(15);
     &mut v[off..off + len]
@@ -172,12 +208,15 @@ fn aligned(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
 ///
 /// Layout: for each KC-deep block of the inner dimension, the MR-tall panels
 /// of all `m` rows, each `kc × h` with the panel's column contiguous (`h` =
-/// MR, the last panel `m mod MR`). Block `pc` starts at `pc · m`.
+/// MR, the last panel `m mod MR`). Block `pc` starts at `pc · m`. For a bf16
+/// kernel the same in `data16` with k-pairs ([`crate::bf16`]) in place of
+/// single values: panels `⌈kc/2⌉ × h` words, block `pc` at `pc/2 · m`.
 #[derive(Default)]
 pub struct PackedA {
     m: usize,
     k: usize,
     data: Vec<f32>,
+    data16: Vec<u32>,
     /// The kernel every packing uses ([`PackedA::for_isa`]); `None`: the
     /// process's.
     want: Option<Isa>,
@@ -309,6 +348,10 @@ impl PackedA {
         self.m = m;
         self.k = k;
         self.isa = Some(isa);
+        if isa.is_bf16() {
+            self.pack_bf16(a, m, k, threads);
+            return;
+        }
         if self.data.len() < m * k {
             self.data.resize(m * k, 0.0);
         }
@@ -334,6 +377,39 @@ impl PackedA {
 
     fn block(&self, pc: usize, row0: usize, kc: usize) -> &[f32] {
         &self.data[pc * self.m + row0 * kc..pc * self.m + self.m * kc]
+    }
+
+    /// [`PackedA::pack_par`] for a bf16 kernel: k-pairs rounded to bf16.
+    unsafe fn pack_bf16(&mut self, a: Strided, m: usize, k: usize, threads: usize) {
+        let g = Geom::of(self.isa.expect("set by pack_par"));
+        let words = m * k.div_ceil(2);
+        if self.data16.len() < words {
+            self.data16.resize(words, 0);
+        }
+        let parts = threads.min(m.div_ceil(g.mr)).max(1);
+        let rows = m.div_ceil(g.mr).div_ceil(parts) * g.mr;
+        for pc in (0..k).step_by(g.kc) {
+            let kc = (k - pc).min(g.kc);
+            let kp = kc.div_ceil(2);
+            let block = &mut self.data16[pc / 2 * m..pc / 2 * m + kp * m];
+            if parts == 1 {
+                pack_a_bf16(block, a, g.mr, 0, m, pc, kc);
+            } else {
+                use rayon::prelude::*;
+                block
+                    .par_chunks_mut(rows * kp)
+                    .enumerate()
+                    .for_each(|(i, d)| {
+                        pack_a_bf16(d, a, g.mr, i * rows, d.len() / kp, pc, kc);
+                    });
+            }
+        }
+    }
+
+    fn block16(&self, pc: usize, row0: usize, kc: usize) -> &[u32] {
+        let kp = kc.div_ceil(2);
+        let base = pc / 2 * self.m;
+        &self.data16[base + row0 * kp..base + self.m * kp]
     }
 }
 
@@ -396,12 +472,14 @@ pub unsafe fn sgemm_isa(
         m: 0,
         k: 0,
         data: A_BUF.with(|c| c.take()),
+        data16: A16_BUF.with(|c| c.take()),
         want: Some(isa),
         isa: None,
     };
     pa.pack_par(a, m, k, threads);
     sgemm_packed(&pa, n, alpha, b, c, ldc, accumulate, threads);
     A_BUF.with(|c| c.set(pa.data));
+    A16_BUF.with(|c| c.set(pa.data16));
 }
 
 /// `C[m, n] (+)= alpha · A · B[k, n]` with `A[m, k]` already packed.
@@ -496,6 +574,23 @@ unsafe fn seq(
 ) {
     let k = pa.k;
     let g = Geom::of(pa.isa.expect("sgemm: A was never packed"));
+    if g.isa.is_bf16() {
+        with_buf(&B16_BUF, |vb| {
+            let nc_max = n.min(g.nc).div_ceil(g.nr) * g.nr;
+            let bpack = aligned(vb, k.min(g.kc).div_ceil(2) * nc_max);
+            for pc in (0..k).step_by(g.kc) {
+                let kc = (k - pc).min(g.kc);
+                let ablock = pa.block16(pc, row0, kc);
+                let add = accumulate || pc > 0;
+                for jc in (0..n).step_by(g.nc) {
+                    let nc = (n - jc).min(g.nc);
+                    pack_b_bf16(bpack, b, g.nr, pc, kc, jc, nc);
+                    block_bf16(g, ablock, bpack, rows, nc, kc, alpha, c.0.add(jc), ldc, add);
+                }
+            }
+        });
+        return;
+    }
     with_buf(&B_BUF, |vb| {
         let nc_max = n.min(g.nc).div_ceil(g.nr) * g.nr;
         let bpack = aligned(vb, k.min(g.kc) * nc_max);
@@ -632,6 +727,253 @@ unsafe fn pack_a(
     }
 }
 
+/// [`pack_b`] for a bf16 kernel: `B[p0..p0+kc, j0..j0+nc]` as `nr`-wide
+/// panels of k-pairs, each `⌈kc/2⌉ × nr` words, rounded to bf16
+/// ([`crate::bf16::pair`]); the last panel and an odd `kc`'s last high
+/// halves zero-padded.
+unsafe fn pack_b_bf16(
+    dst: &mut [u32],
+    b: Strided,
+    nr: usize,
+    p0: usize,
+    kc: usize,
+    j0: usize,
+    nc: usize,
+) {
+    use crate::bf16::pair;
+    let kp = kc.div_ceil(2);
+    for (jp, panel) in (0..nc).step_by(nr).zip(dst.chunks_exact_mut(kp * nr)) {
+        let w = (nc - jp).min(nr);
+        let base = b.ptr.add(p0 * b.rs + (j0 + jp) * b.cs);
+        if b.rs == 1 && b.cs != 1 {
+            // k contiguous in memory: each column's pairs are adjacent values.
+            if w < nr {
+                panel.fill(0);
+            }
+            for j in 0..w {
+                let col = base.add(j * b.cs);
+                for q in 0..kp {
+                    let x1 = if 2 * q + 1 < kc {
+                        *col.add(2 * q + 1)
+                    } else {
+                        0.0
+                    };
+                    *panel.get_unchecked_mut(q * nr + j) = pair(*col.add(2 * q), x1);
+                }
+            }
+            continue;
+        }
+        for q in 0..kp {
+            let row = &mut panel[q * nr..q * nr + nr];
+            let r0 = base.add(2 * q * b.rs);
+            if 2 * q + 1 < kc {
+                let r1 = r0.add(b.rs);
+                if b.cs == 1 {
+                    let (s0, s1) = (
+                        std::slice::from_raw_parts(r0, w),
+                        std::slice::from_raw_parts(r1, w),
+                    );
+                    for ((d, &x0), &x1) in row[..w].iter_mut().zip(s0).zip(s1) {
+                        *d = pair(x0, x1);
+                    }
+                } else {
+                    for (j, d) in row[..w].iter_mut().enumerate() {
+                        *d = pair(*r0.add(j * b.cs), *r1.add(j * b.cs));
+                    }
+                }
+            } else {
+                for (j, d) in row[..w].iter_mut().enumerate() {
+                    *d = pair(*r0.add(j * b.cs), 0.0);
+                }
+            }
+            row[w..].fill(0);
+        }
+    }
+}
+
+/// [`pack_a`] for a bf16 kernel: `mr`-tall panels of k-pairs, each
+/// `⌈kc/2⌉ × h` words (a panel's column of pairs contiguous).
+unsafe fn pack_a_bf16(
+    dst: &mut [u32],
+    a: Strided,
+    mr: usize,
+    i0: usize,
+    mc: usize,
+    p0: usize,
+    kc: usize,
+) {
+    use crate::bf16::pair;
+    let kp = kc.div_ceil(2);
+    let mut off = 0;
+    for ip in (0..mc).step_by(mr) {
+        let h = (mc - ip).min(mr);
+        let panel = &mut dst[off..off + kp * h];
+        let base = a.ptr.add((i0 + ip) * a.rs + p0 * a.cs);
+        if a.cs == 1 {
+            // k contiguous: walk each row.
+            for r in 0..h {
+                let row = base.add(r * a.rs);
+                for q in 0..kp {
+                    let x1 = if 2 * q + 1 < kc {
+                        *row.add(2 * q + 1)
+                    } else {
+                        0.0
+                    };
+                    *panel.get_unchecked_mut(q * h + r) = pair(*row.add(2 * q), x1);
+                }
+            }
+        } else {
+            for q in 0..kp {
+                let c0 = base.add(2 * q * a.cs);
+                let odd = 2 * q + 1 < kc;
+                for r in 0..h {
+                    let x1 = if odd { *c0.add(r * a.rs + a.cs) } else { 0.0 };
+                    *panel.get_unchecked_mut(q * h + r) = pair(*c0.add(r * a.rs), x1);
+                }
+            }
+        }
+        off += kp * h;
+    }
+}
+
+/// [`block`] for a bf16 kernel (`kc` values, `⌈kc/2⌉` pairs).
+#[allow(clippy::too_many_arguments)]
+unsafe fn block_bf16(
+    g: Geom,
+    ap: &[u32],
+    bp: &[u32],
+    mc: usize,
+    nc: usize,
+    kc: usize,
+    alpha: f32,
+    c: *mut f32,
+    ldc: usize,
+    add: bool,
+) {
+    let kp = kc.div_ceil(2);
+    let mut off = 0;
+    for ip in (0..mc).step_by(g.mr) {
+        let h = (mc - ip).min(g.mr);
+        let apanel = ap.as_ptr().add(off);
+        for jp in (0..nc).step_by(g.nr) {
+            let w = (nc - jp).min(g.nr);
+            let bpanel = bp.as_ptr().add(jp * kp);
+            let cp = c.add(ip * ldc + jp);
+            macro_rules! go {
+                ($($r:literal)*) => {
+                    match (g.isa, h, jp == 0) {
+                        #[cfg(target_arch = "x86_64")]
+                        $((Isa::Avx512Bf16, $r, true) => kernel_bf16::<$r, true>(kp, apanel, bpanel, cp, ldc, alpha, add, w),)*
+                        #[cfg(target_arch = "x86_64")]
+                        $((Isa::Avx512Bf16, $r, false) => kernel_bf16::<$r, false>(kp, apanel, bpanel, cp, ldc, alpha, add, w),)*
+                        $((Isa::Bf16Portable, $r, _) => kernel_bf16_portable::<$r>(kp, apanel, bpanel, cp, ldc, alpha, add, w),)*
+                        _ => unreachable!("sgemm bf16 tile of {h} rows ({:?})", g.isa),
+                    }
+                };
+            }
+            go!(1 2 3 4 5 6 7 8 9 10 11 12);
+        }
+        off += kp * h;
+    }
+}
+
+/// The AVX512-BF16 register tile: `C[0..R, 0..w] (+)= alpha · Apanel ·
+/// Bpanel` over `kp` k-pairs, one `vdpbf16ps` per 16 columns and pair.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel_bf16<const R: usize, const PFA: bool>(
+    kp: usize,
+    ap: *const u32,
+    bp: *const u32,
+    c: *mut f32,
+    ldc: usize,
+    alpha: f32,
+    add: bool,
+    w: usize,
+) {
+    let mut lo = [_mm512_setzero_ps(); R];
+    let mut hi = [_mm512_setzero_ps(); R];
+    let mut a = ap;
+    let mut b = bp;
+    for _ in 0..kp {
+        // SAFETY (transmutes): __m512i and __m512bh are both 64 bytes of lanes.
+        let b0: __m512bh = std::mem::transmute(_mm512_loadu_si512(b.cast()));
+        let b1: __m512bh = std::mem::transmute(_mm512_loadu_si512(b.add(16).cast()));
+        _mm_prefetch::<_MM_HINT_T0>(b.add(PF * 32) as *const i8);
+        _mm_prefetch::<_MM_HINT_T0>(b.add(PF * 32 + 16) as *const i8);
+        if PFA {
+            _mm_prefetch::<_MM_HINT_T0>(a.add(PF_A * R) as *const i8);
+        }
+        for r in 0..R {
+            let x: __m512bh = std::mem::transmute(_mm512_set1_epi32(*a.add(r) as i32));
+            lo[r] = _mm512_dpbf16_ps(lo[r], x, b0);
+            hi[r] = _mm512_dpbf16_ps(hi[r], x, b1);
+        }
+        a = a.add(R);
+        b = b.add(32);
+    }
+    let va = _mm512_set1_ps(alpha);
+    let m0: __mmask16 = if w >= 16 {
+        0xffff
+    } else {
+        (1u32 << w) as u16 - 1
+    };
+    let m1: __mmask16 = if w >= 32 {
+        0xffff
+    } else if w <= 16 {
+        0
+    } else {
+        (1u32 << (w - 16)) as u16 - 1
+    };
+    for r in 0..R {
+        let row = c.add(r * ldc);
+        let (x0, x1) = if add {
+            (
+                _mm512_fmadd_ps(lo[r], va, _mm512_maskz_loadu_ps(m0, row)),
+                _mm512_fmadd_ps(hi[r], va, _mm512_maskz_loadu_ps(m1, row.add(16))),
+            )
+        } else {
+            (_mm512_mul_ps(lo[r], va), _mm512_mul_ps(hi[r], va))
+        };
+        _mm512_mask_storeu_ps(row, m0, x0);
+        _mm512_mask_storeu_ps(row.add(16), m1, x1);
+    }
+}
+
+/// The portable bf16 register tile (32-wide B panels): [`kernel_bf16`]'s
+/// arithmetic, lane by lane ([`crate::bf16::dot2`], then `acc·alpha + C`
+/// as one FMA), so its result is the hardware's bit for bit.
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel_bf16_portable<const R: usize>(
+    kp: usize,
+    ap: *const u32,
+    bp: *const u32,
+    c: *mut f32,
+    ldc: usize,
+    alpha: f32,
+    add: bool,
+    w: usize,
+) {
+    const NR: usize = 32;
+    let mut acc = [[0.0f32; NR]; R];
+    let a = std::slice::from_raw_parts(ap, kp * R);
+    let b = std::slice::from_raw_parts(bp, kp * NR);
+    for (ar, br) in a.chunks_exact(R).zip(b.chunks_exact(NR)) {
+        for (acc_r, &x) in acc.iter_mut().zip(ar) {
+            for (s, &y) in acc_r.iter_mut().zip(br) {
+                *s = crate::bf16::dot2(*s, x, y);
+            }
+        }
+    }
+    for (r, acc_r) in acc.iter().enumerate() {
+        let row = std::slice::from_raw_parts_mut(c.add(r * ldc), w);
+        for (d, &s) in row.iter_mut().zip(acc_r) {
+            *d = if add { s.mul_add(alpha, *d) } else { s * alpha };
+        }
+    }
+}
+
 /// All register tiles of one packed `mc × nc` block.
 #[allow(clippy::too_many_arguments)]
 unsafe fn block(
@@ -702,6 +1044,9 @@ unsafe fn tile(
         match isa {
             Isa::Avx512 => go!(kernel: 1 2 3 4 5 6 7 8 9 10 11 12),
             Isa::Avx2 => go!(kernel_avx2: 1 2 3 4 5 6),
+            Isa::Avx512Bf16 | Isa::Bf16Portable => {
+                unreachable!("sgemm::tile: {isa:?} tiles run in tile_bf16")
+            }
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
@@ -880,6 +1225,229 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// The bf16 kernels this CPU executes (hardware first), named on stderr.
+    fn bf16_isas_here(test: &str) -> Vec<Isa> {
+        let isas: Vec<Isa> = [Isa::Avx512Bf16, Isa::Bf16Portable]
+            .into_iter()
+            .filter(|&i| cpu_runs_isa(i))
+            .collect();
+        eprintln!("{test}: bf16 kernels run on this CPU: {isas:?}");
+        isas
+    }
+
+    /// `C = 0.5 + 2·op(A)·op(B)` into a `ldc = n + 3` buffer on `isa`.
+    #[allow(clippy::too_many_arguments)]
+    fn run(
+        isa: Isa,
+        a: &[f32],
+        ta: bool,
+        b: &[f32],
+        tb: bool,
+        (m, k, n): (usize, usize, usize),
+        threads: usize,
+        packed_once: bool,
+    ) -> Vec<f32> {
+        let (ars, acs) = if ta { (1, m) } else { (k, 1) };
+        let (brs, bcs) = if tb { (1, k) } else { (n, 1) };
+        let sa = Strided {
+            ptr: a.as_ptr(),
+            rs: ars,
+            cs: acs,
+        };
+        let sb = Strided {
+            ptr: b.as_ptr(),
+            rs: brs,
+            cs: bcs,
+        };
+        let ldc = n + 3;
+        let mut c = vec![0.5f32; m * ldc];
+        unsafe {
+            if packed_once {
+                let mut pa = PackedA::for_isa(isa);
+                pa.pack_par(sa, m, k, threads);
+                sgemm_packed(&pa, n, 2.0, sb, c.as_mut_ptr(), ldc, true, threads);
+            } else {
+                sgemm_isa(
+                    isa,
+                    m,
+                    n,
+                    k,
+                    2.0,
+                    sa,
+                    sb,
+                    c.as_mut_ptr(),
+                    ldc,
+                    true,
+                    threads,
+                );
+            }
+        }
+        c
+    }
+
+    /// The bf16 GEMM against an f64 reference. With `u = 2^-8` (bf16) and
+    /// `e = 2^-24` (f32), `â = a(1+δ)`, `|δ| ≤ u`, so each product is off by
+    /// at most `(2u + u²)|a||b|`, and the f32 sums (exact products, `k`
+    /// additions, then `alpha·s + C` as one FMA) add at most `(k+1)·e` of
+    /// `Σ|â||b̂|` plus `e·|C|`:
+    ///
+    /// ```text
+    /// |C − C_ref| ≤ |alpha|·(2u + u² + (k+1)·e·(1+u)²)·Σ|a||b| + e·|C_ref|
+    /// ```
+    ///
+    /// i.e. `c·2^-8·Σ|a||b|` with `c = 2 + u + (k+1)(1+u)²·2^-16`, ≈ 2.02 at
+    /// k = 1030. The second check is sharper: against the f64 product of the
+    /// bf16-rounded operands only the f32 accumulation term remains, which
+    /// fails if the rounding at packing were not to nearest even (or absent).
+    #[test]
+    fn bf16_matches_f64_reference_over_tails_strides_and_threads() {
+        use crate::bf16::{quantise, UNIT_ROUNDOFF as U};
+        const E: f64 = 1.0 / 16_777_216.0;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(13);
+        let isas = bf16_isas_here("bf16_matches_f64_reference");
+        for &(m, k, n) in &[
+            (1, 1, 1),
+            (13, 7, 33),
+            (25, 300, 70),
+            (200, 513, 31),
+            (5, 1, 1100),
+            (37, 1030, 129),
+        ] {
+            let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let (qa, qb): (Vec<f32>, Vec<f32>) = (
+                a.iter().map(|&x| quantise(x)).collect(),
+                b.iter().map(|&x| quantise(x)).collect(),
+            );
+            for ta in [false, true] {
+                for tb in [false, true] {
+                    let at = |x: &[f32], i: usize, p: usize| {
+                        if ta {
+                            x[p * m + i]
+                        } else {
+                            x[i * k + p]
+                        }
+                    };
+                    let bt = |x: &[f32], p: usize, j: usize| {
+                        if tb {
+                            x[j * k + p]
+                        } else {
+                            x[p * n + j]
+                        }
+                    };
+                    let mut first: Option<Vec<f32>> = None;
+                    for &isa in &isas {
+                        for (threads, once) in [(1, false), (2, false), (3, true)] {
+                            let c = run(isa, &a, ta, &b, tb, (m, k, n), threads, once);
+                            for i in 0..m {
+                                for j in 0..n {
+                                    let (mut s, mut sq, mut abs) = (0.0f64, 0.0f64, 0.0f64);
+                                    for p in 0..k {
+                                        let (x, y) = (at(&a, i, p) as f64, bt(&b, p, j) as f64);
+                                        s += x * y;
+                                        sq += at(&qa, i, p) as f64 * bt(&qb, p, j) as f64;
+                                        abs += (x * y).abs();
+                                    }
+                                    let (want, wantq) = (0.5 + 2.0 * s, 0.5 + 2.0 * sq);
+                                    let g = c[i * (n + 3) + j] as f64;
+                                    let bound = 2.0
+                                        * (2.0 * U
+                                            + U * U
+                                            + (k + 1) as f64 * E * (1.0 + U).powi(2))
+                                        * abs
+                                        + E * want.abs();
+                                    assert!(
+                                        (g - want).abs() <= bound,
+                                        "{isa:?} {m}x{k}x{n} ta={ta} tb={tb} t={threads} ({i},{j}): {g} vs {want} (bound {bound:e})"
+                                    );
+                                    let boundq = 2.0 * (k + 1) as f64 * E * (1.0 + U).powi(2) * abs
+                                        + E * wantq.abs();
+                                    assert!(
+                                        (g - wantq).abs() <= boundq,
+                                        "{isa:?} {m}x{k}x{n} ta={ta} tb={tb} ({i},{j}): {g} vs {wantq} on the rounded operands (bound {boundq:e})"
+                                    );
+                                }
+                                for j in n..n + 3 {
+                                    assert_eq!(c[i * (n + 3) + j], 0.5, "wrote past column {n}");
+                                }
+                            }
+                            // Same bits whatever the thread count, the packing
+                            // path, and the kernel (hardware vs portable).
+                            match &first {
+                                None => first = Some(c),
+                                Some(f) => assert!(
+                                    f.iter().zip(&c).all(|(x, y)| x.to_bits() == y.to_bits()),
+                                    "{isa:?} {m}x{k}x{n} ta={ta} tb={tb} t={threads}: bits differ from {:?} t=1",
+                                    isas[0]
+                                ),
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// A bf16 packing reused across shapes (larger, then smaller) gives the
+    /// same product as a fresh one: no stale words from an earlier packing.
+    #[test]
+    fn bf16_repack_reuses_the_buffer_without_stale_words() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
+        let isa = bf16_isas_here("bf16_repack")[0];
+        let mut pa = PackedA::for_isa(isa);
+        for &(m, k, n) in &[(40, 1100, 50), (13, 5, 33), (3, 2, 7)] {
+            let a: Vec<f32> = (0..m * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let b: Vec<f32> = (0..k * n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            pa.repack(&a, m, k, true, 2);
+            assert_eq!(pa.isa(), Some(isa));
+            let mut c = vec![0.0f32; m * n];
+            unsafe {
+                sgemm_packed(
+                    &pa,
+                    n,
+                    1.0,
+                    Strided {
+                        ptr: b.as_ptr(),
+                        rs: n,
+                        cs: 1,
+                    },
+                    c.as_mut_ptr(),
+                    n,
+                    false,
+                    1,
+                );
+            }
+            let fresh = {
+                let mut c = vec![0.0f32; m * n];
+                unsafe {
+                    sgemm_isa(
+                        isa,
+                        m,
+                        n,
+                        k,
+                        1.0,
+                        Strided {
+                            ptr: a.as_ptr(),
+                            rs: k,
+                            cs: 1,
+                        },
+                        Strided {
+                            ptr: b.as_ptr(),
+                            rs: n,
+                            cs: 1,
+                        },
+                        c.as_mut_ptr(),
+                        n,
+                        false,
+                        1,
+                    );
+                }
+                c
+            };
+            assert_eq!(c, fresh, "{isa:?} [{m}, {k}] x [{k}, {n}]");
         }
     }
 

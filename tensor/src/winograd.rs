@@ -32,7 +32,7 @@
 //! thread counts.
 
 use crate::conv::Conv2dGeom;
-use crate::matmul::{gemm_with, Acc};
+use crate::matmul::{gemm_in, Acc};
 use wide::f32x8;
 
 /// Images per group: the lanes of the transforms' vectors.
@@ -460,8 +460,8 @@ pub(crate) fn forward_chunk(
         let n = xs.len() / in_img;
         transform_input(v, xs, n, &mut plane, g);
         for xi in 0..XI {
-            gemm_with(
-                g.kernels.gemm,
+            gemm_in(
+                g.kernels,
                 &mut m[xi * g.o * t..][..g.o * t],
                 Acc::Replace,
                 &u[xi * g.o * g.c..][..g.o * g.c],
@@ -513,8 +513,8 @@ pub(crate) fn backward_chunk(
             for xi in 0..XI {
                 // dU_ξ [O, C] += dM_ξ [O, T] · V_ξᵀ [T, C]
                 let (mx, vx) = (&m[xi * ot..][..ot], &v[xi * ct..][..ct]);
-                gemm_with(
-                    g.kernels.gemm,
+                gemm_in(
+                    g.kernels,
                     &mut p[xi * oc..][..oc],
                     Acc::Add,
                     mx,
@@ -533,8 +533,8 @@ pub(crate) fn backward_chunk(
             for xi in 0..XI {
                 // dV_ξ [C, T] = U_ξᵀ [C, O] · dM_ξ [O, T]
                 let (ux, mx) = (&u[xi * oc..][..oc], &m[xi * ot..][..ot]);
-                gemm_with(
-                    g.kernels.gemm,
+                gemm_in(
+                    g.kernels,
                     &mut v[xi * ct..][..ct],
                     Acc::Replace,
                     ux,
