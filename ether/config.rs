@@ -49,12 +49,19 @@ pub struct ComputeConfig {
     /// `gemm=faer|avx2|avx512,conv=im2col|winograd|direct|winograd+direct,cols=N,malloc=keep|system`;
     /// `--kernels` overrides it.
     pub kernels: String,
+    /// Operand precision of the big products [O]: `fp32` (default), `bf16`
+    /// (bf16 operands rounded to nearest even, f32 accumulation; the portable
+    /// kernel with a warning where the CPU lacks AVX512-BF16), or `auto`
+    /// (`bf16` where the CPU has AVX512-BF16, else `fp32`); `--precision`
+    /// overrides it. Recorded in `kernels.json` with the kernels.
+    pub precision: String,
 }
 
 impl Default for ComputeConfig {
     fn default() -> Self {
         Self {
             kernels: "auto".into(),
+            precision: "fp32".into(),
         }
     }
 }

@@ -1,5 +1,6 @@
 //! The kernel policy of a run ([`tensor::KernelPolicy`]): chosen by
-//! `--kernels` or the config key `compute.kernels` (`auto` by default), set
+//! `--kernels` or the config key `compute.kernels` (`auto` by default) and
+//! `--precision` or `compute.precision` (`fp32` by default), set
 //! once for the process before the first kernel runs, printed at start,
 //! recorded in the run folder as `kernels.json`, and compared on `--resume`
 //! (a resumed run continues bit for bit only on the same CPU and kernels).
@@ -9,27 +10,72 @@
 //! on the detected policy.
 
 use crate::config::Config;
-use anyhow::{anyhow, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use std::path::Path;
 use tensor::KernelPolicy;
 
 /// The policy's file in a run folder.
 pub const FILE: &str = "kernels.json";
 
-/// Resolve the policy (`cli`, else `cfg.compute.kernels`, which `cli`
-/// overwrites so the run's config.toml records it), make it the process's,
-/// apply its allocator setting and print it on stderr.
+/// What `--kernels` and `--precision` say (each `None` when not given).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Cli<'a> {
+    pub kernels: Option<&'a str>,
+    pub precision: Option<&'a str>,
+}
+
+/// The policy spec of `compute.kernels` and `compute.precision` together
+/// (the precision as the grammar's `precision=` key).
+///
+/// # Errors
+/// A precision given both in `compute.kernels` (as `precision=`) and, other
+/// than `fp32`, in `compute.precision`.
+pub fn spec(cfg: &Config) -> Result<String> {
+    let (k, prec) = (cfg.compute.kernels.trim(), cfg.compute.precision.trim());
+    let in_kernels = k.split(',').any(|t| t.trim().starts_with("precision"));
+    if in_kernels {
+        if prec != "fp32" {
+            bail!(
+                "compute.kernels {k:?} names a precision and compute.precision is {prec:?}:                  give it once (--precision / compute.precision)"
+            );
+        }
+        return Ok(k.to_string());
+    }
+    Ok(if k.is_empty() || k == "auto" {
+        format!("precision={prec}")
+    } else {
+        format!("{k},precision={prec}")
+    })
+}
+
+/// Resolve the policy (`cli`, else `cfg.compute.kernels` and
+/// `cfg.compute.precision`, which `cli` overwrites so the run's config.toml
+/// records it), make it the process's, apply its allocator setting and
+/// print it on stderr, with a warning when bf16 runs on the portable kernel.
 ///
 /// # Errors
 /// A spec that does not parse or asks for a kernel this CPU lacks, or a
 /// process that already runs another policy (a second run in one process).
-pub fn install(cli: Option<&str>, cfg: &mut Config) -> Result<KernelPolicy> {
-    if let Some(k) = cli {
+pub fn install(cli: Cli, cfg: &mut Config) -> Result<KernelPolicy> {
+    if let Some(k) = cli.kernels {
         cfg.compute.kernels = k.to_string();
     }
-    let p = KernelPolicy::parse(&cfg.compute.kernels).map_err(|e| {
-        anyhow!("{e} (from --kernels or the config key compute.kernels; `auto` picks this CPU's fastest)")
+    if let Some(p) = cli.precision {
+        cfg.compute.precision = p.to_string();
+    }
+    let p = KernelPolicy::parse(&spec(cfg)?).map_err(|e| {
+        anyhow!(
+            "{e} (from --kernels / compute.kernels and --precision / compute.precision; \
+             `auto` picks this CPU's fastest kernels, precision fp32 is the default)"
+        )
     })?;
+    if p.bf16_is_portable() {
+        eprintln!(
+            "warning: precision bf16 on a CPU without AVX512-BF16 ({}): the products run on \
+             the portable bf16 kernel (same results, many times slower than fp32)",
+            p.cpu.model
+        );
+    }
     KernelPolicy::try_set(p.clone()).map_err(|now| {
         anyhow!("kernels {p}: this process already runs {now}; one policy per process")
     })?;
@@ -44,7 +90,7 @@ pub fn install(cli: Option<&str>, cfg: &mut Config) -> Result<KernelPolicy> {
 ///
 /// # Errors
 /// As [`install`], or `dir/kernels.json` cannot be written.
-pub fn start_run(dir: &Path, cli: Option<&str>, cfg: &mut Config) -> Result<()> {
+pub fn start_run(dir: &Path, cli: Cli, cfg: &mut Config) -> Result<()> {
     let p = install(cli, cfg).inspect_err(|_| {
         let _ = std::fs::remove_dir(dir);
     })?;
@@ -67,7 +113,7 @@ pub fn write(dir: &Path, p: &KernelPolicy) -> Result<()> {
 ///
 /// # Errors
 /// As [`install`].
-pub fn resume_run(dir: &Path, cli: Option<&str>, cfg: &mut Config) -> Result<Option<String>> {
+pub fn resume_run(dir: &Path, cli: Cli, cfg: &mut Config) -> Result<Option<String>> {
     let p = install(cli, cfg)?;
     let w = resume_warning(dir, &p);
     if let Some(w) = &w {
@@ -126,6 +172,27 @@ pub fn set_from_env() {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn precision_joins_the_kernels_spec_once() {
+        let mut cfg = Config::default();
+        assert_eq!(spec(&cfg).unwrap(), "precision=fp32");
+        cfg.compute.precision = "bf16".into();
+        assert_eq!(spec(&cfg).unwrap(), "precision=bf16");
+        cfg.compute.kernels = "conv=im2col".into();
+        assert_eq!(spec(&cfg).unwrap(), "conv=im2col,precision=bf16");
+        let p = KernelPolicy::parse(&spec(&cfg).unwrap()).unwrap();
+        assert!(p.kernels.precision.is_bf16());
+        cfg.compute.kernels = "gemm=avx2,precision=bf16".into();
+        let e = spec(&cfg).unwrap_err().to_string();
+        assert!(e.contains("give it once"), "{e}");
+        cfg.compute.precision = "fp32".into();
+        assert_eq!(spec(&cfg).unwrap(), "gemm=avx2,precision=bf16");
+        cfg.compute.kernels = "auto".into();
+        cfg.compute.precision = "half".into();
+        let e = KernelPolicy::parse(&spec(&cfg).unwrap()).unwrap_err().0;
+        assert!(e.contains("precision=half"), "{e}");
+    }
 
     #[test]
     fn resume_warns_on_another_cpu_or_policy_and_not_on_the_same() {

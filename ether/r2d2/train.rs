@@ -97,6 +97,10 @@ pub struct TrainArgs {
     /// `gemm=faer|avx2|avx512,conv=im2col|winograd|direct,cols=N,malloc=keep|system`.
     #[arg(long, value_name = "POLICY")]
     pub kernels: Option<String>,
+    /// Operand precision of the big products (overrides `compute.precision`):
+    /// `fp32`, `bf16` or `auto`.
+    #[arg(long, value_name = "fp32|bf16|auto")]
+    pub precision: Option<String>,
 }
 
 impl TrainArgs {
@@ -115,6 +119,7 @@ impl TrainArgs {
             resume: None,
             quiet: false,
             kernels: None,
+            precision: None,
         }
     }
 }
@@ -352,8 +357,12 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         if let Some(w) = commit_mismatch(&text) {
             eprintln!("warning: {w}");
         }
-        crate::kernels::resume_run(dir, args.kernels.as_deref(), &mut cfg)?;
-        if args.budget.is_some() || !args.sets.is_empty() || args.kernels.is_some() {
+        crate::kernels::resume_run(dir, kernels_cli(&args), &mut cfg)?;
+        if args.budget.is_some()
+            || !args.sets.is_empty()
+            || args.kernels.is_some()
+            || args.precision.is_some()
+        {
             // Written back, so that a later plain `--resume` keeps the new
             // budget; the first line still names the commit that made the run.
             let first = text
@@ -399,7 +408,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&out)
         .with_context(|| format!("cannot create output folder {}", out.display()))?;
-    crate::kernels::start_run(&out, args.kernels.as_deref(), &mut cfg)?;
+    crate::kernels::start_run(&out, kernels_cli(&args), &mut cfg)?;
     let text = format!("# git commit {}\n{}", git_commit(), cfg.to_toml());
     std::fs::write(out.join("config.toml"), text)
         .with_context(|| format!("cannot write {}", out.join("config.toml").display()))?;
@@ -946,6 +955,14 @@ fn run_facts<'a>(cfg: &'a Config, state: &'a RunState) -> RunFacts<'a> {
         block_episodes: cfg.log.block_episodes,
         eval_episodes: cfg.log.eval_episodes,
         wall: &state.wall,
+    }
+}
+
+/// `--kernels` and `--precision`.
+fn kernels_cli(args: &TrainArgs) -> crate::kernels::Cli<'_> {
+    crate::kernels::Cli {
+        kernels: args.kernels.as_deref(),
+        precision: args.precision.as_deref(),
     }
 }
 

@@ -57,6 +57,10 @@ pub struct RgArgs {
     /// `gemm=faer|avx2|avx512,conv=im2col|winograd|direct,cols=N,malloc=keep|system`.
     #[arg(long, value_name = "POLICY")]
     pub kernels: Option<String>,
+    /// Operand precision of the big products (overrides `compute.precision`):
+    /// `fp32`, `bf16` or `auto`.
+    #[arg(long, value_name = "fp32|bf16|auto")]
+    pub precision: Option<String>,
 }
 
 /// What `checkpoint/state.json` of an `ether rg` run folder holds besides
@@ -140,10 +144,10 @@ pub fn collect_stimuli(policy: Policy, episodes: usize, cfg: &Config) -> Stimuli
 /// checkpoint.
 pub fn run(args: RgArgs) -> Result<()> {
     if let Some(dir) = &args.resume {
-        return resume(dir, &args.sets, args.kernels.as_deref());
+        return resume(dir, &args.sets, kernels_cli(&args));
     }
     let mut cfg = Config::load(args.config.as_deref(), &args.sets)?;
-    let kernels = crate::kernels::install(args.kernels.as_deref(), &mut cfg)?;
+    let kernels = crate::kernels::install(kernels_cli(&args), &mut cfg)?;
     if args.episodes == 0 {
         bail!("--episodes must be > 0");
     }
@@ -180,8 +184,16 @@ pub fn run(args: RgArgs) -> Result<()> {
     train_game(&cfg, &data, (name, args.episodes), &out, None)
 }
 
+/// `--kernels` and `--precision`.
+fn kernels_cli(args: &RgArgs) -> crate::kernels::Cli<'_> {
+    crate::kernels::Cli {
+        kernels: args.kernels.as_deref(),
+        precision: args.precision.as_deref(),
+    }
+}
+
 /// `ether rg --resume DIR [--set rg.epochs=N] [--set rg.early_stop_acc=X]`.
-fn resume(dir: &Path, sets: &[String], kernels: Option<&str>) -> Result<()> {
+fn resume(dir: &Path, sets: &[String], kernels: crate::kernels::Cli) -> Result<()> {
     const MAY_CHANGE: [&str; 2] = ["rg.epochs", "rg.early_stop_acc"];
     for s in sets {
         let key = s.split('=').next().unwrap_or("").trim();

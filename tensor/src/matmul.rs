@@ -47,8 +47,8 @@ pub const SGEMM_MIN_N: usize = 96;
 /// [1024, 4096]ᵀ`). Products with an A packed once for many calls (LSTM/GRU
 /// W_hh) use ours on either ISA, in `crate::rnn`.
 ///
-/// Under `precision=bf16` every product above the thresholds goes to our
-/// bf16 kernel, whatever `gemm` (faer has no bf16 products).
+/// Under `precision=bf16` every product goes to our bf16 kernel
+/// ([`uses_sgemm_in`]).
 pub fn uses_sgemm(m: usize, k: usize, n: usize, ta: bool) -> bool {
     uses_sgemm_in(Kernels::current(), m, k, n, ta)
 }
@@ -63,10 +63,13 @@ pub fn uses_sgemm_with(kind: Gemm, m: usize, k: usize, n: usize, ta: bool) -> bo
     }
 }
 
-/// [`uses_sgemm`] under the kernel choices `k` (GEMM and precision).
+/// [`uses_sgemm`] under the kernel choices `k` (GEMM and precision). Under
+/// bf16 every product goes to our bf16 kernel, whatever its size: the
+/// precision of a product does not depend on its shape (as under PyTorch's
+/// autocast), and faer has no bf16 products.
 pub fn uses_sgemm_in(k: Kernels, m: usize, kk: usize, n: usize, ta: bool) -> bool {
     if k.precision.is_bf16() {
-        m * n * kk >= SGEMM_MIN && n >= SGEMM_MIN_N
+        true
     } else {
         uses_sgemm_with(k.gemm, m, kk, n, ta)
     }

@@ -21,13 +21,15 @@
 //! | `precision` | `auto`, `fp32`, `bf16`, `bf16-portable` | `fp32`; `auto` is `bf16` where the CPU has AVX512-BF16 |
 //!
 //! `precision=bf16` multiplies bf16 operands (rounded to nearest even when
-//! packed) with f32 accumulation in every product our GEMM runs (those
-//! above [`crate::matmul::SGEMM_MIN`], the LSTM/GRU products with a packed
-//! A, the im2col and Winograd-domain convolution products), on the
+//! packed) with f32 accumulation in every product of [`crate::matmul::gemm`]
+//! whatever its size (linear layers, the im2col and Winograd-domain
+//! convolution products, the LSTM/GRU input products) and in the LSTM/GRU
+//! recurrent products with a packed A (those above
+//! [`crate::matmul::SGEMM_MIN`]; smaller ones stay f32 in faer), on the
 //! AVX512-BF16 kernel where the CPU has it and on the portable kernel (same
-//! numerics, slow) where it does not (the CLI warns). Smaller products
-//! (faer), the direct 3×3/2 forward, reductions, normalisation and the
-//! optimiser stay f32. `gemm` still picks the f32 kernel; `gemm=faer` with
+//! numerics, slow) where it does not (the CLI warns). The direct 3×3/2
+//! forward, the small recurrent products, reductions, normalisation, losses
+//! and the optimiser stay f32. `gemm` still picks the f32 kernel; `gemm=faer` with
 //! bf16 is refused (faer has no bf16 products).
 //!
 //! The process-wide policy is [`KernelPolicy::set`] once, before the first
@@ -582,9 +584,11 @@ impl KernelPolicy {
                 },
                 "bf16" => Precision::bf16_for(&p.cpu),
                 "bf16-portable" => Precision::Bf16Portable,
-                _ => return err(format!(
+                _ => {
+                    return err(format!(
                     "\"precision={v}\": unknown precision (valid: auto, fp32, bf16, bf16-portable)"
-                )),
+                ))
+                }
             };
             if p.kernels.precision.is_bf16() && gemm == Some("faer") {
                 return err(format!(

@@ -10,6 +10,7 @@
 mod common;
 
 mod autodiff_tape;
+mod bf16;
 mod env_cli;
 mod env_expert;
 mod env_generator;
