@@ -86,3 +86,28 @@ pub fn gru_goal_gflop(b: usize, steps: usize) -> f64 {
 pub fn set_kernels() {
     ether::kernels::set_from_env();
 }
+
+/// Runs `f` (a bench of bf16 ids, `*_bf16`) under `precision=bf16` on this
+/// CPU's bf16 kernel ([`tensor::policy::set_precision_override`]), unless
+/// `ETHER_KERNELS` already chose a precision: then the `*_bf16` ids would
+/// time the same thing as the plain ones and are skipped. Build the work
+/// (networks, packed weights) inside `f`, so it is packed for bf16.
+pub fn bf16<R>(f: impl FnOnce() -> R) -> Option<R> {
+    use tensor::policy::{set_precision_override, Precision};
+    let policy = tensor::KernelPolicy::current();
+    if policy.kernels.precision.is_bf16() {
+        eprintln!(
+            "ETHER_KERNELS sets precision={}: the *_bf16 ids are skipped",
+            policy.kernels.precision.name()
+        );
+        return None;
+    }
+    let p = Precision::bf16_for(&policy.cpu);
+    if p == Precision::Bf16Portable {
+        eprintln!("no AVX512-BF16 on this CPU: the *_bf16 ids time the portable bf16 kernel");
+    }
+    set_precision_override(Some(p));
+    let r = f();
+    set_precision_override(None);
+    Some(r)
+}

@@ -1,5 +1,7 @@
-//! `matmul/2048`: fp32 2048³ through `tensor::matmul::gemm` (faer), the
-//! ceiling every GEMM-bound kernel is measured against.
+//! `matmul/2048`: fp32 2048³ through `tensor::matmul::gemm` (our AVX-512
+//! kernel, faer where ours is off), the ceiling every GEMM-bound kernel is
+//! measured against; `matmul_bf16/2048` the same product with bf16 operands
+//! and f32 accumulation (`precision=bf16`, `common::bf16`).
 //!
 //! Run: `cargo bench --bench matmul`.
 
@@ -13,12 +15,17 @@ use tensor::matmul::{gemm, Acc};
 use tensor::Tensor;
 
 fn matmul(c: &mut Criterion) {
+    matmul_group(c, "matmul");
+    common::bf16(|| matmul_group(c, "matmul_bf16"));
+}
+
+fn matmul_group(c: &mut Criterion, name: &str) {
     let n = 2048;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let a = Tensor::normal(&[n, n], 0.0, 1.0, &mut rng);
     let b = Tensor::normal(&[n, n], 0.0, 1.0, &mut rng);
     let mut out = vec![0.0f32; n * n];
-    let mut g = c.benchmark_group("matmul");
+    let mut g = c.benchmark_group(name);
     g.sample_size(20).measurement_time(Duration::from_secs(5));
     g.throughput(Throughput::Elements(2 * (n * n * n) as u64));
     g.bench_function(BenchmarkId::from_parameter(n), |bench| {

@@ -15,6 +15,9 @@
 //! (the first 35 sequences hold the 35 goals, the rest draw among them), a new
 //! goal after each episode end (p = 1/15 per step), stored states N(0, 0.1²).
 //!
+//! - `r2d2_update_bf16/64x20`, `acting_bf16/step/32`: the same under
+//!   `precision=bf16` (`common::bf16`: bf16 operands, f32 accumulation).
+//!
 //! Run: `cargo bench --bench r2d2` (phases only: `cargo bench --bench r2d2 --
 //! r2d2_update`).
 
@@ -111,7 +114,7 @@ fn median(mut v: Vec<f64>) -> f64 {
     }
 }
 
-fn r2d2_update(c: &mut Criterion) {
+fn r2d2_update_in(c: &mut Criterion, group: &str) {
     let cfg = paper_config();
     let mut p = autodiff::Params::new();
     let net = AgentNet::new(
@@ -125,7 +128,7 @@ fn r2d2_update(c: &mut Criterion) {
     let (mut replay, batch) = paper_batch(&cfg, cfg.net.lstm_hidden);
     let mut learner = Learner::new(net, p, &cfg.r2d2);
     let mut phases: Vec<UpdatePhases> = Vec::new();
-    let mut g = c.benchmark_group("r2d2_update");
+    let mut g = c.benchmark_group(group);
     g.sample_size(10)
         .warm_up_time(Duration::from_secs(3))
         .measurement_time(Duration::from_secs(15));
@@ -148,14 +151,14 @@ fn r2d2_update(c: &mut Criterion) {
             .collect();
         let total = median(phases.iter().map(UpdatePhases::total).collect());
         eprintln!(
-            "r2d2_update phases (median ms over {} updates): {}; sum {total:.1}",
+            "{group} phases (median ms over {} updates): {}; sum {total:.1}",
             phases.len(),
             meds.join(", ")
         );
     }
 }
 
-fn acting(c: &mut Criterion) {
+fn acting_in(c: &mut Criterion, group: &str) {
     let cfg = paper_config();
     let n = cfg.env.num_actors;
     let s = cfg.env.obs_size;
@@ -169,7 +172,7 @@ fn acting(c: &mut Criterion) {
     let h = autodiff::Tensor::zeros(&[n, cfg.net.lstm_hidden]);
     let cs = autodiff::Tensor::zeros(&[n, cfg.net.lstm_hidden]);
     let mut tape = autodiff::Tape::no_grad();
-    let mut g = c.benchmark_group("acting");
+    let mut g = c.benchmark_group(group);
     g.sample_size(20).measurement_time(Duration::from_secs(5));
     g.bench_function(BenchmarkId::new("step", n), |bench| {
         bench.iter(|| {
@@ -189,6 +192,16 @@ fn acting(c: &mut Criterion) {
         })
     });
     g.finish();
+}
+
+fn r2d2_update(c: &mut Criterion) {
+    r2d2_update_in(c, "r2d2_update");
+    common::bf16(|| r2d2_update_in(c, "r2d2_update_bf16"));
+}
+
+fn acting(c: &mut Criterion) {
+    acting_in(c, "acting");
+    common::bf16(|| acting_in(c, "acting_bf16"));
 }
 
 criterion_group!(benches, r2d2_update, acting);

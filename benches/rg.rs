@@ -92,17 +92,53 @@ fn benches(c: &mut Criterion) {
         })
     });
 
-    let mut mu = model(CoMode::Dual);
     let goals: Vec<[u32; GOAL_LEN]> = (0..GAMES)
         .map(|_| std::array::from_fn(|_| r.random_range(0..VOCAB as u32)))
         .collect();
     let copies = obs(GAMES, 6);
     let own: Vec<usize> = (0..GAMES).collect();
     for (id, shared) in [("rg_update/32x32", false), ("rg_update_batch/32x32", true)] {
+        rg_update(
+            c, id, shared, &x, &stimuli, &target, &copies, &own, &goals, &mut r,
+        );
+    }
+    common::bf16(|| {
+        rg_update(
+            c,
+            "rg_update_bf16/32x32",
+            false,
+            &x,
+            &stimuli,
+            &target,
+            &copies,
+            &own,
+            &goals,
+            &mut r,
+        )
+    });
+}
+
+/// One RG update (speaker, listener, losses, backward, Adam) per iteration
+/// on a fresh model (packed for the precision in force).
+#[allow(clippy::too_many_arguments)]
+fn rg_update(
+    c: &mut Criterion,
+    id: &str,
+    shared: bool,
+    x: &Tensor,
+    stimuli: &Tensor,
+    target: &[usize],
+    copies: &Tensor,
+    own: &[usize],
+    goals: &[[u32; GOAL_LEN]],
+    r: &mut ChaCha8Rng,
+) {
+    let mut mu = model(CoMode::Dual);
+    {
         c.bench_function(id, |b| {
             b.iter(|| {
                 let mut t = Tape::new();
-                let noise = Speaker::draw_noise(GAMES, &mut r);
+                let noise = Speaker::draw_noise(GAMES, &mut *r);
                 let xv = t.input(x.clone());
                 let out = mu.speaker.forward(
                     &mut t,
@@ -112,7 +148,7 @@ fn benches(c: &mut Criterion) {
                     Mode::Train,
                     MessageMode::Stgs(&noise),
                     None,
-                    &mut r,
+                    &mut *r,
                 );
                 let (s, label) = if shared {
                     let sv = t.input(copies.clone());
@@ -124,18 +160,18 @@ fn benches(c: &mut Criterion) {
                         sv,
                         Mode::Train,
                     );
-                    (s, &own)
+                    (s, own)
                 } else {
                     let sv = t.input(stimuli.clone());
                     let s = mu
                         .listener
                         .forward(&mut t, &mu.params, out.message, sv, Mode::Train);
-                    (s, &target)
+                    (s, target)
                 };
                 let h = losses::impatient_hinge(&mut t, s, label);
                 let lazy = losses::lazy_loss(&mut t, &out.probs);
                 let lazy = t.scale(lazy, 1e-5);
-                let (tg, mk) = losses::cooccurrence_targets(&goals, CoMode::Dual, 0.2, &mut r);
+                let (tg, mk) = losses::cooccurrence_targets(goals, CoMode::Dual, 0.2, &mut *r);
                 let co =
                     losses::cooccurrence_loss(&mut t, out.cos.expect("prior on"), tg, mk, 100.0);
                 let a = t.add(h, lazy);
