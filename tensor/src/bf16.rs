@@ -36,17 +36,17 @@ pub const UNIT_ROUNDOFF: f64 = 1.0 / 256.0;
 /// `x` rounded to bf16, to nearest with ties to even. NaN stays NaN (made
 /// quiet, sign and top payload bits kept), ±inf stays ±inf, values too large
 /// round to ±inf as IEEE rounding does, and f32 denormals flush to ±0.
+///
+/// Written without branches (selects), so the packing loops vectorise.
 #[inline(always)]
 pub fn round(x: f32) -> u16 {
     let b = x.to_bits();
-    if b & 0x7f80_0000 == 0 {
-        // zero or denormal: signed zero
-        return ((b >> 16) & 0x8000) as u16;
-    }
-    if b & 0x7fff_ffff > 0x7f80_0000 {
-        return ((b >> 16) | 0x0040) as u16;
-    }
-    ((b + 0x7fff + ((b >> 16) & 1)) >> 16) as u16
+    let rounded = b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16;
+    let nan = b & 0x7fff_ffff > 0x7f80_0000;
+    let r = if nan { (b >> 16) | 0x0040 } else { rounded };
+    // Zero or denormal: a zero of the same sign.
+    let zero = b & 0x7f80_0000 == 0;
+    (if zero { (b >> 16) & 0x8000 } else { r }) as u16
 }
 
 /// The f32 a bf16 stands for (exact).

@@ -742,6 +742,10 @@ unsafe fn pack_b_bf16(
 ) {
     use crate::bf16::pair;
     let kp = kc.div_ceil(2);
+    // The AVX-512 rounding computes the same bits as `pair` (integer ops
+    // only); used where the CPU has AVX-512F, whatever the bf16 kernel.
+    #[cfg(target_arch = "x86_64")]
+    let simd = std::arch::is_x86_feature_detected!("avx512f");
     for (jp, panel) in (0..nc).step_by(nr).zip(dst.chunks_exact_mut(kp * nr)) {
         let w = (nc - jp).min(nr);
         let base = b.ptr.add(p0 * b.rs + (j0 + jp) * b.cs);
@@ -773,6 +777,12 @@ unsafe fn pack_b_bf16(
                         std::slice::from_raw_parts(r0, w),
                         std::slice::from_raw_parts(r1, w),
                     );
+                    #[cfg(target_arch = "x86_64")]
+                    if simd {
+                        pair_rows_avx512(&mut row[..w], s0, s1);
+                        row[w..].fill(0);
+                        continue;
+                    }
                     for ((d, &x0), &x1) in row[..w].iter_mut().zip(s0).zip(s1) {
                         *d = pair(x0, x1);
                     }
@@ -788,6 +798,45 @@ unsafe fn pack_b_bf16(
             }
             row[w..].fill(0);
         }
+    }
+}
+
+/// `d[j] = pair(s0[j], s1[j])` ([`crate::bf16::pair`], bit for bit), 16
+/// columns per step: RNE by integer addition, NaN made quiet, zero and
+/// denormals to a signed zero, as [`crate::bf16::round`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn pair_rows_avx512(d: &mut [u32], s0: &[f32], s1: &[f32]) {
+    #[target_feature(enable = "avx512f")]
+    unsafe fn round16(x: __m512i) -> __m512i {
+        let one = _mm512_set1_epi32(1);
+        let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(x), one);
+        let rounded = _mm512_srli_epi32::<16>(_mm512_add_epi32(
+            x,
+            _mm512_add_epi32(_mm512_set1_epi32(0x7fff), lsb),
+        ));
+        let top = _mm512_srli_epi32::<16>(x);
+        let absx = _mm512_and_si512(x, _mm512_set1_epi32(0x7fff_ffff));
+        let nan = _mm512_cmpgt_epi32_mask(absx, _mm512_set1_epi32(0x7f80_0000));
+        let r = _mm512_mask_mov_epi32(
+            rounded,
+            nan,
+            _mm512_or_si512(top, _mm512_set1_epi32(0x0040)),
+        );
+        let zero = _mm512_testn_epi32_mask(x, _mm512_set1_epi32(0x7f80_0000));
+        _mm512_mask_mov_epi32(r, zero, _mm512_and_si512(top, _mm512_set1_epi32(0x8000)))
+    }
+    let n = d.len();
+    let mut j = 0;
+    while j + 16 <= n {
+        let x0 = _mm512_loadu_si512(s0.as_ptr().add(j).cast());
+        let x1 = _mm512_loadu_si512(s1.as_ptr().add(j).cast());
+        let w = _mm512_or_si512(round16(x0), _mm512_slli_epi32::<16>(round16(x1)));
+        _mm512_storeu_si512(d.as_mut_ptr().add(j).cast(), w);
+        j += 16;
+    }
+    for j in j..n {
+        d[j] = crate::bf16::pair(s0[j], s1[j]);
     }
 }
 
@@ -1386,6 +1435,44 @@ mod tests {
                             }
                         }
                     }
+                }
+            }
+        }
+    }
+
+    /// The AVX-512 packing rounds exactly as `bf16::pair`: random bit
+    /// patterns (every exponent, NaNs, infinities, denormals, ties).
+    #[test]
+    fn avx512_pair_rounding_equals_the_scalar_one() {
+        if !cpu_runs_isa(Isa::Avx512) {
+            eprintln!("avx512_pair_rounding: no AVX-512F, skipped");
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
+        {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(19);
+            let bits = |r: &mut rand_chacha::ChaCha8Rng| -> f32 {
+                let b: u32 = r.random();
+                f32::from_bits(match r.random_range(0..4) {
+                    0 => b & 0xffff_8000 | 0x8000, // ties
+                    1 => b & 0x807f_ffff,          // zero / denormal
+                    2 => b | 0x7f80_0000,          // inf / NaN
+                    _ => b,
+                })
+            };
+            for n in [0, 1, 15, 16, 17, 33, 1000] {
+                let s0: Vec<f32> = (0..n).map(|_| bits(&mut rng)).collect();
+                let s1: Vec<f32> = (0..n).map(|_| bits(&mut rng)).collect();
+                let mut d = vec![0u32; n];
+                unsafe { pair_rows_avx512(&mut d, &s0, &s1) };
+                for j in 0..n {
+                    assert_eq!(
+                        d[j],
+                        crate::bf16::pair(s0[j], s1[j]),
+                        "{:#x} {:#x}",
+                        s0[j].to_bits(),
+                        s1[j].to_bits()
+                    );
                 }
             }
         }
