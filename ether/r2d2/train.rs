@@ -357,7 +357,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         if let Some(w) = commit_mismatch(&text) {
             eprintln!("warning: {w}");
         }
-        crate::kernels::resume_run(dir, kernels_cli(&args), &mut cfg)?;
+        crate::kernels::resume_run(dir, kernels_cli(args), &mut cfg)?;
         if args.budget.is_some()
             || !args.sets.is_empty()
             || args.kernels.is_some()
@@ -408,7 +408,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&out)
         .with_context(|| format!("cannot create output folder {}", out.display()))?;
-    crate::kernels::start_run(&out, kernels_cli(&args), &mut cfg)?;
+    crate::kernels::start_run(&out, kernels_cli(args), &mut cfg)?;
     let text = format!("# git commit {}\n{}", git_commit(), cfg.to_toml());
     std::fs::write(out.join("config.toml"), text)
         .with_context(|| format!("cannot write {}", out.join("config.toml").display()))?;
