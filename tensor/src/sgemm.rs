@@ -807,8 +807,42 @@ unsafe fn pack_b_bf16(
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn pair_rows_avx512(d: &mut [u32], s0: &[f32], s1: &[f32]) {
-    #[target_feature(enable = "avx512f")]
-    unsafe fn round16(x: __m512i) -> __m512i {
+    let n = d.len();
+    let mut j = 0;
+    while j + 16 <= n {
+        let x0 = _mm512_loadu_si512(s0.as_ptr().add(j).cast());
+        let x1 = _mm512_loadu_si512(s1.as_ptr().add(j).cast());
+        let w = _mm512_or_si512(round16(x0), _mm512_slli_epi32::<16>(round16(x1)));
+        _mm512_storeu_si512(d.as_mut_ptr().add(j).cast(), w);
+        j += 16;
+    }
+    for j in j..n {
+        d[j] = crate::bf16::pair(s0[j], s1[j]);
+    }
+}
+
+/// `d[q] = pair(x[2q], x[2q+1])` for `q < 16` (32 contiguous values).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn pairs_of_row_avx512(d: &mut [u32; 16], x: *const f32) {
+    // Rounded values in the low 16 bits of each 32-bit lane; two lanes
+    // (one 64-bit lane) per pair: word = lo | hi << 16.
+    let pack = |v: __m512i| -> __m256i {
+        let lo = _mm512_and_si512(v, _mm512_set1_epi64(0xffff));
+        let hi = _mm512_and_si512(_mm512_srli_epi64::<16>(v), _mm512_set1_epi64(0xffff_0000));
+        _mm512_cvtepi64_epi32(_mm512_or_si512(lo, hi))
+    };
+    let r0 = pack(round16(_mm512_loadu_si512(x.cast())));
+    let r1 = pack(round16(_mm512_loadu_si512(x.add(16).cast())));
+    _mm256_storeu_si256(d.as_mut_ptr().cast(), r0);
+    _mm256_storeu_si256(d.as_mut_ptr().add(8).cast(), r1);
+}
+
+/// [`crate::bf16::round`] of 16 f32 (as bits), in the low 16 bits of each lane.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn round16(x: __m512i) -> __m512i {
+    {
         let one = _mm512_set1_epi32(1);
         let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(x), one);
         let rounded = _mm512_srli_epi32::<16>(_mm512_add_epi32(
@@ -826,18 +860,6 @@ unsafe fn pair_rows_avx512(d: &mut [u32], s0: &[f32], s1: &[f32]) {
         let zero = _mm512_testn_epi32_mask(x, _mm512_set1_epi32(0x7f80_0000));
         _mm512_mask_mov_epi32(r, zero, _mm512_and_si512(top, _mm512_set1_epi32(0x8000)))
     }
-    let n = d.len();
-    let mut j = 0;
-    while j + 16 <= n {
-        let x0 = _mm512_loadu_si512(s0.as_ptr().add(j).cast());
-        let x1 = _mm512_loadu_si512(s1.as_ptr().add(j).cast());
-        let w = _mm512_or_si512(round16(x0), _mm512_slli_epi32::<16>(round16(x1)));
-        _mm512_storeu_si512(d.as_mut_ptr().add(j).cast(), w);
-        j += 16;
-    }
-    for j in j..n {
-        d[j] = crate::bf16::pair(s0[j], s1[j]);
-    }
 }
 
 /// [`pack_a`] for a bf16 kernel: `mr`-tall panels of k-pairs, each
@@ -853,6 +875,9 @@ unsafe fn pack_a_bf16(
 ) {
     use crate::bf16::pair;
     let kp = kc.div_ceil(2);
+    // As in `pack_b_bf16`: the AVX-512 rounding gives `pair`'s bits.
+    #[cfg(target_arch = "x86_64")]
+    let simd = std::arch::is_x86_feature_detected!("avx512f");
     let mut off = 0;
     for ip in (0..mc).step_by(mr) {
         let h = (mc - ip).min(mr);
@@ -862,7 +887,19 @@ unsafe fn pack_a_bf16(
             // k contiguous: walk each row.
             for r in 0..h {
                 let row = base.add(r * a.rs);
-                for q in 0..kp {
+                let mut q0 = 0;
+                #[cfg(target_arch = "x86_64")]
+                if simd {
+                    let mut tmp = [0u32; 16];
+                    while 2 * q0 + 32 <= kc {
+                        pairs_of_row_avx512(&mut tmp, row.add(2 * q0));
+                        for (t, &v) in tmp.iter().enumerate() {
+                            *panel.get_unchecked_mut((q0 + t) * h + r) = v;
+                        }
+                        q0 += 16;
+                    }
+                }
+                for q in q0..kp {
                     let x1 = if 2 * q + 1 < kc {
                         *row.add(2 * q + 1)
                     } else {
@@ -875,6 +912,15 @@ unsafe fn pack_a_bf16(
             for q in 0..kp {
                 let c0 = base.add(2 * q * a.cs);
                 let odd = 2 * q + 1 < kc;
+                #[cfg(target_arch = "x86_64")]
+                if simd && odd && a.rs == 1 {
+                    let (s0, s1) = (
+                        std::slice::from_raw_parts(c0, h),
+                        std::slice::from_raw_parts(c0.add(a.cs), h),
+                    );
+                    pair_rows_avx512(&mut panel[q * h..q * h + h], s0, s1);
+                    continue;
+                }
                 for r in 0..h {
                     let x1 = if odd { *c0.add(r * a.rs + a.cs) } else { 0.0 };
                     *panel.get_unchecked_mut(q * h + r) = pair(*c0.add(r * a.rs), x1);
@@ -1473,6 +1519,17 @@ mod tests {
                         s0[j].to_bits(),
                         s1[j].to_bits()
                     );
+                }
+                if n >= 32 {
+                    let mut w = [0u32; 16];
+                    unsafe { pairs_of_row_avx512(&mut w, s0.as_ptr()) };
+                    for q in 0..16 {
+                        assert_eq!(
+                            w[q],
+                            crate::bf16::pair(s0[2 * q], s0[2 * q + 1]),
+                            "pair {q}"
+                        );
+                    }
                 }
             }
         }
