@@ -2,7 +2,7 @@
 //! positions that a checkpoint can save, and the checkpoint folder swap that
 //! keeps one complete checkpoint on disk at every moment.
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::path::{Path, PathBuf};
@@ -101,6 +101,90 @@ pub fn cut_back(path: &Path, len: u64) -> Result<()> {
         })
 }
 
+/// The lock file inside a run folder (see [`lock_folder`]).
+pub const LOCK_FILE: &str = ".lock";
+
+/// An exclusive lock on a run folder, held while one process writes it
+/// (`ether train`, `ether rg`); released when dropped or when the process
+/// dies, however it dies (an advisory `flock` on `dir/.lock`, which also
+/// works across the nodes of a cluster on NFSv4 and Lustre).
+#[derive(Debug)]
+pub struct FolderLock {
+    _file: Option<std::fs::File>,
+}
+
+/// Take the run folder `dir` for this process, so that a second `ether
+/// train --resume`, a sweep or a requeued Slurm task cannot write into the
+/// same folder at the same time. The lock file says who holds it.
+///
+/// # Errors
+/// Another live process holds the folder (the message says which, and what
+/// to do), or the lock file cannot be created. A file system without locks
+/// only warns: the run goes on unguarded.
+pub fn lock_folder(dir: &Path) -> Result<FolderLock> {
+    use std::io::{Seek, Write};
+    let path = dir.join(LOCK_FILE);
+    let mut f = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .with_context(|| format!("cannot create the run folder's lock file {}", path.display()))?;
+    match f.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let who = std::fs::read_to_string(&path).unwrap_or_default();
+            let who = who.trim();
+            bail!(
+                "run folder {} is in use by another ether process ({}); wait for it to end, or \
+                 stop it (SIGTERM or Ctrl-C writes a checkpoint) and then resume",
+                dir.display(),
+                if who.is_empty() { "it has not said which yet" } else { who }
+            );
+        }
+        Err(std::fs::TryLockError::Error(e)) => {
+            eprintln!(
+                "warning: cannot lock {} ({e}); nothing stops a second process from writing the \
+                 same run folder",
+                path.display()
+            );
+            return Ok(FolderLock { _file: None });
+        }
+    }
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
+    let since = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    let who = format!(
+        "pid {} on {} since unix time {since}\n",
+        std::process::id(),
+        host.trim()
+    );
+    f.set_len(0)
+        .and_then(|()| f.rewind())
+        .and_then(|()| f.write_all(who.as_bytes()))
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(FolderLock { _file: Some(f) })
+}
+
+/// Who holds `dir`'s lock, if a live process does (the lock file's text).
+pub fn lock_holder(dir: &Path) -> Option<String> {
+    let path = dir.join(LOCK_FILE);
+    let f = std::fs::File::open(&path).ok()?;
+    match f.try_lock_shared() {
+        Ok(()) => None,
+        Err(std::fs::TryLockError::WouldBlock) => Some(
+            std::fs::read_to_string(&path)
+                .unwrap_or_default()
+                .trim()
+                .to_string(),
+        ),
+        Err(std::fs::TryLockError::Error(_)) => None,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -142,6 +226,23 @@ mod tests {
             std::fs::read_to_string(checkpoint_dir(&dir).join("state.json")).unwrap(),
             "2"
         );
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_locked_folder_refuses_a_second_writer_until_released() {
+        let dir = std::env::temp_dir().join(format!("ether-run-lock-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        assert_eq!(lock_holder(&dir), None);
+        let held = lock_folder(&dir).unwrap();
+        let who = lock_holder(&dir).expect("held");
+        assert!(who.contains(&format!("pid {}", std::process::id())), "{who}");
+        let err = lock_folder(&dir).unwrap_err().to_string();
+        assert!(err.contains("in use by another ether process") && err.contains(&who), "{err}");
+        drop(held);
+        assert_eq!(lock_holder(&dir), None);
+        let again = lock_folder(&dir).unwrap();
+        drop(again);
         std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -535,7 +535,14 @@ fn run_local(plan: &Plan, jobs: usize) -> Result<()> {
     for (i, r) in plan.runs.iter().enumerate() {
         match run_state(&plan.dir(r), r.budget) {
             RunState::Finished(_) => notes[i] = "(skipped: already finished)".into(),
-            _ => queue.push(i),
+            _ => match crate::run_folder::lock_holder(&plan.dir(r)) {
+                // never move aside or resume a folder another process writes
+                Some(who) => {
+                    eprintln!("sweep: {} is in use ({who}); skipped", r.name());
+                    notes[i] = format!("(skipped: in use by {who})");
+                }
+                None => queue.push(i),
+            },
         }
     }
     queue.reverse(); // pop() takes them in plan order
@@ -619,6 +626,9 @@ fn start(plan: &Plan, i: usize, exe: &Path, logs: &Path, threads: usize) -> Resu
         .append(true)
         .open(&log_path)
         .with_context(|| format!("cannot open {}", log_path.display()))?;
+    if let Some(who) = crate::run_folder::lock_holder(&dir) {
+        bail!("sweep: {} is in use ({who}); not touched", dir.display());
+    }
     let args = match run_state(&dir, r.budget) {
         RunState::Resumable(_) => r.resume_args(&dir),
         RunState::Partial => {
@@ -762,6 +772,9 @@ fi
 if [ -f "$dir/checkpoint/state.json" ] || [ -f "$dir/checkpoint.old/state.json" ]; then
   echo "sweep: ether $resume"
   eval "exec \"\$ETHER\" $resume"
+fi
+if [ -e "$dir/.lock" ] && command -v flock >/dev/null && ! flock -n "$dir/.lock" true; then
+  echo "sweep: $dir is in use by another process ($(cat "$dir/.lock")); not touched"; exit 1
 fi
 if [ -e "$dir" ]; then
   k=1; while [ -e "$dir.partial-$k" ]; do k=$((k + 1)); done

@@ -4,8 +4,8 @@
 # with `ether report` over every collected run.
 #   tools/collect-run.sh RUN_DIR [RUN_DIR ...]
 # ETHER=path picks the binary (default target/release/ether). metrics.jsonl
-# over 5 MB is stored gzipped (metrics.jsonl.gz), which `ether report` does
-# not read yet: such a run's report rows then come from summary.json alone.
+# over 5 MB is stored gzipped (metrics.jsonl.gz), which `ether report` reads
+# where the plain file is missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ETHER=${ETHER:-target/release/ether}

@@ -336,6 +336,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         }
         let mut cfg = Config::load(Some(&cp), &args.sets)
             .with_context(|| format!("--resume: cannot use {}", cp.display()))?;
+        let _lock = crate::run_folder::lock_folder(dir)?;
         if given.is_some_and(|a| a != cfg.agent) {
             bail!(
                 "--resume: {} is a run of --agent {}, not {}",
@@ -399,6 +400,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&out)
         .with_context(|| format!("cannot create output folder {}", out.display()))?;
+    let _lock = crate::run_folder::lock_folder(&out)?;
     crate::kernels::start_run(&out, args.kernels.as_deref(), &mut cfg)?;
     let text = format!("# git commit {}\n{}", git_commit(), cfg.to_toml());
     std::fs::write(out.join("config.toml"), text)

@@ -91,12 +91,27 @@ fn flatten(t: &toml::Table, prefix: &str, out: &mut BTreeMap<String, String>) {
     }
 }
 
+/// The rows of a JSONL file; where it is missing, those of its gzipped copy
+/// `<path>.gz` (how `tools/collect-run.sh` stores a large `metrics.jsonl`);
+/// neither: none.
 fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Value>> {
-    if !path.exists() {
+    let gz = path.with_extension("jsonl.gz");
+    let (path, text) = if path.exists() {
+        let t = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        (path.to_path_buf(), t)
+    } else if gz.exists() {
+        use std::io::Read;
+        let f = std::fs::File::open(&gz).with_context(|| format!("cannot read {}", gz.display()))?;
+        let mut t = String::new();
+        flate2::read::GzDecoder::new(f)
+            .read_to_string(&mut t)
+            .with_context(|| format!("{} is not a readable gzip of JSON lines", gz.display()))?;
+        (gz, t)
+    } else {
         return Ok(Vec::new());
-    }
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    };
+    let path = path.as_path();
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
@@ -948,6 +963,26 @@ pub fn write_learning_curve(dir: &Path, agent: AgentKind) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_gzipped_metrics_file_reads_as_the_plain_one() {
+        use std::io::Write;
+        let dir = std::env::temp_dir().join(format!("ether-report-gz-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let plain = dir.join("metrics.jsonl");
+        std::fs::write(&plain, "{\"step\":1,\"x\":0.5}\n\n{\"step\":2}\n").unwrap();
+        let want = read_jsonl(&plain).unwrap();
+        assert_eq!(want.len(), 2);
+        let mut z = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+        z.write_all(&std::fs::read(&plain).unwrap()).unwrap();
+        std::fs::write(dir.join("metrics.jsonl.gz"), z.finish().unwrap()).unwrap();
+        std::fs::remove_file(&plain).unwrap();
+        assert_eq!(read_jsonl(&plain).unwrap(), want);
+        std::fs::write(dir.join("metrics.jsonl.gz"), b"not gzip").unwrap();
+        let e = format!("{:#}", read_jsonl(&plain).unwrap_err());
+        assert!(e.contains("metrics.jsonl.gz is not a readable gzip"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     #[test]
     fn mean_band_interpolates_within_each_curve() {

@@ -167,6 +167,7 @@ pub fn run(args: RgArgs) -> Result<()> {
     // Collect and check the stimuli before anything is written.
     let data = collect_checked(args.stimuli, args.episodes, &cfg)?;
     prepare_dir(&out)?;
+    let _lock = crate::run_folder::lock_folder(&out)?;
     crate::kernels::write(&out, &kernels)?;
     write_atomic(
         &out.join("config.toml"),
@@ -202,6 +203,7 @@ fn resume(dir: &Path, sets: &[String], kernels: Option<&str>) -> Result<()> {
     })?;
     let mut cfg = Config::load(Some(&cp), sets)
         .with_context(|| format!("--resume: cannot use {}", cp.display()))?;
+    let _lock = crate::run_folder::lock_folder(dir)?;
     crate::kernels::resume_run(dir, kernels, &mut cfg)?;
     let sp = checkpoint_dir(dir).join("state.json");
     let st: RgState = serde_json::from_str(&std::fs::read_to_string(&sp).with_context(|| {

@@ -142,6 +142,30 @@ fn local_sweep_runs_skips_finished_and_restarts_a_folder_without_checkpoint() {
 }
 
 #[test]
+fn a_folder_another_process_writes_is_left_alone() {
+    let d = tmp("busy");
+    let dir = d.join(format!("r2d2-repro-s40-{SMOKE}"));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("metrics.jsonl"), "{\"step\":8}\n").unwrap();
+    let held = ether::run_folder::lock_folder(&dir).unwrap();
+    let plan = [
+        "--local", "--agents", "r2d2", "--preset", "repro", "--seeds", "40",
+    ];
+    let o = sweep(&plan, &d).output().unwrap();
+    assert!(!o.status.success(), "an untouched run is unfinished");
+    let out = stdout(&o);
+    assert!(out.contains("skipped: in use by pid"), "{out}");
+    assert!(stderr(&o).contains("runs unfinished"), "{}", stderr(&o));
+    assert_eq!(
+        std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap(),
+        "{\"step\":8}\n",
+        "neither moved aside nor restarted"
+    );
+    assert!(!d.join(format!("r2d2-repro-s40-{SMOKE}.partial-1")).exists());
+    drop(held);
+}
+
+#[test]
 fn sigterm_stops_the_runs_names_them_and_the_same_command_resumes() {
     let d = tmp("signal");
     let args = [

@@ -195,6 +195,20 @@ fn a_finished_run_is_extended_in_its_own_folder() {
     let cfg = std::fs::read_to_string(a.join("config.toml")).unwrap();
     assert!(cfg.starts_with("# git commit "), "{cfg}");
     assert!(cfg.contains("budget_obs = 720"), "{cfg}");
+    // While another process holds the folder, a resume touches nothing.
+    {
+        let _held = ether::run_folder::lock_folder(&a).unwrap();
+        let o = resume_train(&a, &["--set", "budget_obs=960"]);
+        assert!(!o.status.success());
+        assert!(
+            stderr(&o).contains("is in use by another ether process")
+                && stderr(&o).contains(&format!("pid {}", std::process::id())),
+            "{}",
+            stderr(&o)
+        );
+        assert_eq!(std::fs::read_to_string(a.join("config.toml")).unwrap(), cfg);
+        assert_eq!(metrics(&a), want);
+    }
     // A plain --resume now knows the new budget: nothing is left to do.
     let o = resume_train(&a, &[]);
     assert!(!o.status.success());
