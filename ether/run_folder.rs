@@ -130,7 +130,12 @@ pub fn lock_folder(dir: &Path) -> Result<FolderLock> {
         .create(true)
         .truncate(false)
         .open(&path)
-        .with_context(|| format!("cannot create the run folder's lock file {}", path.display()))?;
+        .with_context(|| {
+            format!(
+                "cannot create the run folder's lock file {}",
+                path.display()
+            )
+        })?;
     match f.try_lock() {
         Ok(()) => {}
         Err(std::fs::TryLockError::WouldBlock) => {
@@ -140,7 +145,11 @@ pub fn lock_folder(dir: &Path) -> Result<FolderLock> {
                 "run folder {} is in use by another ether process ({}); wait for it to end, or \
                  stop it (SIGTERM or Ctrl-C writes a checkpoint) and then resume",
                 dir.display(),
-                if who.is_empty() { "it has not said which yet" } else { who }
+                if who.is_empty() {
+                    "it has not said which yet"
+                } else {
+                    who
+                }
             );
         }
         Err(std::fs::TryLockError::Error(e)) => {
@@ -236,9 +245,15 @@ mod tests {
         assert_eq!(lock_holder(&dir), None);
         let held = lock_folder(&dir).unwrap();
         let who = lock_holder(&dir).expect("held");
-        assert!(who.contains(&format!("pid {}", std::process::id())), "{who}");
+        assert!(
+            who.contains(&format!("pid {}", std::process::id())),
+            "{who}"
+        );
         let err = lock_folder(&dir).unwrap_err().to_string();
-        assert!(err.contains("in use by another ether process") && err.contains(&who), "{err}");
+        assert!(
+            err.contains("in use by another ether process") && err.contains(&who),
+            "{err}"
+        );
         drop(held);
         assert_eq!(lock_holder(&dir), None);
         let again = lock_folder(&dir).unwrap();

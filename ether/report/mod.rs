@@ -102,7 +102,8 @@ fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Value>> {
         (path.to_path_buf(), t)
     } else if gz.exists() {
         use std::io::Read;
-        let f = std::fs::File::open(&gz).with_context(|| format!("cannot read {}", gz.display()))?;
+        let f =
+            std::fs::File::open(&gz).with_context(|| format!("cannot read {}", gz.display()))?;
         let mut t = String::new();
         flate2::read::GzDecoder::new(f)
             .read_to_string(&mut t)
