@@ -742,6 +742,10 @@ impl Hindsight {
         for (k, v) in tr.rows("rg").into_iter().chain(va.rows("rg_val")) {
             log.record(&k, v);
         }
+        // The language of this round's last validation pass (issue 32).
+        let drg = self.drg.as_ref().expect("RG training needs D_RG");
+        let n = self.model.cfg.language_sample;
+        crate::rg::language::record_round(log, self.state.rg_updates, drg, &self.tok, &va, n)?;
         log.record("her/rg_updates", self.state.rg_updates as f64);
         log.record("her/rg_epochs", self.state.rg_epochs as f64);
         self.record_sup(log);

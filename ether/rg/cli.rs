@@ -32,7 +32,11 @@ use std::path::{Path, PathBuf};
 
 /// Arguments of `ether rg`.
 #[derive(Debug, Args)]
+#[command(args_conflicts_with_subcommands = true)]
 pub struct RgArgs {
+    /// `ether rg show RUN --round N`: a sample of a round's message dump.
+    #[command(subcommand)]
+    pub action: Option<RgAction>,
     /// Who acts while the stimuli are collected.
     #[arg(long, value_enum, default_value_t = Policy::Expert)]
     pub stimuli: Policy,
@@ -57,6 +61,15 @@ pub struct RgArgs {
     /// `gemm=faer|avx2|avx512,conv=im2col|winograd|direct,cols=N,malloc=keep|system`.
     #[arg(long, value_name = "POLICY")]
     pub kernels: Option<String>,
+}
+
+/// Subcommands of `ether rg`.
+#[derive(Debug, clap::Subcommand)]
+pub enum RgAction {
+    /// Print a sample of an RG round's message dump (stimulus, visible
+    /// objects, message words, the listener's choice) and write a PNG strip
+    /// of the stimuli; for `ether rg` and ETHER / ETHER+ run folders.
+    Show(crate::rg::language::ShowArgs),
 }
 
 /// What `checkpoint/state.json` of an `ether rg` run folder holds besides
@@ -139,6 +152,9 @@ pub fn collect_stimuli(policy: Policy, episodes: usize, cfg: &Config) -> Stimuli
 /// or unwritable run folder, or (with `--resume`) a missing or corrupt
 /// checkpoint.
 pub fn run(args: RgArgs) -> Result<()> {
+    if let Some(RgAction::Show(a)) = &args.action {
+        return crate::rg::language::show(a);
+    }
     if let Some(dir) = &args.resume {
         return resume(dir, &args.sets, args.kernels.as_deref());
     }
@@ -348,6 +364,15 @@ fn train_game(
         log.record("time/epoch_s", t0.elapsed().as_secs_f64());
         log.record("time/rg_update_ms", tr.ms_per_batch());
         log.record("time/rg_val_batch_ms", va.ms_per_batch());
+        // one RG round per epoch: rg_lang/* keys and rg/round-NNNN/
+        let lang = crate::rg::language::record_round(
+            &mut log,
+            epoch as u64,
+            data,
+            &tok,
+            &va,
+            cfg.rg.language_sample,
+        )?;
         log.dump(epoch as u64)?;
         // Every epoch reaches the disk (an epoch of a paper-size run takes minutes).
         log.flush()?;
@@ -380,6 +405,9 @@ fn train_game(
             t0.elapsed().as_secs_f64(),
             eta(epoch, cfg.rg.epochs, run_t0.elapsed().as_secs_f64() / (epoch + 1 - first) as f64)
         );
+        if let Some(l) = &lang {
+            println!("epoch {epoch}: {}", crate::rg::language::one_line(l));
+        }
         tr_curve.push((epoch as f64, tr.accuracy()));
         va_curve.push((epoch as f64, va.accuracy()));
         let state = RgState {

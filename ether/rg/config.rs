@@ -144,6 +144,12 @@ pub struct RgConfig {
     pub collision_weight: f64,
     /// Also train the speaker with the supervised CE on (stimulus, goal) (§5.2).
     pub supervised: bool,
+    /// Validation stimuli (the first this many slots of the validation
+    /// split, by slot) the language analysis of every RG round reads
+    /// (`rg::language`: topographic similarity, posdis, bosdis, entropies,
+    /// lexicon, the message dump `rg/round-NNNN/messages.jsonl`); 0 turns
+    /// it off. An analysis, not part of the algorithm [O].
+    pub language_sample: usize,
 }
 
 impl Default for RgConfig {
@@ -191,6 +197,7 @@ impl Default for RgConfig {
             info_weight: 0.0,
             collision_weight: 0.0,
             supervised: false,
+            language_sample: 1000,
         }
     }
 }

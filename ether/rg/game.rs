@@ -70,6 +70,29 @@ pub struct PassStats {
     pub k: usize,
     /// Wall time of the pass's batches (assembly, forward, backward, step), seconds.
     pub seconds: f64,
+    /// Every game of a validation pass (empty for training passes), in the
+    /// pass's order: what `rg::language` analyses and dumps.
+    pub games_log: Vec<GameRecord>,
+}
+
+/// One validation game as played: the target's slot, the greedy message,
+/// the listener's decision and the label, and the slot it chose.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct GameRecord {
+    pub slot: usize,
+    pub ids: [u32; GOAL_LEN],
+    /// Candidate position the listener picked (K + 1: "no target", descriptive).
+    pub choice: usize,
+    pub label: usize,
+    /// The D_RG slot at that position (None for "no target", or a batch
+    /// assembled without candidate slots).
+    pub chosen: Option<usize>,
+}
+
+impl GameRecord {
+    pub fn correct(&self) -> bool {
+        self.choice == self.label
+    }
 }
 
 impl PassStats {
@@ -203,6 +226,9 @@ pub struct Batch {
     pub label: Vec<usize>,
     /// Slots of the targets.
     pub targets: Vec<usize>,
+    /// D_RG slot of every listener candidate in `stimuli`'s order (empty
+    /// when unknown, e.g. a batch built by hand).
+    pub candidates: Vec<usize>,
 }
 
 impl RgModel {
@@ -262,6 +288,7 @@ impl RgModel {
         let mut sx = vec![0.0f32; g * n];
         let mut st = vec![0.0f32; g * (k + 1) * n];
         let mut label = Vec::with_capacity(g);
+        let mut candidates = Vec::with_capacity(g * (k + 1));
         for (gi, &t) in targets.iter().enumerate() {
             let s = &mut sx[gi * n..(gi + 1) * n];
             data.write_obs(t, s);
@@ -289,6 +316,7 @@ impl RgModel {
                 (slots, removed, pos)
             };
             label.push(if removed { k + 1 } else { pos });
+            candidates.extend_from_slice(&slots);
             for (j, &slot) in slots.iter().enumerate() {
                 let o = &mut st[(gi * (k + 1) + j) * n..][..n];
                 data.write_obs(slot, o);
@@ -302,6 +330,7 @@ impl RgModel {
             shared: false,
             label,
             targets: targets.to_vec(),
+            candidates,
         }
     }
 
@@ -334,6 +363,7 @@ impl RgModel {
             shared: true,
             label: (0..g).collect(),
             targets: targets.to_vec(),
+            candidates: targets.to_vec(),
         }
     }
 
@@ -469,6 +499,29 @@ impl RgModel {
         let n = tape.shape(scores)[2];
         let dec = metrics::decisions(tape.value(scores).data(), n, &out.ids);
         stats.correct += dec.iter().zip(&b.label).filter(|(d, l)| d == l).count();
+        if !train {
+            let per = if b.shared {
+                g
+            } else {
+                b.candidates.len() / g.max(1)
+            };
+            for (gi, (&d, &l)) in dec.iter().zip(&b.label).enumerate() {
+                let chosen = if b.shared {
+                    b.candidates.get(d).copied()
+                } else {
+                    (d < per)
+                        .then(|| b.candidates.get(gi * per + d).copied())
+                        .flatten()
+                };
+                stats.games_log.push(GameRecord {
+                    slot: b.targets[gi],
+                    ids: out.ids[gi],
+                    choice: d,
+                    label: l,
+                    chosen,
+                });
+            }
+        }
         stats.games += g;
         stats.batches += 1;
         for (h, c) in stats

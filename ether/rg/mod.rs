@@ -11,6 +11,8 @@
 //! - [`augment`]: the per-stimulus Gaussian blur.
 //! - [`losses`]: impatient hinge, lazy, supervised CE, co-occurrence.
 //! - [`metrics`]: length, decision, histogram, entropy, alignment (§8).
+//! - [`language`]: what the emergent language says (topographic
+//!   similarity, posdis, bosdis, entropies, lexicon, message dumps, `ether rg show`).
 //! - [`game`]: the model, batch assembly and train / validation passes.
 //! - [`cli`]: `ether rg` (stimulus collection, training, run folder) and
 //!   `ether cooccurrence`.
@@ -25,6 +27,7 @@ pub mod config;
 pub mod cooccurrence;
 pub mod data;
 pub mod game;
+pub mod language;
 pub mod listener;
 pub mod losses;
 pub mod metrics;

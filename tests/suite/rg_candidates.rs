@@ -205,6 +205,7 @@ fn batch_game_loss_matches_the_composed_game() {
         shared: false,
         label: fused.label.clone(),
         targets: fused.targets.clone(),
+        candidates: Vec::new(),
     };
     let (mut sa, mut sc) = (PassStats::default(), PassStats::default());
     a.batch(&data, &tok, &fused, true, true, &mut sa, &mut rng.clone());
