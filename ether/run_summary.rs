@@ -105,6 +105,56 @@ pub struct HindsightSummary {
     pub rg_val_acc: Option<f64>,
     pub any_colour: Option<f64>,
     pub any_shape: Option<f64>,
+    /// The language of the last RG round (`rg_lang/*`; absent in older files).
+    #[serde(default)]
+    pub language: Option<LanguageSummary>,
+}
+
+/// The language metrics of one RG round (`rg::language`), as logged under
+/// `rg_lang/` in `metrics.jsonl`; each null when that round could not
+/// measure it.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(default)]
+pub struct LanguageSummary {
+    /// The step of the row (observations of a training run, the epoch of `ether rg`).
+    pub step: u64,
+    pub sample: Option<f64>,
+    pub accuracy: Option<f64>,
+    pub topsim_cells: Option<f64>,
+    pub topsim_objects: Option<f64>,
+    pub posdis: Option<f64>,
+    pub bosdis: Option<f64>,
+    pub msg_entropy: Option<f64>,
+    pub distinct_messages: Option<f64>,
+    pub tokens_used: Option<f64>,
+    pub mean_length: Option<f64>,
+}
+
+impl LanguageSummary {
+    /// From one `metrics.jsonl` row; None unless it holds `rg_lang/sample`.
+    pub fn from_row(row: &serde_json::Value) -> Option<LanguageSummary> {
+        let num = |k: &str| {
+            row.get(format!("rg_lang/{k}"))
+                .and_then(serde_json::Value::as_f64)
+        };
+        num("sample")?;
+        Some(LanguageSummary {
+            step: row
+                .get("step")
+                .and_then(serde_json::Value::as_u64)
+                .unwrap_or(0),
+            sample: num("sample"),
+            accuracy: num("accuracy"),
+            topsim_cells: num("topsim_cells"),
+            topsim_objects: num("topsim_objects"),
+            posdis: num("posdis"),
+            bosdis: num("bosdis"),
+            msg_entropy: num("msg_entropy"),
+            distinct_messages: num("distinct_messages"),
+            tokens_used: num("tokens_used"),
+            mean_length: num("mean_length"),
+        })
+    }
 }
 
 impl RunSummary {
@@ -170,6 +220,8 @@ mod tests {
         assert_eq!((s.seed, s.observations, s.n_neg), (10, 40000, None));
         assert_eq!(s.final_eval.as_ref().unwrap().mean_length, 17.0);
         assert_eq!(s.hindsight.as_ref().unwrap().any_colour, Some(9.1));
+        // a file from before the language metrics reads, without them
+        assert_eq!(s.hindsight.as_ref().unwrap().language, None);
         s.write(&dir).unwrap();
         assert_eq!(RunSummary::read(&dir).unwrap().unwrap(), s);
         std::fs::write(dir.join(FILE), "{\"schema\": 1, \"seed\": \"ten\"}").unwrap();

@@ -69,6 +69,7 @@ struct Read {
     gate_open: Mean,
     correct: Mean,
     rg_val: Option<(f64, Option<f64>, Option<f64>)>,
+    language: Option<crate::run_summary::LanguageSummary>,
     her_rows: usize,
 }
 
@@ -131,6 +132,9 @@ fn read_metrics(path: &Path, f: &RunFacts) -> Result<Read> {
         if let Some(a) = num("rg_val/accuracy") {
             r.rg_val = Some((a, num("rg_val/any_colour"), num("rg_val/any_shape")));
         }
+        if let Some(l) = crate::run_summary::LanguageSummary::from_row(&v) {
+            r.language = Some(l);
+        }
     }
     Ok(r)
 }
@@ -156,6 +160,7 @@ pub fn build(dir: &Path, f: &RunFacts) -> Result<RunSummary> {
         rg_val_acc: r.rg_val.map(|v| v.0),
         any_colour: r.rg_val.and_then(|v| v.1),
         any_shape: r.rg_val.and_then(|v| v.2),
+        language: r.language,
     });
     let name = dir
         .file_name()
@@ -229,7 +234,7 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let rows = [
             r#"{"step":10,"train/success_ratio":0.25,"train/wrong_pickup_ratio":0.5,"train/timeout_ratio":0.25,"her/relabelled_frac":0.2,"her/eligible_frac":0.4,"her/gate_open":0.0}"#,
-            r#"{"step":15,"rg_val/accuracy":0.5,"rg_val/any_colour":12.5,"rg_val/any_shape":0.0}"#,
+            r#"{"step":15,"rg_val/accuracy":0.5,"rg_val/any_colour":12.5,"rg_val/any_shape":0.0,"rg_lang/sample":8,"rg_lang/posdis":0.25,"rg_lang/msg_entropy":1.5}"#,
             r#"{"step":20,"train/success_ratio":0.5,"train/wrong_pickup_ratio":0.25,"train/timeout_ratio":0.25,"her/relabelled_frac":0.4,"her/eligible_frac":0.4,"her/gate_open":1.0,"her/relabel_correct":0.75}"#,
             r#"{"step":20,"eval/success_ratio":0.75,"eval/wrong_pickup_ratio":0.0,"eval/timeout_ratio":0.25,"eval/episode_length":12.0}"#,
         ];
@@ -261,6 +266,11 @@ mod tests {
         assert_eq!(h["rg_val_acc"], 0.5);
         assert_eq!(h["any_colour"], 12.5);
         assert_eq!(h["blocks"], 2);
+        // the last RG round's language (metrics it did not measure are null)
+        assert_eq!(h["language"]["step"], 15);
+        assert_eq!(h["language"]["posdis"], 0.25);
+        assert_eq!(h["language"]["msg_entropy"], 1.5);
+        assert!(h["language"]["topsim_cells"].is_null());
         let r = serde_json::to_value(build(&dir, &facts("r2d2", &wall, 99)).unwrap()).unwrap();
         assert_eq!(r["finished"], false);
         assert!(r["hindsight"].is_null());

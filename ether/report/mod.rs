@@ -20,7 +20,7 @@ use crate::config::Config;
 use crate::eval::EvalFile;
 use crate::her::{preset_sets, AgentKind, Preset};
 use crate::logging::plot::{fmt_tick, write_chart, Chart, RefLine, Series};
-use crate::run_summary::{RunSummary, WallSeconds};
+use crate::run_summary::{LanguageSummary, RunSummary, WallSeconds};
 use anyhow::{anyhow, bail, Context, Result};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -65,6 +65,9 @@ pub struct Run {
     /// Alignment of the last RG validation pass, %.
     pub any_colour: Option<f64>,
     pub any_shape: Option<f64>,
+    /// The language of the last RG round (`summary.json`, else the last
+    /// `rg_lang/*` row of `metrics.jsonl`).
+    pub language: Option<LanguageSummary>,
 }
 
 /// Keys that never define a group.
@@ -183,7 +186,11 @@ pub fn read_run(dir: &Path) -> Result<Run> {
     let metrics = read_jsonl(&dir.join("metrics.jsonl"))?;
     let mut curve = Vec::new();
     let (mut last_step, mut any_colour, mut any_shape) = (0u64, None, None);
+    let mut language = None;
     for row in &metrics {
+        if let Some(l) = LanguageSummary::from_row(row) {
+            language = Some(l);
+        }
         let step = row["step"].as_u64().unwrap_or(0);
         last_step = last_step.max(step);
         if let Some(v) = row["train/success_ratio"].as_f64() {
@@ -211,6 +218,7 @@ pub fn read_run(dir: &Path) -> Result<Run> {
     if let Some(h) = s.and_then(|s| s.hindsight.as_ref()) {
         any_colour = h.any_colour.or(any_colour);
         any_shape = h.any_shape.or(any_shape);
+        language = h.language.clone().or(language);
     }
     let mut evals = Vec::new();
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
@@ -262,6 +270,7 @@ pub fn read_run(dir: &Path) -> Result<Run> {
         commit,
         any_colour,
         any_shape,
+        language,
     })
 }
 
@@ -546,6 +555,55 @@ fn section_alignment(s: &mut String, groups: &[Group]) {
             seeds(&runs),
             pm(&c),
             pm(&a)
+        );
+    }
+    s.push('\n');
+}
+
+/// The emergent language of the last RG round (`rg::language`), for the
+/// groups whose runs measured it; left out when none did.
+fn section_language(s: &mut String, groups: &[Group]) {
+    let rows: Vec<(&Group, Vec<&Run>, bool)> = groups
+        .iter()
+        .map(|g| {
+            let (runs, fin) = g.shown();
+            (g, runs, fin)
+        })
+        .filter(|(_, runs, _)| runs.iter().any(|r| r.language.is_some()))
+        .collect();
+    if rows.is_empty() {
+        return;
+    }
+    s.push_str("## Language
+
+The speaker's greedy messages on the first `rg.language_sample` validation stimuli of \
+        the last RG round (`rg::language`; the paper has no such table): topographic similarity against the view's \
+        cells and against its set of visible objects, positional and bag-of-symbols disentanglement over the \
+        goal-relevant object's colour and shape, message entropy (nats), distinct messages and mean length; \
+        mean ± std over the runs shown that measured it.\n\n\
+        | group | agent | runs (seeds) | topsim cells | topsim objects | posdis | bosdis | entropy | distinct | length |\n\
+        |---|---|---|---|---|---|---|---|---|---|\n");
+    for (g, runs, fin) in rows {
+        let with: Vec<&LanguageSummary> = runs.iter().filter_map(|r| r.language.as_ref()).collect();
+        let col = |f: &dyn Fn(&LanguageSummary) -> Option<f64>| {
+            let v: Vec<f64> = with.iter().filter_map(|l| f(l)).collect();
+            pm(&v)
+        };
+        let _ = writeln!(
+            s,
+            "| {} | {} | {}{} ({}) | {} | {} | {} | {} | {} | {} | {} |",
+            g.id,
+            g.label(),
+            with.len(),
+            if fin { "" } else { " unfinished" },
+            seeds(&runs),
+            col(&|l| l.topsim_cells),
+            col(&|l| l.topsim_objects),
+            col(&|l| l.posdis),
+            col(&|l| l.bosdis),
+            col(&|l| l.msg_entropy),
+            col(&|l| l.distinct_messages),
+            col(&|l| l.mean_length),
         );
     }
     s.push('\n');
@@ -843,6 +901,7 @@ pub fn render(groups: &[Group]) -> String {
     section_success(&mut s, groups);
     section_eval(&mut s, groups);
     section_alignment(&mut s, groups);
+    section_language(&mut s, groups);
     section_cost(&mut s, groups);
     section_overrides(&mut s, groups);
     s

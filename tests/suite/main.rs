@@ -32,6 +32,7 @@ mod her_cli;
 mod her_relabel;
 mod her_schedule;
 mod kernel_variants;
+mod language_metrics;
 mod nn_checkpoint;
 mod nn_layers;
 mod nn_modules;
