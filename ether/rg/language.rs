@@ -168,7 +168,13 @@ pub fn entropy_of_counts(counts: impl IntoIterator<Item = usize>) -> f64 {
     // sorted: the sum's order must not follow a hash map's
     let mut p: Vec<f64> = c.iter().map(|&k| k as f64 / n as f64).collect();
     p.sort_by(f64::total_cmp);
-    p.iter().map(|p| -p * p.ln()).sum()
+    let h: f64 = p.iter().map(|p| -p * p.ln()).sum();
+    // one value: −1·ln 1 = −0, printed "-0.00"
+    if h > 0.0 {
+        h
+    } else {
+        0.0
+    }
 }
 
 /// Plug-in entropy (nats) of the values in `xs`.
@@ -942,8 +948,8 @@ mod tests {
     #[test]
     fn entropy_and_mutual_information_by_hand() {
         assert!((entropy(&[1, 2, 3, 4]) - 4f64.ln()).abs() < 1e-12);
-        assert_eq!(entropy(&[7, 7, 7]), 0.0);
-        // p = (1/2, 1/4, 1/4): 1.5 bits
+        assert_eq!(entropy(&[7, 7, 7]).to_bits(), 0f64.to_bits()); // +0, not −0
+                                                                   // p = (1/2, 1/4, 1/4): 1.5 bits
         assert!((entropy(&[0, 0, 1, 2]) - 1.5 * 2f64.ln()).abs() < 1e-12);
         // y = x: I = H(x); y independent of x (all four pairs once): 0
         let x = [0u32, 0, 1, 1];
@@ -1002,10 +1008,11 @@ mod tests {
         // ≈ ln 4 = 1.39 nats, so each gap is ≈ 0.003 (the gap of two such
         // biases is smaller still): 0.05 is over 10× that.
         //
-        // topsim: the messages have one length, so every message is about
-        // as far from the others as any other and the Mantel correlation's
-        // row term is ≈ 0; what is left has sd ≈ sqrt(2 / (n(n − 1))) ≈
-        // 0.0045 for n = 300; 0.05 is over 10 sd.
+        // topsim: under independence the Mantel correlation of the two
+        // distance matrices has mean 0 and, when no item is systematically
+        // nearer to all the others (messages of one length, uniform
+        // attributes), a standard deviation of order 1/n: about 0.003–0.01
+        // for n = 300 (this seed gives −0.009). 0.05 is 5× the worst of that.
         let mut rng = ChaCha8Rng::seed_from_u64(32);
         let n = 1000;
         let attrs: Vec<[u32; 2]> = (0..n)
