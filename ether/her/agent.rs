@@ -705,7 +705,9 @@ impl Hindsight {
     /// One RG update (spec §7.6): up to `rg.epochs` epochs, each a
     /// supervised call (with `rg_supervised_in_epoch`), a training pass and
     /// a validation pass, stopping at `rg.early_stop_acc`. Logs the last
-    /// epoch's passes (accuracy, losses, lengths, alignment) as one row.
+    /// epoch's passes (accuracy, losses, lengths, alignment) and the
+    /// language of its validation pass (`rg::language`: `rg_lang/*`, the
+    /// files of `rg/round-NNNN/`, NNNN = `rg_updates`) as one row.
     fn train_rg(&mut self, log: &mut Logger, step: u64) -> Result<()> {
         let t0 = Instant::now();
         // The in-epoch supervised calls count as supervised time, not RG.

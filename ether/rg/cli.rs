@@ -4,8 +4,10 @@
 //! accuracy and the alignment metrics, and write a run folder
 //! (`config.toml`, `metrics.jsonl`, TensorBoard events, `accuracy.svg`, and
 //! after every epoch `checkpoint/` with the model, Adam and the game's RNG,
-//! from which `ether rg --resume DIR` continues bit for bit). [`rollout`] is
-//! shared with `ether cooccurrence`.
+//! from which `ether rg --resume DIR` continues bit for bit, and the
+//! epoch's language analysis `rg/round-NNNN/` with its `rg_lang/*` keys,
+//! see [`crate::rg::language`]). `ether rg show RUN` prints a sample of a
+//! round's message dump. [`rollout`] is shared with `ether cooccurrence`.
 
 use crate::config::Config;
 use crate::env::cli::Policy;
