@@ -574,9 +574,7 @@ fn section_language(s: &mut String, groups: &[Group]) {
     if rows.is_empty() {
         return;
     }
-    s.push_str("## Language
-
-The speaker's greedy messages on the first `rg.language_sample` validation stimuli of \
+    s.push_str("## Language\n\nThe speaker's greedy messages on the first `rg.language_sample` validation stimuli of \
         the last RG round (`rg::language`; the paper has no such table): topographic similarity against the view's \
         cells and against its set of visible objects, positional and bag-of-symbols disentanglement over the \
         goal-relevant object's colour and shape, message entropy (nats), distinct messages and mean length; \
@@ -842,7 +840,8 @@ pub fn csv(runs: &[Run], groups: &[Group]) -> String {
             ",eval_{n}_success_pct,eval_{n}_wrong_pickup_pct,eval_{n}_timeout_pct"
         );
     }
-    s.push_str(",any_colour_pct,any_shape_pct,s_per_1k_total,s_per_1k_learner,s_per_1k_acting,s_per_1k_supervised,s_per_1k_rg,machine,commit\n");
+    s.push_str(",any_colour_pct,any_shape_pct,s_per_1k_total,s_per_1k_learner,s_per_1k_acting,s_per_1k_supervised,s_per_1k_rg,machine,commit,\
+        lang_topsim_cells,lang_topsim_objects,lang_posdis,lang_bosdis,lang_msg_entropy,lang_distinct_messages,lang_mean_length\n");
     let f = |v: Option<f64>| v.map_or(String::new(), |x| format!("{x:.4}"));
     for g in groups {
         for r in &g.runs {
@@ -884,6 +883,19 @@ pub fn csv(runs: &[Run], groups: &[Group]) -> String {
             }
             row.push(csv_field(&r.machine));
             row.push(csv_field(&r.commit));
+            // the language of the last RG round, after the older columns
+            let l = r.language.as_ref();
+            for v in [
+                l.and_then(|l| l.topsim_cells),
+                l.and_then(|l| l.topsim_objects),
+                l.and_then(|l| l.posdis),
+                l.and_then(|l| l.bosdis),
+                l.and_then(|l| l.msg_entropy),
+                l.and_then(|l| l.distinct_messages),
+                l.and_then(|l| l.mean_length),
+            ] {
+                row.push(f(v));
+            }
             s.push_str(&row.join(","));
             s.push('\n');
         }
