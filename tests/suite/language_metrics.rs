@@ -174,3 +174,53 @@ fn ether_rounds_reach_the_summary_show_and_report() {
         "{md}"
     );
 }
+
+#[test]
+fn validation_passes_record_every_game_with_the_slot_chosen() {
+    use ether::rg::{RgConfig, Split};
+    for descriptive in [false, true] {
+        let (mut m, data, tok, mut rng) = crate::rg_game::tiny_game_with(
+            RgConfig {
+                descriptive,
+                ..RgConfig::default()
+            },
+            40,
+        );
+        let tr = m.pass(&data, &tok, Split::Train, &mut rng);
+        assert!(tr.games_log.is_empty(), "training passes keep no games");
+        let va = m.pass(&data, &tok, Split::Validation, &mut rng);
+        // 10 validation targets (slots 30..40) in batches of 4, 4, 2
+        let mut slots: Vec<usize> = va.games_log.iter().map(|r| r.slot).collect();
+        slots.sort_unstable();
+        assert_eq!(slots, (30..40).collect::<Vec<_>>());
+        let k = m.cfg.k_val;
+        for r in &va.games_log {
+            // the target's slot is a candidate only at its label's position
+            // (distractors never hold it); "no target" is position K + 1
+            if r.choice == k + 1 {
+                assert!(descriptive && r.chosen.is_none(), "{r:?}");
+            } else if r.label <= k {
+                assert_eq!(r.correct(), r.chosen == Some(r.slot), "{r:?}");
+            } else {
+                // target removed: every candidate is another slot
+                assert!(r.chosen.is_some_and(|c| c != r.slot), "{r:?}");
+            }
+            assert_eq!(r.ids, {
+                let mut ids = r.ids;
+                ether::rg::speaker::mask_after_eos(&mut ids);
+                ids
+            });
+        }
+        let correct = va.games_log.iter().filter(|r| r.correct()).count();
+        assert_eq!(correct, va.correct);
+        // the sample: the first slots, whatever the pass's order
+        let s = ether::rg::language::sample_items(&data, &va.games_log, 3);
+        assert_eq!(
+            s.iter().map(|(it, _)| it.id).collect::<Vec<_>>(),
+            [30, 31, 32]
+        );
+        assert!(s
+            .iter()
+            .all(|(it, g)| it.id == g.slot && it.view == *data.view(g.slot)));
+    }
+}
