@@ -806,8 +806,9 @@ pub fn read_dump(run: &Path, round: Option<u64>, n: usize) -> Result<(u64, Vec<D
 /// The printed sample of [`show`].
 pub fn show_text(round: u64, rows: &[DumpRow]) -> String {
     let mut s = format!(
-        "round {round}: {} games (pictures left to right in this order)\n",
-        rows.len()
+        "round {round}: {} game{} (pictures left to right in this order)\n",
+        rows.len(),
+        if rows.len() == 1 { "" } else { "s" }
     );
     for (i, r) in rows.iter().enumerate() {
         let objs = |o: &[String]| {

@@ -111,7 +111,7 @@ fn rg_rounds_log_dump_and_show_the_language() {
     assert_eq!((img.width(), img.height()), (5 * 112 + 6 * 4, 112 + 6 + 12));
     // the default round is the last; a missing one lists those there are
     let o = show(&out, &["--n", "1"], &png);
-    assert!(String::from_utf8_lossy(&o.stdout).contains("round 2: 1 games"));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("round 2: 1 game ("));
     let o = show(&out, &["--round", "7"], &png);
     let e = stderr(&o);
     assert!(
@@ -214,6 +214,8 @@ fn validation_passes_record_every_game_with_the_slot_chosen() {
         let correct = va.games_log.iter().filter(|r| r.correct()).count();
         assert_eq!(correct, va.correct);
         // the sample: the first slots, whatever the pass's order
+        // rg.language_sample = 0: nothing to analyse (record_round does nothing)
+        assert!(ether::rg::language::sample_items(&data, &va.games_log, 0).is_empty());
         let s = ether::rg::language::sample_items(&data, &va.games_log, 3);
         assert_eq!(
             s.iter().map(|(it, _)| it.id).collect::<Vec<_>>(),
