@@ -705,7 +705,9 @@ impl Hindsight {
     /// One RG update (spec §7.6): up to `rg.epochs` epochs, each a
     /// supervised call (with `rg_supervised_in_epoch`), a training pass and
     /// a validation pass, stopping at `rg.early_stop_acc`. Logs the last
-    /// epoch's passes (accuracy, losses, lengths, alignment) as one row.
+    /// epoch's passes (accuracy, losses, lengths, alignment) and the
+    /// language of its validation pass (`rg::language`: `rg_lang/*`, the
+    /// files of `rg/round-NNNN/`, NNNN = `rg_updates`) as one row.
     fn train_rg(&mut self, log: &mut Logger, step: u64) -> Result<()> {
         let t0 = Instant::now();
         // The in-epoch supervised calls count as supervised time, not RG.
@@ -742,6 +744,10 @@ impl Hindsight {
         for (k, v) in tr.rows("rg").into_iter().chain(va.rows("rg_val")) {
             log.record(&k, v);
         }
+        // The language of this round's last validation pass (issue 32).
+        let drg = self.drg.as_ref().expect("RG training needs D_RG");
+        let n = self.model.cfg.language_sample;
+        crate::rg::language::record_round(log, self.state.rg_updates, drg, &self.tok, &va, n)?;
         log.record("her/rg_updates", self.state.rg_updates as f64);
         log.record("her/rg_epochs", self.state.rg_epochs as f64);
         self.record_sup(log);
