@@ -224,7 +224,8 @@ pub struct HerConfig {
     pub keep_best: bool,
     /// Env transitions between RG updates once D_RG is full (ETHER family).
     pub rg_period: u64,
-    /// Run a supervised training call inside every RG epoch (ETHER_use_supervised_training).
+    /// Run a supervised training call inside every RG epoch
+    /// (ETHER_use_supervised_training, [C]; `paper` ETHER / ETHER+: off, [P]).
     pub rg_supervised_in_epoch: bool,
     /// D_RG capacity for training runs (0 = `rg.capacity`; smoke runs use a
     /// small one without changing `ether rg`'s).
@@ -408,6 +409,11 @@ pub fn preset_sets(agent: AgentKind, preset: Preset, n_neg: Option<usize>) -> Re
                     "rg.semantic_prior=false",
                     // the batch's other targets as distractors [O]
                     "rg.candidates=\"batch\"",
+                    // Algorithm 2: the speaker's supervised updates follow
+                    // successful episodes; an RG update plays N_RG epochs of
+                    // the game and nothing else [P] (the original code adds a
+                    // supervised call to every epoch, ETHER_use_supervised_training)
+                    "her.rg_supervised_in_epoch=false",
                 ]);
             }
             if agent == AgentKind::EtherPlus {

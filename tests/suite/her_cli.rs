@@ -173,3 +173,45 @@ fn presets_set_the_documented_differences() {
         assert!(cfg.contains(want), "{want} missing: {cfg}");
     }
 }
+
+/// `her.rg_supervised_in_epoch`: on (the original code, `repro`), every RG
+/// epoch starts with a supervised call, so an RG row's `her/sup_updates` is
+/// above the last supervised row's; off (`paper`, Algorithm 2), an RG update
+/// plays the game only and the count does not move.
+#[test]
+fn supervised_calls_inside_rg_epochs_follow_the_key() {
+    let rows = |on: bool| -> Vec<serde_json::Value> {
+        let d = tmp(&format!("in-epoch-{on}"));
+        let o = smoke_train(
+            "ether",
+            &d,
+            &["--set", &format!("her.rg_supervised_in_epoch={on}")],
+        );
+        assert!(o.status.success(), "{}", stderr(&o));
+        std::fs::read_to_string(d.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    // in-epoch supervised updates at each RG row: its count minus the last one before it
+    let in_epoch = |rows: &[serde_json::Value]| -> Vec<f64> {
+        let mut last = 0.0;
+        let mut out = Vec::new();
+        for r in rows {
+            let Some(n) = r["her/sup_updates"].as_f64() else {
+                continue;
+            };
+            if r.get("her/rg_updates").is_some() {
+                out.push(n - last);
+            }
+            last = n;
+        }
+        out
+    };
+    let on = in_epoch(&rows(true));
+    let off = in_epoch(&rows(false));
+    assert!(!on.is_empty() && on.len() == off.len(), "{on:?} {off:?}");
+    assert!(on.iter().any(|&d| d > 0.0), "on: {on:?}");
+    assert!(off.iter().all(|&d| d == 0.0), "off: {off:?}");
+}

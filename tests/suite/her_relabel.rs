@@ -343,11 +343,13 @@ fn paper_preset_keys_of_issue_29_and_repro_unchanged() {
         assert!(paper.her.relabel_timeouts);
         assert!(!paper.rg.semantic_prior);
         assert_eq!(paper.rg.candidates, Candidates::Batch);
+        assert!(!paper.her.rg_supervised_in_epoch);
         let repro = preset_cfg(agent, Preset::Repro, false, &[]);
         assert_eq!(repro.her.gate, Gate::Always);
         assert!(!repro.her.relabel_timeouts);
         assert!(repro.rg.semantic_prior);
         assert_eq!(repro.rg.candidates, Candidates::Sampled);
+        assert!(repro.her.rg_supervised_in_epoch);
         assert_eq!(
             paper.rg.cooccurrence != CoMode::Off,
             agent == AgentKind::EtherPlus
