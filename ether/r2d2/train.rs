@@ -37,8 +37,9 @@ use super::replay::{Replay, SequenceDeque, Transition};
 use super::snapshot::{read_snapshot, write_snapshot};
 use super::summary::{RunFacts, WallTimes};
 use crate::config::{paper_config, Config};
-use crate::env::vec_env::{stream_seed, VecEnv};
+use crate::env::vec_env::{stream_seed, VecEnv, VecStep};
 use crate::env::wrappers::Outcome;
+use crate::her::agent::HerBlock;
 use crate::her::{preset_sets, AgentKind, Hindsight, Preset};
 use crate::logging::Logger;
 use crate::run_folder::{
@@ -119,7 +120,8 @@ impl TrainArgs {
     }
 }
 
-/// Counters and RNG positions saved with each checkpoint.
+/// Counters, RNG positions and the loop's open accumulators: the loop
+/// keeps them here, and each checkpoint saves them as `state.json`.
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
 #[serde(default)]
 struct RunState {
@@ -134,7 +136,9 @@ struct RunState {
     /// ChaCha8 (seed, stream, word position) of the ε-greedy and replay RNGs.
     act_rng: RngState,
     replay_rng: RngState,
-    /// The open block of training episodes and the loop's accumulators.
+    /// The open block of training episodes; the transitions stored so far
+    /// (for warm-up) and the finished episodes towards the next learning
+    /// cycle; the learner's loss and gradient-norm sums since the last block.
     block: Block,
     since_cycle: usize,
     stored: usize,
@@ -227,70 +231,6 @@ fn evaluate(cfg: &Config, net: &AgentNet, params: &Params, index: u64, episodes:
         block.add(Some(e.outcome), e.length);
     }
     block
-}
-
-/// Write a checkpoint into `dir/checkpoint` (a fresh folder swapped in by
-/// [`swap_in_checkpoint`]; `state.json` goes last).
-fn save_checkpoint(
-    dir: &Path,
-    learner: &Learner,
-    state: &RunState,
-    actors: (
-        &Replay,
-        &[SequenceDeque],
-        &[Vec<Transition>],
-        &Tensor,
-        &Tensor,
-    ),
-    action_log: &[u8],
-    her: Option<&Hindsight>,
-) -> Result<()> {
-    let (replay, deques, episodes, h, c) = actors;
-    swap_in_checkpoint(dir, |ck| {
-        write_atomic(&ck.join("actions.bin"), action_log)?;
-        write_snapshot(
-            &ck.join("snapshot.bin"),
-            replay,
-            deques,
-            episodes,
-            h.data(),
-            c.data(),
-        )?;
-        let meta = BTreeMap::from([("observations".to_string(), state.observations.to_string())]);
-        nn::checkpoint::save(
-            &ck.join("online.safetensors"),
-            &learner.online,
-            Some(&learner.adam),
-            &meta,
-        )?;
-        nn::checkpoint::save(&ck.join("target.safetensors"), &learner.target, None, &meta)?;
-        if let Some(h) = her {
-            h.save(ck)?;
-        }
-        write_atomic(
-            &ck.join("state.json"),
-            serde_json::to_string_pretty(state)?.as_bytes(),
-        )
-    })
-}
-
-fn load_checkpoint(dir: &Path, learner: &mut Learner) -> Result<RunState> {
-    let ck = checkpoint_dir(dir);
-    let sp = ck.join("state.json");
-    let text = std::fs::read_to_string(&sp)
-        .with_context(|| format!("--resume: cannot read {}", sp.display()))?;
-    let state: RunState = serde_json::from_str(&text)
-        .with_context(|| format!("--resume: {} is corrupt", sp.display()))?;
-    nn::checkpoint::load(
-        &ck.join("online.safetensors"),
-        &mut learner.online,
-        Some(&mut learner.adam),
-    )
-    .context("--resume: cannot load the online parameters")?;
-    nn::checkpoint::load(&ck.join("target.safetensors"), &mut learner.target, None)
-        .context("--resume: cannot load the target parameters")?;
-    learner.updates = state.updates;
-    Ok(state)
 }
 
 /// Why a resume with this binary may not continue the run bit for bit: the
@@ -430,442 +370,675 @@ pub fn train(
     overrides: &[String],
 ) -> Result<()> {
     crate::signals::install();
-    let r = &cfg.r2d2;
-    let n = cfg.env.num_actors;
-    let pcfg = paper_config(cfg);
-    let in_channels = 3 * pcfg.frame_stack;
-
-    // Setup: params, target ← params, RNG streams per component.
-    let mut init_rng = ChaCha8Rng::seed_from_u64(stream_seed(cfg.seed, "init", 0));
-    let mut params = Params::new();
-    let net = AgentNet::new(
-        &cfg.net,
-        in_channels,
-        cfg.env.obs_size,
-        &mut params,
-        "r2d2",
-        &mut init_rng,
-    );
-    let mut learner = Learner::new(net, params, r);
-    let mut her = Hindsight::new(cfg, &learner.online, in_channels, n);
-    let mut state = RunState {
-        next_eval_obs: cfg.log.eval_every_obs,
-        next_checkpoint_obs: cfg.log.checkpoint_every_obs,
-        act_rng: rng_state(&ChaCha8Rng::seed_from_u64(stream_seed(cfg.seed, "act", 0))),
-        replay_rng: rng_state(&ChaCha8Rng::seed_from_u64(stream_seed(
-            cfg.seed, "replay", 0,
-        ))),
-        overrides: overrides.to_vec(),
-        ..RunState::default()
-    };
+    // Setup: params, target ← params, RNG streams per component; or all of
+    // it from the checkpoint.
+    let mut run = ActorLoop::new(cfg, overrides);
     if resume {
-        state = load_checkpoint(dir, &mut learner)?;
-        if state.observations >= cfg.budget_obs {
-            bail!(
-                "--resume: the run in {} already used its budget of {} observations",
-                dir.display(),
-                cfg.budget_obs
-            );
-        }
-    }
-    let mut act_rng = rng_from(&state.act_rng);
-    let mut replay_rng = rng_from(&state.replay_rng);
-    let mut env = VecEnv::new(pcfg, n, cfg.seed);
-    // Every env step's actions, so a resume can rebuild the envs' states by
-    // re-stepping them (they are deterministic given seed and actions).
-    let mut action_log: Vec<u8> = Vec::new();
-    let period = r.unroll - r.overlap;
-    let mut replay = Replay::new(
-        (r.replay_capacity_obs / period).max(1),
-        r.is_exponent,
-        r.is_weights,
-    );
-    let mut deques: Vec<SequenceDeque> = (0..n)
-        .map(|_| SequenceDeque::new(r.unroll, r.overlap))
-        .collect();
-    let mut episodes: Vec<Vec<Transition>> = vec![Vec::new(); n];
-    let hsz = cfg.net.lstm_hidden;
-    let (mut h, mut c) = (Tensor::zeros(&[n, hsz]), Tensor::zeros(&[n, hsz]));
-    let mut tape = Tape::no_grad();
-    let mut cache = GoalCache {
-        map: HashMap::new(),
-        tape: Tape::no_grad(),
-    };
-    let ol = env.obs_len();
-    // Shared with the acting tape, which is cleared before the next write.
-    let mut obs = Arc::new(Tensor::zeros(&learner.net.obs_shape(n)));
-    let mut final_obs = vec![0.0f32; ol];
-    let (mut goals, mut pa, mut pr) = (vec![0u32; n * GOAL_LEN], vec![0u8; n], vec![0.0f32; n]);
-    let mut block = Block::default();
-    let (mut since_cycle, mut stored) = (0usize, 0usize);
-    let (mut loss_sum, mut gn_sum, mut n_upd) = (0.0f64, 0.0f64, 0usize);
-    if resume {
-        let ck = checkpoint_dir(dir);
-        let ap = ck.join("actions.bin");
-        action_log = std::fs::read(&ap)
-            .with_context(|| format!("--resume: cannot read {}", ap.display()))?;
-        if action_log.len() as u64 != state.action_steps * n as u64
-            || action_log.iter().any(|&a| a as usize >= N_ACTIONS)
-        {
-            bail!(
-                "--resume: {} does not match state.json (incomplete or corrupt checkpoint)",
-                ap.display()
-            );
-        }
-        for step in action_log.chunks_exact(n) {
-            let a: Vec<usize> = step.iter().map(|&a| a as usize).collect();
-            env.step(&a);
-        }
-        let snap = read_snapshot(&ck.join("snapshot.bin")).context("--resume")?;
-        if snap.deques.len() != n
-            || snap.episodes.len() != n
-            || snap.replay_slots.len() != replay.capacity()
-            || snap.h.len() != n * hsz
-            || snap.c.len() != n * hsz
-        {
-            bail!("--resume: the snapshot does not match the config's sizes");
-        }
-        replay.restore(
-            snap.replay_slots,
-            &snap.priorities,
-            snap.replay_next,
-            snap.max_priority,
-        );
-        for (d, (buf, since, once)) in deques.iter_mut().zip(snap.deques) {
-            d.restore(buf, since, once);
-        }
-        episodes = snap.episodes;
-        h = Tensor::from_vec(&[n, hsz], snap.h);
-        c = Tensor::from_vec(&[n, hsz], snap.c);
-        if let Some(hs) = &mut her {
-            hs.load(&ck)?;
-        }
-        block = state.block.clone();
-        (since_cycle, stored) = (state.since_cycle, state.stored);
-        (loss_sum, gn_sum, n_upd) = (state.loss_sum, state.gn_sum, state.n_upd);
-        // Drop the rows written after the checkpoint (a killed run's tail).
-        cut_back(&dir.join("metrics.jsonl"), state.metrics_bytes)?;
+        run.restore(dir)?;
     }
     let mut log = Logger::open(dir, cfg.log.tensorboard)?;
-    let mut update_secs = 0.0f64;
-    // Per-phase update times summed since the last block (timing.jsonl only).
-    let (mut phase_sum, mut phase_n) = ([0.0f64; 9], 0usize);
-    let start = Instant::now();
-    let start_obs = state.observations;
-    let mut last_success = f64::NAN;
-    let mut shown = Progress::new(quiet, cfg.budget_obs, state.observations);
+    let mut shown = Progress::new(quiet, cfg.budget_obs, run.state.observations);
     if !quiet {
-        shown.say(&preamble(cfg, dir, resume, state.observations));
+        shown.say(&preamble(cfg, dir, resume, run.state.observations));
     }
-    // Wall time up to the last checkpoint (earlier processes included), and
-    // this process's learner seconds since that checkpoint.
-    if resume && state.wall.total == 0.0 && state.observations > 0 {
-        // A checkpoint of a binary that kept no wall times: time from here.
-        state.wall.from_obs = state.observations;
-    }
-    let wall_base = state.wall.clone();
-    let mut learner_secs = 0.0f64;
-    let mut last_checkpoint = Instant::now();
+    let mut clock = Clock::start(&mut run.state, resume);
     let mut stopped_by = None;
 
-    while state.observations < cfg.budget_obs {
-        // Q ← online net (BN train mode) on the current observations.
-        env.write_obs(Arc::make_mut(&mut obs).data_mut());
-        env.write_goals(&mut goals);
-        env.write_prev_actions(&mut pa);
-        env.write_prev_rewards(&mut pr);
-        let g: Vec<[u8; GOAL_LEN]> = goals.chunks_exact(GOAL_LEN).map(goal_u8).collect();
-        let e = cache.rows(&learner.net, &learner.online, &g);
-        let pa_us: Vec<usize> = pa.iter().map(|&a| a as usize).collect();
-        let (q, h2, c2) = learner.net.act(
-            &mut tape,
-            &learner.online,
-            &obs,
-            &e,
-            &pa_us,
-            &pr,
-            (&h, &c),
-            Mode::Train,
-        );
-        AgentNet::fold_bn(&mut learner.online, &tape);
-        tape.clear();
-
-        // a_i ← ε_i-greedy(Q_i).
-        let actions: Vec<usize> = q
-            .data()
-            .chunks_exact(N_ACTIONS)
-            .enumerate()
-            .map(|(i, qi)| {
-                let eps = epsilon(i, n, state.observations, r.epsilon_decay_steps);
-                if act_rng.random::<f64>() < eps {
-                    act_rng.random_range(0..N_ACTIONS)
-                } else {
-                    argmax(qi)
-                }
-            })
-            .collect();
-        let st = env.step(&actions).clone();
-        action_log.extend(actions.iter().map(|&a| a as u8));
-        state.action_steps += 1;
-        state.observations += n as u64;
-        let mut full_blocks = Vec::new();
-        for i in 0..n {
-            // Append the transition (with the state used and the extra inputs);
-            // `reward` holds the env reward until the episode is rewritten.
-            episodes[i].push(Transition {
-                obs: obs.data()[i * ol..(i + 1) * ol]
-                    .iter()
-                    .map(|&v| (v * 255.0).round() as u8)
-                    .collect(),
-                goal: g[i],
-                prev_action: pa[i],
-                prev_reward: pr[i],
-                action: actions[i] as u8,
-                reward: st.reward[i] as f32,
-                done: st.done[i],
-                state_h: h.data()[i * hsz..(i + 1) * hsz].to_vec(),
-                state_c: c.data()[i * hsz..(i + 1) * hsz].to_vec(),
-            });
-            if let Some(hs) = &mut her {
-                let view = if st.done[i] {
-                    env.final_symbolic(i)
-                } else {
-                    env.env(i).symbolic().as_slice()
-                };
-                hs.record_step(i, view, st.picked[i]);
-            }
-            if st.done[i] {
-                // END_OF_EPISODE(i): success, feedbacks, hooks, push to the deque.
-                let mut ep = std::mem::take(&mut episodes[i]);
-                let success: Vec<bool> = ep.iter().map(|t| t.reward > 0.0).collect();
-                let fb = feedbacks(&success, &cfg.feedback, cfg.env.max_steps);
-                for (t, f) in ep.iter_mut().zip(fb) {
-                    t.reward = f;
-                }
-                // Hooks: D_RG, D_sup, relabelled copies (pushed after the original).
-                let copies = match &mut her {
-                    Some(hs) => {
-                        env.write_final_obs(i, &mut final_obs);
-                        let ok = success.last().copied().unwrap_or(false);
-                        hs.end_of_episode(i, &ep, &final_obs, ok, st.outcome[i], &learner.online)
-                    }
-                    None => Vec::new(),
-                };
-                for t in ep.into_iter().chain(copies.into_iter().flatten()) {
-                    stored += 1;
-                    if let Some(seq) = deques[i].push(t) {
-                        replay.push(seq);
-                    }
-                }
-                block.add(st.outcome[i], st.episode_len[i]);
-                if block.n == cfg.log.block_episodes {
-                    // Exactly `block_episodes` per block, in actor order.
-                    let her_block = her.as_mut().map(|hs| hs.take_block());
-                    full_blocks.push((std::mem::take(&mut block), her_block));
-                }
-                state.episodes += 1;
-                since_cycle += 1;
-            }
+    while run.state.observations < cfg.budget_obs {
+        let step = run.act();
+        run.record(&step);
+        let blocks = run.end_episodes(&step);
+        run.after_transition(&mut log, &shown)?;
+        run.carry_state(step);
+        if run.cycle_due() {
+            run.learn(&mut clock);
         }
-        // AFTER_TRANSITION: the hindsight agents' supervised / RG schedules
-        // (once per loop iteration, on the env transition count).
-        if let Some(hs) = &mut her {
-            let before = state.observations - n as u64;
-            let long = match hs.due(before, state.observations) {
-                (_, true) => Some("referential-game round (minutes at paper sizes)"),
-                (true, false) => Some("supervised instruction-generator training"),
-                _ => None,
-            };
-            shown.phase(long);
-            hs.after_step(before, state.observations, &mut learner.online, &mut log)?;
+        let block_done = !blocks.is_empty();
+        for (block, her_block) in blocks {
+            run.log_block(&mut log, &mut clock, &block, her_block.as_ref())?;
         }
-        h = h2;
-        c = c2;
-        for i in 0..n {
-            if st.done[i] {
-                zero_row(&mut h, i);
-                zero_row(&mut c, i);
-            }
-        }
-
-        // Learning cycle.
-        // Episodes past the cycle's 16 that ended on the same step count
-        // towards the next cycle (one cycle per loop iteration).
-        if since_cycle >= r.episodes_per_cycle {
-            since_cycle -= r.episodes_per_cycle;
-            let warm = state.observations as usize > r.min_replay_obs && stored > r.min_replay_obs;
-            if warm && !replay.is_empty() {
-                let t0 = Instant::now();
-                for _ in 0..r.updates_per_cycle {
-                    let batch = learner.sample(&replay, &mut replay_rng);
-                    let s = learner.update(&mut replay, &batch);
-                    loss_sum += s.loss;
-                    gn_sum += s.grad_norm;
-                    n_upd += 1;
-                    for (acc, (_, ms)) in phase_sum.iter_mut().zip(learner.phases.named()) {
-                        *acc += ms;
-                    }
-                    phase_n += 1;
-                }
-                cache.map.clear();
-                let dt = t0.elapsed().as_secs_f64();
-                update_secs += dt;
-                learner_secs += dt;
-            }
-        }
-
-        // A block of finished episodes: the paper's metric and the rest.
-        let mut block_done = false;
-        for (block, her_block) in full_blocks {
-            block_done = true;
-            block.record(&mut log, "train");
-            if let (Some(hs), Some(hb)) = (&her, &her_block) {
-                hs.record_block(hb, &mut log);
-            }
-            if n_upd > 0 {
-                log.record("train/td_loss", loss_sum / n_upd as f64);
-                log.record("train/grad_norm", gn_sum / n_upd as f64);
-                log.record("time/update_seconds", update_secs / n_upd as f64);
-            }
-            if phase_n > 0 {
-                for (acc, (name, _)) in phase_sum.iter().zip(learner.phases.named()) {
-                    log.record(&format!("time/update_{name}_ms"), acc / phase_n as f64);
-                }
-                (phase_sum, phase_n) = ([0.0; 9], 0);
-            }
-            log.record(
-                "train/epsilon_min",
-                epsilon(n - 1, n, state.observations, r.epsilon_decay_steps),
-            );
-            log.record(
-                "train/epsilon_max",
-                epsilon(0, n, state.observations, r.epsilon_decay_steps),
-            );
-            log.record("train/updates", learner.updates as f64);
-            log.record("train/episodes", state.episodes as f64);
-            let secs = start.elapsed().as_secs_f64().max(1e-9);
-            log.record("time/sps", (state.observations - start_obs) as f64 / secs);
-            if let Some(mib) = crate::alloc::resident_mib() {
-                log.record("time/rss_mib", mib);
-            }
-            log.dump(state.observations)?;
-            // Flushed per block so a killed run keeps its curve.
-            log.flush()?;
-            last_success = block.success as f64 / block.n as f64;
-            loss_sum = 0.0;
-            gn_sum = 0.0;
-            n_upd = 0;
-            update_secs = 0.0;
-        }
-
         shown.update(
-            state.observations,
-            learner.updates,
-            last_success,
+            run.state.observations,
+            run.learner.updates,
+            run.last_success,
             block_done,
         );
-        let end = state.observations >= cfg.budget_obs;
-        if (cfg.log.eval_every_obs > 0 && state.observations >= state.next_eval_obs) || end {
-            let b = evaluate(
-                cfg,
-                &learner.net,
-                &learner.online,
-                state.evals,
-                cfg.log.eval_episodes,
-            );
-            state.evals += 1;
-            state.next_eval_obs += cfg.log.eval_every_obs.max(1);
-            b.record(&mut log, "eval");
-            log.dump(state.observations)?;
-            log.flush()?;
+        let end = run.state.observations >= cfg.budget_obs;
+        if end || run.eval_due() {
+            run.evaluate(&mut log)?;
         }
-        let why = if end {
-            Some(CheckpointWhy::End)
-        } else if cfg.log.checkpoint_every_obs > 0
-            && state.observations >= state.next_checkpoint_obs
-        {
-            Some(CheckpointWhy::Observations)
-        } else if let Some(sig) = crate::signals::stop_requested() {
-            Some(CheckpointWhy::Signal(sig))
-        } else if cfg.log.checkpoint_every_min > 0.0
-            && last_checkpoint.elapsed().as_secs_f64() >= cfg.log.checkpoint_every_min * 60.0
-        {
-            Some(CheckpointWhy::Minutes)
-        } else {
-            None
-        };
-        if let Some(why) = why {
-            // Only the observation schedule moves its own mark: a checkpoint
-            // by the clock or a signal changes nothing the run computes.
-            while cfg.log.checkpoint_every_obs > 0
-                && state.observations >= state.next_checkpoint_obs
-            {
-                state.next_checkpoint_obs += cfg.log.checkpoint_every_obs;
-            }
-            state.updates = learner.updates;
-            state.checkpoints += 1;
-            state.act_rng = rng_state(&act_rng);
-            state.replay_rng = rng_state(&replay_rng);
-            log.flush()?;
-            state.block = block.clone();
-            (state.since_cycle, state.stored) = (since_cycle, stored);
-            (state.loss_sum, state.gn_sum, state.n_upd) = (loss_sum, gn_sum, n_upd);
-            state.metrics_bytes = std::fs::metadata(dir.join("metrics.jsonl"))
-                .map(|m| m.len())
-                .unwrap_or(0);
-            let (sup, rg) = her
-                .as_ref()
-                .map_or((0.0, 0.0), |hs| (hs.sup_seconds, hs.rg_seconds));
-            state.wall = WallTimes {
-                total: wall_base.total + start.elapsed().as_secs_f64(),
-                learner: wall_base.learner + learner_secs,
-                supervised: wall_base.supervised + sup,
-                rg: wall_base.rg + rg,
-                from_obs: wall_base.from_obs,
-            };
-            // The curve so far, so that a long run's folder shows it before
-            // the end (and after a kill, from its last checkpoint).
-            write_plot(dir, cfg.agent)?;
-            save_checkpoint(
-                dir,
-                &learner,
-                &state,
-                (&replay, &deques, &episodes, &h, &c),
-                &action_log,
-                her.as_ref(),
-            )?;
-            super::summary::write(dir, &run_facts(cfg, &state))?;
-            last_checkpoint = Instant::now();
+        if let Some(why) = run.checkpoint_due(end, &clock) {
+            run.checkpoint(dir, &mut log, &mut clock)?;
             if let CheckpointWhy::Signal(sig) = why {
                 stopped_by = Some(sig);
                 break;
             }
         }
     }
+
     log.flush()?;
     write_plot(dir, cfg.agent)?;
     shown.finish();
-    if let Some(sig) = stopped_by {
-        // One line, also with --quiet: where the run stopped and how to go on.
-        eprintln!(
-            "{sig}: stopped at {} of {} observations with a checkpoint; continue with: {}",
-            state.observations,
-            cfg.budget_obs,
-            resume_command(dir)
-        );
-    } else if !quiet {
-        let greedy = last_eval_success(dir).map_or_else(String::new, |(s, at)| {
-            format!("final greedy success {s:.3} (at {at} observations); ")
-        });
-        eprintln!(
-            "done: {} observations, {} updates in {}; {greedy}run folder {}",
-            state.observations,
-            learner.updates,
-            super::progress::human(state.wall.total),
-            dir.display()
-        );
-    }
+    run.say_done(dir, quiet, stopped_by);
     Ok(())
+}
+
+/// Everything one run's actor loop holds (spec §7.1), with one method per
+/// step of the loop; [`train`] calls them in order.
+struct ActorLoop<'a> {
+    cfg: &'a Config,
+    /// Number of actors (envs stepped together).
+    n: usize,
+    /// Online and target nets, Adam, and the update.
+    learner: Learner,
+    /// The hindsight agents' hooks (`None` for R2D2).
+    her: Option<Hindsight>,
+    /// Counters, RNG positions and the open block: what `state.json` saves.
+    state: RunState,
+    /// ε-greedy draws, and replay sampling.
+    act_rng: ChaCha8Rng,
+    replay_rng: ChaCha8Rng,
+    env: VecEnv,
+    /// Every env step's actions (one byte per actor), so a resume can
+    /// rebuild the envs by re-stepping them (they are deterministic given
+    /// the seed and the actions).
+    action_log: Vec<u8>,
+    /// Per actor, the running episode, and the deque that cuts finished
+    /// episodes into replay sequences.
+    episodes: Vec<Vec<Transition>>,
+    deques: Vec<SequenceDeque>,
+    replay: Replay,
+    /// LSTM state `[n, lstm_hidden]` the actors act from.
+    h: Tensor,
+    c: Tensor,
+    /// The current step's inputs, rewritten by the envs each step. `obs` is
+    /// shared with the acting tape, which is cleared before the next write.
+    obs: Arc<Tensor>,
+    goal_ids: Vec<u32>,
+    prev_actions: Vec<u8>,
+    prev_rewards: Vec<f32>,
+    /// Scratch for an ended episode's last observation (hindsight hooks).
+    final_obs: Vec<f32>,
+    act_tape: Tape,
+    /// Goal encodings by goal, emptied after each learning cycle.
+    goal_cache: GoalCache,
+    /// Success ratio of the last logged block (for the progress line).
+    last_success: f64,
+}
+
+/// One env step of all actors: the goals the net saw, the actions taken,
+/// what the envs returned, and the net's new recurrent state.
+struct Step {
+    goals: Vec<[u8; GOAL_LEN]>,
+    actions: Vec<usize>,
+    env: VecStep,
+    h: Tensor,
+    c: Tensor,
+}
+
+/// This process's wall clocks (timing.jsonl, the progress line and
+/// summary.json; nothing the run computes depends on them).
+struct Clock {
+    start: Instant,
+    start_obs: u64,
+    /// Wall time up to the last checkpoint, earlier processes included.
+    base: WallTimes,
+    /// Learner seconds of this process.
+    learner_secs: f64,
+    /// Learner seconds, and per-phase update milliseconds with their count,
+    /// since the last logged block.
+    block_update_secs: f64,
+    phase_sum: [f64; 9],
+    phase_n: usize,
+    last_checkpoint: Instant,
+}
+
+impl Clock {
+    fn start(state: &mut RunState, resume: bool) -> Self {
+        if resume && state.wall.total == 0.0 && state.observations > 0 {
+            // A checkpoint of a binary that kept no wall times: time from here.
+            state.wall.from_obs = state.observations;
+        }
+        Self {
+            start: Instant::now(),
+            start_obs: state.observations,
+            base: state.wall.clone(),
+            learner_secs: 0.0,
+            block_update_secs: 0.0,
+            phase_sum: [0.0; 9],
+            phase_n: 0,
+            last_checkpoint: Instant::now(),
+        }
+    }
+}
+
+impl<'a> ActorLoop<'a> {
+    /// A fresh run of `cfg`: initial parameters, RNG streams, envs, empty
+    /// replay. `overrides` go into summary.json.
+    fn new(cfg: &'a Config, overrides: &[String]) -> Self {
+        let r = &cfg.r2d2;
+        let n = cfg.env.num_actors;
+        let pcfg = paper_config(cfg);
+        let in_channels = 3 * pcfg.frame_stack;
+        let mut init_rng = ChaCha8Rng::seed_from_u64(stream_seed(cfg.seed, "init", 0));
+        let mut params = Params::new();
+        let net = AgentNet::new(
+            &cfg.net,
+            in_channels,
+            cfg.env.obs_size,
+            &mut params,
+            "r2d2",
+            &mut init_rng,
+        );
+        let learner = Learner::new(net, params, r);
+        let her = Hindsight::new(cfg, &learner.online, in_channels, n);
+        let state = RunState {
+            next_eval_obs: cfg.log.eval_every_obs,
+            next_checkpoint_obs: cfg.log.checkpoint_every_obs,
+            act_rng: rng_state(&ChaCha8Rng::seed_from_u64(stream_seed(cfg.seed, "act", 0))),
+            replay_rng: rng_state(&ChaCha8Rng::seed_from_u64(stream_seed(
+                cfg.seed, "replay", 0,
+            ))),
+            overrides: overrides.to_vec(),
+            ..RunState::default()
+        };
+        let env = VecEnv::new(pcfg, n, cfg.seed);
+        let hsz = cfg.net.lstm_hidden;
+        let obs = Arc::new(Tensor::zeros(&learner.net.obs_shape(n)));
+        Self {
+            cfg,
+            n,
+            her,
+            act_rng: rng_from(&state.act_rng),
+            replay_rng: rng_from(&state.replay_rng),
+            state,
+            action_log: Vec::new(),
+            episodes: vec![Vec::new(); n],
+            deques: (0..n)
+                .map(|_| SequenceDeque::new(r.unroll, r.overlap))
+                .collect(),
+            replay: Replay::new(
+                (r.replay_capacity_obs / (r.unroll - r.overlap)).max(1),
+                r.is_exponent,
+                r.is_weights,
+            ),
+            h: Tensor::zeros(&[n, hsz]),
+            c: Tensor::zeros(&[n, hsz]),
+            obs,
+            goal_ids: vec![0u32; n * GOAL_LEN],
+            prev_actions: vec![0u8; n],
+            prev_rewards: vec![0.0f32; n],
+            final_obs: vec![0.0f32; env.obs_len()],
+            env,
+            act_tape: Tape::no_grad(),
+            goal_cache: GoalCache {
+                map: HashMap::new(),
+                tape: Tape::no_grad(),
+            },
+            learner,
+            last_success: f64::NAN,
+        }
+    }
+
+    /// Continue from `dir`'s checkpoint: parameters, Adam, counters and RNG
+    /// positions, the envs (re-stepped through `actions.bin`), replay,
+    /// deques, running episodes and recurrent states, the hindsight state;
+    /// then cut `metrics.jsonl` back to the checkpoint.
+    fn restore(&mut self, dir: &Path) -> Result<()> {
+        let ck = checkpoint_dir(dir);
+        let sp = ck.join("state.json");
+        let text = std::fs::read_to_string(&sp)
+            .with_context(|| format!("--resume: cannot read {}", sp.display()))?;
+        self.state = serde_json::from_str(&text)
+            .with_context(|| format!("--resume: {} is corrupt", sp.display()))?;
+        let learner = &mut self.learner;
+        nn::checkpoint::load(
+            &ck.join("online.safetensors"),
+            &mut learner.online,
+            Some(&mut learner.adam),
+        )
+        .context("--resume: cannot load the online parameters")?;
+        nn::checkpoint::load(&ck.join("target.safetensors"), &mut learner.target, None)
+            .context("--resume: cannot load the target parameters")?;
+        learner.updates = self.state.updates;
+        if self.state.observations >= self.cfg.budget_obs {
+            bail!(
+                "--resume: the run in {} already used its budget of {} observations",
+                dir.display(),
+                self.cfg.budget_obs
+            );
+        }
+        self.act_rng = rng_from(&self.state.act_rng);
+        self.replay_rng = rng_from(&self.state.replay_rng);
+
+        let n = self.n;
+        let ap = ck.join("actions.bin");
+        self.action_log = std::fs::read(&ap)
+            .with_context(|| format!("--resume: cannot read {}", ap.display()))?;
+        if self.action_log.len() as u64 != self.state.action_steps * n as u64
+            || self.action_log.iter().any(|&a| a as usize >= N_ACTIONS)
+        {
+            bail!(
+                "--resume: {} does not match state.json (incomplete or corrupt checkpoint)",
+                ap.display()
+            );
+        }
+        for step in self.action_log.chunks_exact(n) {
+            let a: Vec<usize> = step.iter().map(|&a| a as usize).collect();
+            self.env.step(&a);
+        }
+
+        let hsz = self.cfg.net.lstm_hidden;
+        let snap = read_snapshot(&ck.join("snapshot.bin")).context("--resume")?;
+        if snap.deques.len() != n
+            || snap.episodes.len() != n
+            || snap.replay_slots.len() != self.replay.capacity()
+            || snap.h.len() != n * hsz
+            || snap.c.len() != n * hsz
+        {
+            bail!("--resume: the snapshot does not match the config's sizes");
+        }
+        self.replay.restore(
+            snap.replay_slots,
+            &snap.priorities,
+            snap.replay_next,
+            snap.max_priority,
+        );
+        for (d, (buf, since, once)) in self.deques.iter_mut().zip(snap.deques) {
+            d.restore(buf, since, once);
+        }
+        self.episodes = snap.episodes;
+        self.h = Tensor::from_vec(&[n, hsz], snap.h);
+        self.c = Tensor::from_vec(&[n, hsz], snap.c);
+        if let Some(her) = &mut self.her {
+            her.load(&ck)?;
+        }
+        // Drop the rows written after the checkpoint (a killed run's tail).
+        cut_back(&dir.join("metrics.jsonl"), self.state.metrics_bytes)
+    }
+
+    /// Q ← online net (BN train mode) on the current observations;
+    /// a_i ← ε_i-greedy(Q_i); step the envs.
+    fn act(&mut self) -> Step {
+        let n = self.n;
+        self.env.write_obs(Arc::make_mut(&mut self.obs).data_mut());
+        self.env.write_goals(&mut self.goal_ids);
+        self.env.write_prev_actions(&mut self.prev_actions);
+        self.env.write_prev_rewards(&mut self.prev_rewards);
+        let goals: Vec<[u8; GOAL_LEN]> =
+            self.goal_ids.chunks_exact(GOAL_LEN).map(goal_u8).collect();
+        let learner = &mut self.learner;
+        let goal_enc = self.goal_cache.rows(&learner.net, &learner.online, &goals);
+        let prev_actions: Vec<usize> = self.prev_actions.iter().map(|&a| a as usize).collect();
+        let (q, h, c) = learner.net.act(
+            &mut self.act_tape,
+            &learner.online,
+            &self.obs,
+            &goal_enc,
+            &prev_actions,
+            &self.prev_rewards,
+            (&self.h, &self.c),
+            Mode::Train,
+        );
+        AgentNet::fold_bn(&mut learner.online, &self.act_tape);
+        self.act_tape.clear();
+
+        let decay = self.cfg.r2d2.epsilon_decay_steps;
+        let actions: Vec<usize> = q
+            .data()
+            .chunks_exact(N_ACTIONS)
+            .enumerate()
+            .map(|(i, qi)| {
+                let eps = epsilon(i, n, self.state.observations, decay);
+                if self.act_rng.random::<f64>() < eps {
+                    self.act_rng.random_range(0..N_ACTIONS)
+                } else {
+                    argmax(qi)
+                }
+            })
+            .collect();
+        let env = self.env.step(&actions).clone();
+        self.action_log.extend(actions.iter().map(|&a| a as u8));
+        self.state.action_steps += 1;
+        self.state.observations += n as u64;
+        Step {
+            goals,
+            actions,
+            env,
+            h,
+            c,
+        }
+    }
+
+    /// Append each actor's transition (with the recurrent state it acted
+    /// from and the extra inputs) to its running episode; `reward` holds the
+    /// env reward until the episode's end rewrites it. The hindsight agents
+    /// also record the successor's symbolic view and the picked object.
+    fn record(&mut self, step: &Step) {
+        let ol = self.final_obs.len();
+        let hsz = self.cfg.net.lstm_hidden;
+        for i in 0..self.n {
+            self.episodes[i].push(Transition {
+                obs: self.obs.data()[i * ol..(i + 1) * ol]
+                    .iter()
+                    .map(|&v| (v * 255.0).round() as u8)
+                    .collect(),
+                goal: step.goals[i],
+                prev_action: self.prev_actions[i],
+                prev_reward: self.prev_rewards[i],
+                action: step.actions[i] as u8,
+                reward: step.env.reward[i] as f32,
+                done: step.env.done[i],
+                state_h: self.h.data()[i * hsz..(i + 1) * hsz].to_vec(),
+                state_c: self.c.data()[i * hsz..(i + 1) * hsz].to_vec(),
+            });
+            if let Some(her) = &mut self.her {
+                let view = if step.env.done[i] {
+                    self.env.final_symbolic(i)
+                } else {
+                    self.env.env(i).symbolic().as_slice()
+                };
+                her.record_step(i, view, step.env.picked[i]);
+            }
+        }
+    }
+
+    /// END_OF_EPISODE for each actor whose episode ended on this step:
+    /// rewrite the rewards into feedbacks (§3.2), let the hindsight hooks
+    /// fill D_RG / D_sup and build relabelled copies, push the episode and
+    /// then its copies into the actor's deque (full sequences go to replay),
+    /// and count it into the open block. Returns the blocks it filled (each
+    /// exactly `block_episodes` episodes, in actor order).
+    fn end_episodes(&mut self, step: &Step) -> Vec<(Block, Option<HerBlock>)> {
+        let cfg = self.cfg;
+        let mut full = Vec::new();
+        for i in (0..self.n).filter(|&i| step.env.done[i]) {
+            let mut ep = std::mem::take(&mut self.episodes[i]);
+            let success: Vec<bool> = ep.iter().map(|t| t.reward > 0.0).collect();
+            let fb = feedbacks(&success, &cfg.feedback, cfg.env.max_steps);
+            for (t, f) in ep.iter_mut().zip(fb) {
+                t.reward = f;
+            }
+            let copies = match &mut self.her {
+                Some(her) => {
+                    self.env.write_final_obs(i, &mut self.final_obs);
+                    let ok = success.last().copied().unwrap_or(false);
+                    let outcome = step.env.outcome[i];
+                    her.end_of_episode(i, &ep, &self.final_obs, ok, outcome, &self.learner.online)
+                }
+                None => Vec::new(),
+            };
+            for t in ep.into_iter().chain(copies.into_iter().flatten()) {
+                self.state.stored += 1;
+                if let Some(seq) = self.deques[i].push(t) {
+                    self.replay.push(seq);
+                }
+            }
+            self.state
+                .block
+                .add(step.env.outcome[i], step.env.episode_len[i]);
+            if self.state.block.n == cfg.log.block_episodes {
+                let her_block = self.her.as_mut().map(|her| her.take_block());
+                full.push((std::mem::take(&mut self.state.block), her_block));
+            }
+            self.state.episodes += 1;
+            self.state.since_cycle += 1;
+        }
+        full
+    }
+
+    /// AFTER_TRANSITION: the hindsight agents' supervised / RG schedules
+    /// (once per loop iteration, on the env transition count).
+    fn after_transition(&mut self, log: &mut Logger, shown: &Progress) -> Result<()> {
+        let Some(her) = &mut self.her else {
+            return Ok(());
+        };
+        let after = self.state.observations;
+        let before = after - self.n as u64;
+        let long = match her.due(before, after) {
+            (_, true) => Some("referential-game round (minutes at paper sizes)"),
+            (true, false) => Some("supervised instruction-generator training"),
+            _ => None,
+        };
+        shown.phase(long);
+        her.after_step(before, after, &mut self.learner.online, log)
+    }
+
+    /// The actors go on from the net's new recurrent state, zeroed where an
+    /// episode ended.
+    fn carry_state(&mut self, step: Step) {
+        self.h = step.h;
+        self.c = step.c;
+        for i in 0..self.n {
+            if step.env.done[i] {
+                zero_row(&mut self.h, i);
+                zero_row(&mut self.c, i);
+            }
+        }
+    }
+
+    /// Whether a learning cycle runs now: every `episodes_per_cycle`
+    /// finished episodes (this takes them; episodes past the cycle's that
+    /// ended on the same step count towards the next one, so at most one
+    /// cycle per loop iteration), once warm-up is met.
+    fn cycle_due(&mut self) -> bool {
+        let r = &self.cfg.r2d2;
+        if self.state.since_cycle < r.episodes_per_cycle {
+            return false;
+        }
+        self.state.since_cycle -= r.episodes_per_cycle;
+        let warm = self.state.observations as usize > r.min_replay_obs
+            && self.state.stored > r.min_replay_obs;
+        warm && !self.replay.is_empty()
+    }
+
+    /// `updates_per_cycle` learner updates on prioritised replay batches.
+    fn learn(&mut self, clock: &mut Clock) {
+        let t0 = Instant::now();
+        for _ in 0..self.cfg.r2d2.updates_per_cycle {
+            let batch = self.learner.sample(&self.replay, &mut self.replay_rng);
+            let s = self.learner.update(&mut self.replay, &batch);
+            self.state.loss_sum += s.loss;
+            self.state.gn_sum += s.grad_norm;
+            self.state.n_upd += 1;
+            for (acc, (_, ms)) in clock.phase_sum.iter_mut().zip(self.learner.phases.named()) {
+                *acc += ms;
+            }
+            clock.phase_n += 1;
+        }
+        // The goal encoder changed.
+        self.goal_cache.map.clear();
+        let dt = t0.elapsed().as_secs_f64();
+        clock.block_update_secs += dt;
+        clock.learner_secs += dt;
+    }
+
+    /// Log a full block of training episodes (the paper's metric, the
+    /// hindsight metrics) with the learner's means since the last block,
+    /// and write the row.
+    fn log_block(
+        &mut self,
+        log: &mut Logger,
+        clock: &mut Clock,
+        block: &Block,
+        her_block: Option<&HerBlock>,
+    ) -> Result<()> {
+        let (n, decay) = (self.n, self.cfg.r2d2.epsilon_decay_steps);
+        let st = &mut self.state;
+        block.record(log, "train");
+        if let (Some(her), Some(hb)) = (&self.her, her_block) {
+            her.record_block(hb, log);
+        }
+        if st.n_upd > 0 {
+            log.record("train/td_loss", st.loss_sum / st.n_upd as f64);
+            log.record("train/grad_norm", st.gn_sum / st.n_upd as f64);
+            log.record(
+                "time/update_seconds",
+                clock.block_update_secs / st.n_upd as f64,
+            );
+        }
+        if clock.phase_n > 0 {
+            for (acc, (name, _)) in clock.phase_sum.iter().zip(self.learner.phases.named()) {
+                log.record(
+                    &format!("time/update_{name}_ms"),
+                    acc / clock.phase_n as f64,
+                );
+            }
+            (clock.phase_sum, clock.phase_n) = ([0.0; 9], 0);
+        }
+        log.record(
+            "train/epsilon_min",
+            epsilon(n - 1, n, st.observations, decay),
+        );
+        log.record("train/epsilon_max", epsilon(0, n, st.observations, decay));
+        log.record("train/updates", self.learner.updates as f64);
+        log.record("train/episodes", st.episodes as f64);
+        let secs = clock.start.elapsed().as_secs_f64().max(1e-9);
+        log.record(
+            "time/sps",
+            (st.observations - clock.start_obs) as f64 / secs,
+        );
+        if let Some(mib) = crate::alloc::resident_mib() {
+            log.record("time/rss_mib", mib);
+        }
+        log.dump(st.observations)?;
+        // Flushed per block so a killed run keeps its curve.
+        log.flush()?;
+        self.last_success = block.success as f64 / block.n as f64;
+        (st.loss_sum, st.gn_sum, st.n_upd) = (0.0, 0.0, 0);
+        clock.block_update_secs = 0.0;
+        Ok(())
+    }
+
+    /// Is a greedy evaluation due by the observation schedule?
+    fn eval_due(&self) -> bool {
+        let every = self.cfg.log.eval_every_obs;
+        every > 0 && self.state.observations >= self.state.next_eval_obs
+    }
+
+    /// Greedy evaluation on `eval_episodes` fresh episodes, logged as `eval/`.
+    fn evaluate(&mut self, log: &mut Logger) -> Result<()> {
+        let cfg = self.cfg;
+        let episodes = cfg.log.eval_episodes;
+        let block = evaluate(
+            cfg,
+            &self.learner.net,
+            &self.learner.online,
+            self.state.evals,
+            episodes,
+        );
+        self.state.evals += 1;
+        self.state.next_eval_obs += cfg.log.eval_every_obs.max(1);
+        block.record(log, "eval");
+        log.dump(self.state.observations)?;
+        log.flush()
+    }
+
+    /// Why a checkpoint is due now, if one is: the end of the budget, the
+    /// observation schedule, a stop signal, or the clock (in that order).
+    fn checkpoint_due(&self, end: bool, clock: &Clock) -> Option<CheckpointWhy> {
+        let log = &self.cfg.log;
+        if end {
+            Some(CheckpointWhy::End)
+        } else if log.checkpoint_every_obs > 0
+            && self.state.observations >= self.state.next_checkpoint_obs
+        {
+            Some(CheckpointWhy::Observations)
+        } else if let Some(sig) = crate::signals::stop_requested() {
+            Some(CheckpointWhy::Signal(sig))
+        } else if log.checkpoint_every_min > 0.0
+            && clock.last_checkpoint.elapsed().as_secs_f64() >= log.checkpoint_every_min * 60.0
+        {
+            Some(CheckpointWhy::Minutes)
+        } else {
+            None
+        }
+    }
+
+    /// Write a checkpoint into `dir/checkpoint` (a fresh folder swapped in
+    /// by [`swap_in_checkpoint`]; `state.json` goes last), the learning
+    /// curve so far, and summary.json.
+    fn checkpoint(&mut self, dir: &Path, log: &mut Logger, clock: &mut Clock) -> Result<()> {
+        let cfg = self.cfg;
+        let st = &mut self.state;
+        // Only the observation schedule moves its own mark: a checkpoint by
+        // the clock or a signal changes nothing the run computes.
+        while cfg.log.checkpoint_every_obs > 0 && st.observations >= st.next_checkpoint_obs {
+            st.next_checkpoint_obs += cfg.log.checkpoint_every_obs;
+        }
+        st.updates = self.learner.updates;
+        st.checkpoints += 1;
+        st.act_rng = rng_state(&self.act_rng);
+        st.replay_rng = rng_state(&self.replay_rng);
+        log.flush()?;
+        st.metrics_bytes = std::fs::metadata(dir.join("metrics.jsonl"))
+            .map(|m| m.len())
+            .unwrap_or(0);
+        let (sup, rg) = self
+            .her
+            .as_ref()
+            .map_or((0.0, 0.0), |her| (her.sup_seconds, her.rg_seconds));
+        st.wall = WallTimes {
+            total: clock.base.total + clock.start.elapsed().as_secs_f64(),
+            learner: clock.base.learner + clock.learner_secs,
+            supervised: clock.base.supervised + sup,
+            rg: clock.base.rg + rg,
+            from_obs: clock.base.from_obs,
+        };
+        // The curve so far, so that a long run's folder shows it before the
+        // end (and after a kill, from its last checkpoint).
+        write_plot(dir, cfg.agent)?;
+        swap_in_checkpoint(dir, |ck| {
+            write_atomic(&ck.join("actions.bin"), &self.action_log)?;
+            write_snapshot(
+                &ck.join("snapshot.bin"),
+                &self.replay,
+                &self.deques,
+                &self.episodes,
+                self.h.data(),
+                self.c.data(),
+            )?;
+            let obs = self.state.observations.to_string();
+            let meta = BTreeMap::from([("observations".to_string(), obs)]);
+            let learner = &self.learner;
+            let online = ck.join("online.safetensors");
+            nn::checkpoint::save(&online, &learner.online, Some(&learner.adam), &meta)?;
+            nn::checkpoint::save(&ck.join("target.safetensors"), &learner.target, None, &meta)?;
+            if let Some(her) = &self.her {
+                her.save(ck)?;
+            }
+            let state = serde_json::to_string_pretty(&self.state)?;
+            write_atomic(&ck.join("state.json"), state.as_bytes())
+        })?;
+        super::summary::write(dir, &run_facts(cfg, &self.state))?;
+        clock.last_checkpoint = Instant::now();
+        Ok(())
+    }
+
+    /// The closing line on stderr: where a stopped run stands and how to go
+    /// on (also with --quiet), or what a finished one did.
+    fn say_done(&self, dir: &Path, quiet: bool, stopped_by: Option<&str>) {
+        let st = &self.state;
+        if let Some(sig) = stopped_by {
+            eprintln!(
+                "{sig}: stopped at {} of {} observations with a checkpoint; continue with: {}",
+                st.observations,
+                self.cfg.budget_obs,
+                resume_command(dir)
+            );
+        } else if !quiet {
+            let greedy = last_eval_success(dir).map_or_else(String::new, |(s, at)| {
+                format!("final greedy success {s:.3} (at {at} observations); ")
+            });
+            eprintln!(
+                "done: {} observations, {} updates in {}; {greedy}run folder {}",
+                st.observations,
+                self.learner.updates,
+                super::progress::human(st.wall.total),
+                dir.display()
+            );
+        }
+    }
 }
 
 /// `<this binary> train --resume DIR`, as the user can paste it.
