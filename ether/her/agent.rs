@@ -24,21 +24,20 @@
 //! actors), checked once per loop iteration [O].
 //!
 //! To add a hook, add a method here and call it at the matching comment in
-//! `r2d2/train.rs`; to add state, add it to [`HerState`] (JSON) or to
-//! `her.bin` in [`Hindsight::save`] / [`Hindsight::load`] (and bump `HER_MAGIC`).
+//! `r2d2/train.rs`; to add state, add it to [`HerState`] (JSON) or, for an
+//! array, to `her.safetensors` in [`super::persist`].
 
 use super::config::{AgentKind, Gate, HerConfig, Predicate, Strategy};
-use super::dsup::{SupData, SupItem, SupParts};
+use super::dsup::{SupData, SupItem};
 use super::relabel::{self, Oracle};
 use crate::config::{Config, FeedbackConfig};
 use crate::env::tokenizer::{Tokenizer, EOS, GOAL_LEN};
 use crate::env::vec_env::stream_seed;
 use crate::env::view::VIEW_BYTES;
-use crate::env::world::{Color, Kind, Obj};
+use crate::env::world::Obj;
 use crate::env::wrappers::Outcome;
 use crate::logging::Logger;
 use crate::r2d2::replay::Transition;
-use crate::r2d2::snapshot::{put_u64, Reader};
 use crate::rg::data::{Split, Stimuli};
 use crate::rg::game::RgModel;
 use crate::rg::losses;
@@ -46,14 +45,13 @@ use crate::rg::metrics::message_length;
 use crate::rg::speaker::{argmax, one_hot_ids, MessageMode};
 pub use crate::run_folder::RngState;
 use crate::run_folder::{rng_from, rng_state};
-use anyhow::{bail, Context, Result};
+use anyhow::Result;
 use autodiff::{Gradients, ParamId, Params, Tape, Tensor, Var};
 use nn::{Adam, AdamConfig, Mode, BN_MOMENTUM};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
-use std::path::Path;
 use std::time::Instant;
 
 /// What the loop records per step for hindsight: the symbolic view of the
@@ -123,9 +121,9 @@ pub struct Hindsight {
     pub drg: Option<Stimuli>,
     /// Per actor, the running episode's step info.
     pub steps: Vec<Vec<StepInfo>>,
-    sup_rng: ChaCha8Rng,
-    rg_rng: ChaCha8Rng,
-    cut_rng: ChaCha8Rng,
+    pub(super) sup_rng: ChaCha8Rng,
+    pub(super) rg_rng: ChaCha8Rng,
+    pub(super) cut_rng: ChaCha8Rng,
     pub state: HerState,
     /// (agent id, generator id) of the shared encoder's tensors.
     enc_map: Vec<(ParamId, ParamId)>,
@@ -846,240 +844,4 @@ impl Hindsight {
             log.record("her/rg_train_acc", self.state.rg_train_acc);
         }
     }
-
-    /// Write the generator (with both optimisers), `her.bin` (D_sup, D_RG,
-    /// running-episode step info) and `her.json` (counters, accuracies, RNG
-    /// positions) into the checkpoint folder `ck`.
-    ///
-    /// # Errors
-    /// If a file cannot be written.
-    pub fn save(&self, ck: &Path) -> Result<()> {
-        let meta = BTreeMap::new();
-        nn::checkpoint::save(
-            &ck.join("generator.safetensors"),
-            &self.model.params,
-            Some(&self.sup_adam),
-            &meta,
-        )?;
-        nn::checkpoint::save(
-            &ck.join("generator_rg.safetensors"),
-            &self.model.params,
-            Some(&self.model.adam),
-            &meta,
-        )?;
-        let mut o = Vec::new();
-        o.extend_from_slice(HER_MAGIC);
-        let p = self.dsup.parts();
-        put_items(&mut o, &p.train);
-        put_u64(&mut o, p.train_head as u64);
-        put_u64(&mut o, p.priorities.len() as u64);
-        for x in &p.priorities {
-            o.extend_from_slice(&x.to_le_bytes());
-        }
-        o.extend_from_slice(&p.max_priority.to_le_bytes());
-        put_items(&mut o, &p.val);
-        put_u64(&mut o, p.val_head as u64);
-        put_u64(&mut o, p.positives);
-        match &self.drg {
-            None => o.push(0),
-            Some(d) => {
-                o.push(1);
-                let (obs, goals, views, head) = d.parts();
-                put_u64(&mut o, goals.len() as u64);
-                o.extend_from_slice(obs);
-                for (g, v) in goals.iter().zip(views) {
-                    put_goal(&mut o, g);
-                    o.extend_from_slice(v);
-                }
-                put_u64(&mut o, head as u64);
-                let (ids, next) = d.episode_ids();
-                for &e in ids {
-                    put_u64(&mut o, e);
-                }
-                put_u64(&mut o, next);
-            }
-        }
-        put_u64(&mut o, self.steps.len() as u64);
-        for s in &self.steps {
-            put_u64(&mut o, s.len() as u64);
-            for st in s {
-                o.extend_from_slice(&st.view);
-                match st.picked {
-                    None => o.extend_from_slice(&[0, 0]),
-                    Some(obj) => o.extend_from_slice(&[obj.kind.idx(), obj.color.idx()]),
-                }
-            }
-        }
-        let path = ck.join("her.bin");
-        std::fs::write(&path, &o).with_context(|| format!("cannot write {}", path.display()))?;
-        let mut st = self.state.clone();
-        st.sup_rng = rng_state(&self.sup_rng);
-        st.rg_rng = rng_state(&self.rg_rng);
-        st.cut_rng = rng_state(&self.cut_rng);
-        let path = ck.join("her.json");
-        std::fs::write(&path, serde_json::to_string_pretty(&st)?)
-            .with_context(|| format!("cannot write {}", path.display()))?;
-        Ok(())
-    }
-
-    /// Restore what [`Hindsight::save`] wrote.
-    ///
-    /// # Errors
-    /// A missing, corrupt or mismatched file, named in the message.
-    pub fn load(&mut self, ck: &Path) -> Result<()> {
-        nn::checkpoint::load(
-            &ck.join("generator.safetensors"),
-            &mut self.model.params,
-            Some(&mut self.sup_adam),
-        )
-        .context("--resume: cannot load the instruction generator")?;
-        let mut scratch = self.model.params.clone();
-        nn::checkpoint::load(
-            &ck.join("generator_rg.safetensors"),
-            &mut scratch,
-            Some(&mut self.model.adam),
-        )
-        .context("--resume: cannot load the RG optimiser")?;
-        let path = ck.join("her.json");
-        let text = std::fs::read_to_string(&path)
-            .with_context(|| format!("--resume: cannot read {}", path.display()))?;
-        let st: HerState = serde_json::from_str(&text)
-            .with_context(|| format!("--resume: {} is corrupt", path.display()))?;
-        let path = ck.join("her.bin");
-        let bytes = std::fs::read(&path)
-            .with_context(|| format!("--resume: cannot read {}", path.display()))?;
-        self.read_bin(&bytes).with_context(|| {
-            format!(
-                "--resume: {} is corrupt or does not match the config",
-                path.display()
-            )
-        })?;
-        self.sup_rng = rng_from(&st.sup_rng);
-        self.rg_rng = rng_from(&st.rg_rng);
-        self.cut_rng = rng_from(&st.cut_rng);
-        self.state = st;
-        Ok(())
-    }
-
-    fn read_bin(&mut self, bytes: &[u8]) -> Result<()> {
-        let mut r = Reader::new(bytes);
-        if r.take(8)? != HER_MAGIC {
-            bail!("bad magic");
-        }
-        let ol = self.model.channels * self.model.side * self.model.side;
-        let train = read_items(&mut r, ol)?;
-        let train_head = r.u64()? as usize;
-        let np = r.count(8)?;
-        let priorities = (0..np).map(|_| r.f64()).collect::<Result<Vec<_>>>()?;
-        let max_priority = r.f64()?;
-        let val = read_items(&mut r, ol)?;
-        let val_head = r.u64()? as usize;
-        let positives = r.u64()?;
-        if train.len() > self.dsup.train_capacity
-            || val.len() > self.dsup.val_capacity
-            || np != self.dsup.train_capacity
-        {
-            bail!("D_sup sizes differ from the config");
-        }
-        self.dsup.restore(SupParts {
-            train,
-            train_head,
-            priorities,
-            max_priority,
-            val,
-            val_head,
-            positives,
-        });
-        let has_drg = r.u8()? != 0;
-        if has_drg != self.drg.is_some() {
-            bail!("D_RG presence differs from the agent");
-        }
-        if let Some(d) = &mut self.drg {
-            let n = r.count(ol)?;
-            if n > d.capacity {
-                bail!("D_RG holds {n} stimuli, capacity {}", d.capacity);
-            }
-            let obs = r.take(n * ol)?.to_vec();
-            let mut goals = Vec::with_capacity(n);
-            let mut views = Vec::with_capacity(n);
-            for _ in 0..n {
-                goals.push(read_goal(&mut r)?);
-                let mut v = [0u8; VIEW_BYTES];
-                v.copy_from_slice(r.take(VIEW_BYTES)?);
-                views.push(v);
-            }
-            let head = r.u64()? as usize;
-            d.restore(obs, goals, views, head);
-            let ids = (0..n).map(|_| r.u64()).collect::<Result<Vec<_>>>()?;
-            let next = r.u64()?;
-            d.restore_episodes(ids, next);
-        }
-        let na = r.count(8)?;
-        if na != self.steps.len() {
-            bail!("{na} actors, the config has {}", self.steps.len());
-        }
-        for s in &mut self.steps {
-            let n = r.count(VIEW_BYTES + 2)?;
-            s.clear();
-            for _ in 0..n {
-                let mut view = [0u8; VIEW_BYTES];
-                view.copy_from_slice(r.take(VIEW_BYTES)?);
-                let (k, c) = (r.u8()?, r.u8()?);
-                let picked = if k == 0 {
-                    None
-                } else {
-                    match (Kind::from_idx(k), Color::from_idx(c)) {
-                        (Some(k), Some(c)) => Some(Obj::new(k, c)),
-                        _ => bail!("bad picked object ({k}, {c})"),
-                    }
-                };
-                s.push(StepInfo { view, picked });
-            }
-        }
-        r.finish()
-    }
-}
-
-/// Tag and version of `her.bin`.
-const HER_MAGIC: &[u8; 8] = b"HERSNAP2";
-
-fn put_goal(o: &mut Vec<u8>, g: &[u32; GOAL_LEN]) {
-    o.extend(g.iter().map(|&w| w as u8));
-}
-
-fn read_goal(r: &mut Reader) -> Result<[u32; GOAL_LEN]> {
-    let mut g = [EOS; GOAL_LEN];
-    for (o, &b) in g.iter_mut().zip(r.take(GOAL_LEN)?) {
-        if b >= 64 {
-            bail!("goal id {b} >= 64");
-        }
-        *o = b as u32;
-    }
-    Ok(g)
-}
-
-fn put_items(o: &mut Vec<u8>, items: &[SupItem]) {
-    put_u64(o, items.len() as u64);
-    for it in items {
-        put_u64(o, it.obs.len() as u64);
-        o.extend_from_slice(&it.obs);
-        put_goal(o, &it.goal);
-    }
-}
-
-fn read_items(r: &mut Reader, obs_len: usize) -> Result<Vec<SupItem>> {
-    let n = r.count(8 + GOAL_LEN)?;
-    let mut out = Vec::with_capacity(n);
-    for _ in 0..n {
-        let len = r.count(1)?;
-        if len != obs_len {
-            bail!("D_sup observation of {len} bytes, expected {obs_len}");
-        }
-        let obs = r.take(len)?.to_vec();
-        out.push(SupItem {
-            obs,
-            goal: read_goal(r)?,
-        });
-    }
-    Ok(out)
 }

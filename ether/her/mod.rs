@@ -10,7 +10,9 @@
 //! - [`relabel`]: cut points, predicates, the oracle, building copies.
 //! - [`dsup`]: D_sup (train / validation splits, prioritised sampling).
 //! - [`agent`]: [`Hindsight`], the hooks the R2D2 loop calls, the
-//!   supervised and RG schedules, logging, checkpoint state.
+//!   supervised and RG schedules, logging.
+//! - [`persist`]: its part of a checkpoint (serde JSON + safetensors), and
+//!   the reader of older checkpoints.
 //!
 //! The actor loop itself stays in `r2d2/train.rs`; to add an agent, add an
 //! [`AgentKind`] with its preset lines and, if it needs a new hook, a method
@@ -19,6 +21,7 @@
 pub mod agent;
 pub mod config;
 pub mod dsup;
+pub mod persist;
 pub mod relabel;
 
 pub use agent::Hindsight;

@@ -111,7 +111,7 @@ pub fn write_snapshot(
 }
 
 /// A bounds-checked reader over the snapshot bytes (also used by the
-/// hindsight agents' `her.bin`).
+/// reader of the hindsight agents' old `her.bin`, `her/persist.rs`).
 pub(crate) struct Reader<'a> {
     b: &'a [u8],
     at: usize,

@@ -40,7 +40,7 @@ fn every_agent_smoke_runs_and_resumes() {
             ] {
                 assert!(m.contains(k), "{agent}: no {k}");
             }
-            for f in ["her.bin", "her.json", "generator.safetensors"] {
+            for f in ["her.safetensors", "her.json", "generator.safetensors"] {
                 assert!(d.join("checkpoint").join(f).exists(), "{agent}: {f}");
             }
         }

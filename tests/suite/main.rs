@@ -29,6 +29,7 @@ mod gradcheck_reduce;
 mod gradcheck_rnn;
 mod gradcheck_shape;
 mod her_cli;
+mod her_persist;
 mod her_relabel;
 mod her_schedule;
 mod kernel_variants;
