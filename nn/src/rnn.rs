@@ -372,8 +372,10 @@ impl Lstm {
         tensor::rnn::lstm_fwd(
             c_out.data_mut(),
             h_out.data_mut(),
-            pre.data(),
-            None,
+            tensor::rnn::Pre {
+                gi: pre.data(),
+                gh: None,
+            },
             tape.value(ck).data(),
             b,
             hd,

@@ -29,8 +29,15 @@ fn sigmoid(x: f32) -> f32 {
 
 /// Pre-activation `j` of a row: `gi[j] (+ gh[j])`.
 #[inline]
-fn pre(gi: &[f32], gh: Option<&[f32]>, j: usize) -> f32 {
+fn pre_at(gi: &[f32], gh: Option<&[f32]>, j: usize) -> f32 {
     gi[j] + gh.map_or(0.0, |g| g[j])
+}
+
+/// An LSTM step's pre-activations `[b, 4h]` as one or two terms, `gi (+ gh)`.
+#[derive(Clone, Copy, Debug)]
+pub struct Pre<'a> {
+    pub gi: &'a [f32],
+    pub gh: Option<&'a [f32]>,
 }
 
 fn parallel(rows: usize, width: usize) -> bool {
@@ -65,17 +72,9 @@ fn check_lstm(op: &str, gi: &[f32], gh: Option<&[f32]>, state: &[f32], b: usize,
 ///
 /// # Panics
 /// If a buffer length disagrees with `[b, 4h]` / `[b, h]`.
-#[allow(clippy::too_many_arguments)]
 #[track_caller]
-pub fn lstm_fwd(
-    c_out: &mut [f32],
-    h_out: &mut [f32],
-    gi: &[f32],
-    gh: Option<&[f32]>,
-    c: &[f32],
-    b: usize,
-    h: usize,
-) {
+pub fn lstm_fwd(c_out: &mut [f32], h_out: &mut [f32], pre: Pre<'_>, c: &[f32], b: usize, h: usize) {
+    let Pre { gi, gh } = pre;
     check_lstm("lstm_gates", gi, gh, c, b, h);
     assert!(
         c_out.len() == b * h && h_out.len() == b * h,
@@ -123,18 +122,17 @@ pub fn lstm_fwd(
 /// Writes `∂L/∂pre` of the `(i, f, g)` blocks into `dpre_ifg` `[b, 3h]`
 /// (replace): `dpre_i = gc·g·i(1−i)`, `dpre_f = gc·c·f(1−f)`, `dpre_g = gc·i·(1−g²)`;
 /// adds `gc·f` into `dc` when given.
-#[allow(clippy::too_many_arguments)]
 #[track_caller]
 pub fn lstm_bwd_c(
     dpre_ifg: &mut [f32],
     mut dc: Option<&mut [f32]>,
     gc: &[f32],
-    gi: &[f32],
-    gh: Option<&[f32]>,
+    pre: Pre<'_>,
     c: &[f32],
     b: usize,
     h: usize,
 ) {
+    let Pre { gi, gh } = pre;
     check_lstm("lstm_gates backward (c')", gi, gh, c, b, h);
     assert!(
         dpre_ifg.len() == b * 3 * h && gc.len() == b * h,
@@ -146,9 +144,9 @@ pub fn lstm_bwd_c(
         let (c, gc) = (&c[r * h..(r + 1) * h], &gc[r * h..(r + 1) * h]);
         let d = &mut dpre_ifg[r * 3 * h..(r + 1) * 3 * h];
         for j in 0..h {
-            let i = sigmoid(pre(gi, gh, j));
-            let f = sigmoid(pre(gi, gh, h + j));
-            let g = pre(gi, gh, 2 * h + j).tanh();
+            let i = sigmoid(pre_at(gi, gh, j));
+            let f = sigmoid(pre_at(gi, gh, h + j));
+            let g = pre_at(gi, gh, 2 * h + j).tanh();
             d[j] = gc[j] * g * i * (1.0 - i);
             d[h + j] = gc[j] * c[j] * f * (1.0 - f);
             d[2 * h + j] = gc[j] * i * (1.0 - g * g);
@@ -164,18 +162,17 @@ pub fn lstm_bwd_c(
 ///
 /// Writes `dpre_o = gh_out·tanh(c')·o(1−o)` into `dpre_o` `[b, h]` (replace)
 /// and adds `gh_out·o·(1 − tanh²c')` into `dc_new` when given.
-#[allow(clippy::too_many_arguments)]
 #[track_caller]
 pub fn lstm_bwd_h(
     dpre_o: &mut [f32],
     mut dc_new: Option<&mut [f32]>,
     gh_out: &[f32],
-    gi: &[f32],
-    gh: Option<&[f32]>,
+    pre: Pre<'_>,
     c_new: &[f32],
     b: usize,
     h: usize,
 ) {
+    let Pre { gi, gh } = pre;
     check_lstm("lstm_gates backward (h')", gi, gh, c_new, b, h);
     assert!(
         dpre_o.len() == b * h && gh_out.len() == b * h,
@@ -186,7 +183,7 @@ pub fn lstm_bwd_h(
         let gh = gh.map(|g| &g[r * 4 * h..(r + 1) * 4 * h]);
         for j in 0..h {
             let k = r * h + j;
-            let o = sigmoid(pre(gi, gh, 3 * h + j));
+            let o = sigmoid(pre_at(gi, gh, 3 * h + j));
             let tc = c_new[k].tanh();
             dpre_o[k] = gh_out[k] * tc * o * (1.0 - o);
             if let Some(dc) = dc_new.as_deref_mut() {
@@ -256,18 +253,24 @@ pub fn gru_fwd(out: &mut [f32], gi: &[f32], gh: &[f32], hs: &[f32], b: usize, h:
     }
 }
 
+/// What [`gru_bwd`] writes: `dgi`, `dgh` `[b, 3h]` (replace) and, when
+/// given, `dh` `[b, h]` (add).
+#[derive(Debug)]
+pub struct GruGrads<'a> {
+    pub dgi: &'a mut [f32],
+    pub dgh: &'a mut [f32],
+    pub dh: Option<&'a mut [f32]>,
+}
+
 /// Backward of [`gru_fwd`] given `g = ∂L/∂h'` `[b, h]`.
 ///
 /// Writes `dgi`, `dgh` `[b, 3h]` (replace): with `dn_pre = g(1−z)(1−n²)`,
 /// `dz_pre = g(h−n)z(1−z)`, `dr_pre = dn_pre·gh_n·r(1−r)`:
 /// `dgi = (dr_pre, dz_pre, dn_pre)`, `dgh = (dr_pre, dz_pre, dn_pre·r)`;
 /// adds `g·z` into `dh` when given.
-#[allow(clippy::too_many_arguments)]
 #[track_caller]
 pub fn gru_bwd(
-    dgi: &mut [f32],
-    dgh: &mut [f32],
-    mut dh: Option<&mut [f32]>,
+    grads: GruGrads<'_>,
     g: &[f32],
     gi: &[f32],
     gh: &[f32],
@@ -275,6 +278,7 @@ pub fn gru_bwd(
     b: usize,
     h: usize,
 ) {
+    let GruGrads { dgi, dgh, mut dh } = grads;
     check_gru("gru_gates backward", gi, gh, hs, b, h);
     assert!(
         dgi.len() == gi.len() && dgh.len() == gh.len() && g.len() == b * h,
@@ -836,6 +840,29 @@ pub fn col_sums_add(dst: &mut [f32], src: &[f32], cols: usize) {
     }
 }
 
+/// What [`lstm_seq_fwd`] writes: `hs`, `cs` `[T·B, H]`, `act` `[T·B, 4H]`,
+/// `hprev` `[T·B, H]`; `scratch` `[B, 4H]`.
+#[derive(Debug)]
+pub struct LstmSeqOut<'a> {
+    pub hs: &'a mut [f32],
+    pub cs: &'a mut [f32],
+    pub act: &'a mut [f32],
+    pub hprev: &'a mut [f32],
+    pub scratch: &'a mut [f32],
+}
+
+/// What [`lstm_seq_fwd`] reads: `gi` `[T·B, 4H]`, `w_hh` `[4H, H]`, `b_hh`
+/// `[4H]`, `h0`, `c0` `[B, H]`, `keep` `[T·B]`.
+#[derive(Clone, Copy, Debug)]
+pub struct LstmSeqIn<'a> {
+    pub gi: &'a [f32],
+    pub w_hh: &'a [f32],
+    pub b_hh: Option<&'a [f32]>,
+    pub h0: &'a [f32],
+    pub c0: &'a [f32],
+    pub keep: Option<&'a [f32]>,
+}
+
 /// LSTM forward over a whole sequence.
 ///
 /// Inputs: `gi` `[T·B, 4H]` (input projection with its bias), `w_hh`
@@ -847,22 +874,23 @@ pub fn col_sums_add(dst: &mut [f32], src: &[f32], cols: usize) {
 ///
 /// # Panics
 /// If a buffer length disagrees with the dims.
-#[allow(clippy::too_many_arguments)]
 #[track_caller]
-pub fn lstm_seq_fwd(
-    hs: &mut [f32],
-    cs: &mut [f32],
-    act: &mut [f32],
-    hprev: &mut [f32],
-    scratch: &mut [f32],
-    gi: &[f32],
-    w_hh: &[f32],
-    b_hh: Option<&[f32]>,
-    h0: &[f32],
-    c0: &[f32],
-    keep: Option<&[f32]>,
-    d: SeqDims,
-) {
+pub fn lstm_seq_fwd(out: LstmSeqOut<'_>, inp: LstmSeqIn<'_>, d: SeqDims) {
+    let LstmSeqOut {
+        hs,
+        cs,
+        act,
+        hprev,
+        scratch,
+    } = out;
+    let LstmSeqIn {
+        gi,
+        w_hh,
+        b_hh,
+        h0,
+        c0,
+        keep,
+    } = inp;
     let SeqDims {
         steps: t_len,
         batch: b,
@@ -952,6 +980,30 @@ pub fn lstm_seq_fwd(
     }
 }
 
+/// What [`lstm_seq_bwd`] writes: `dgates` `[T·B, 4H]`, `dh0`, `dc0`
+/// `[B, H]`; `carry` `[B, H]` and `partials` are scratch.
+#[derive(Debug)]
+pub struct LstmSeqGrads<'a> {
+    pub dgates: &'a mut [f32],
+    pub dh0: &'a mut [f32],
+    pub dc0: &'a mut [f32],
+    pub carry: &'a mut [f32],
+    pub partials: &'a mut [f32],
+}
+
+/// What [`lstm_seq_bwd`] reads: the seeds `ghs` `[T·B, H]` and `gc_last`
+/// `[B, H]` (absent = 0), and from the forward `act`, `cs`, `c0`, `w_hh`, `keep`.
+#[derive(Clone, Copy, Debug)]
+pub struct LstmSeqBwdIn<'a> {
+    pub ghs: Option<&'a [f32]>,
+    pub gc_last: Option<&'a [f32]>,
+    pub act: &'a [f32],
+    pub cs: &'a [f32],
+    pub c0: &'a [f32],
+    pub w_hh: &'a [f32],
+    pub keep: Option<&'a [f32]>,
+}
+
 /// Backward of [`lstm_seq_fwd`] through time, given `ghs = ∂L/∂hs`
 /// `[T·B, H]` and/or `gc_last = ∂L/∂c_T` `[B, H]` (absent = 0).
 ///
@@ -962,23 +1014,24 @@ pub fn lstm_seq_fwd(
 /// Per step: `dc = dc⁺ + dh·o·(1−tanh²c)`, `dpre_o = dh·tanh c·o(1−o)`,
 /// `dpre_i = dc·g·i(1−i)`, `dpre_f = dc·c_{t−1}·f(1−f)`, `dpre_g = dc·i(1−g²)`;
 /// `dc⁺ ← keep·dc·f`, `dh⁺ ← keep·dpre·W_hh`.
-#[allow(clippy::too_many_arguments)]
 #[track_caller]
-pub fn lstm_seq_bwd(
-    dgates: &mut [f32],
-    dh0: &mut [f32],
-    dc0: &mut [f32],
-    carry: &mut [f32],
-    partials: &mut [f32],
-    ghs: Option<&[f32]>,
-    gc_last: Option<&[f32]>,
-    act: &[f32],
-    cs: &[f32],
-    c0: &[f32],
-    w_hh: &[f32],
-    keep: Option<&[f32]>,
-    d: SeqDims,
-) {
+pub fn lstm_seq_bwd(grads: LstmSeqGrads<'_>, inp: LstmSeqBwdIn<'_>, d: SeqDims) {
+    let LstmSeqGrads {
+        dgates,
+        dh0,
+        dc0,
+        carry,
+        partials,
+    } = grads;
+    let LstmSeqBwdIn {
+        ghs,
+        gc_last,
+        act,
+        cs,
+        c0,
+        w_hh,
+        keep,
+    } = inp;
     let SeqDims {
         steps: t_len,
         batch: b,
@@ -1079,26 +1132,43 @@ pub fn lstm_seq_bwd(
     }
 }
 
+/// What [`gru_seq_fwd`] writes: `hs` `[T·B, H]`, `act` `[T·B, 3H]`, `ghn`,
+/// `hprev` `[T·B, H]`; `gh` `[2·B, 3H]` is scratch.
+#[derive(Debug)]
+pub struct GruSeqOut<'a> {
+    pub hs: &'a mut [f32],
+    pub act: &'a mut [f32],
+    pub ghn: &'a mut [f32],
+    pub hprev: &'a mut [f32],
+    pub gh: &'a mut [f32],
+}
+
+/// What [`gru_seq_fwd`] reads: `gi` `[T·B, 3H]`, `w_hh` `[3H, H]`, `b_hh`
+/// `[3H]`, `h0` `[B, H]`.
+#[derive(Clone, Copy, Debug)]
+pub struct GruSeqIn<'a> {
+    pub gi: &'a [f32],
+    pub w_hh: &'a [f32],
+    pub b_hh: Option<&'a [f32]>,
+    pub h0: &'a [f32],
+}
+
 /// GRU forward over a whole sequence (no resets).
 ///
 /// Inputs: `gi` `[T·B, 3H]` (with b_ih), `w_hh` `[3H, H]`, `b_hh` `[3H]`,
 /// `h0` `[B, H]`. Outputs: `hs` `[T·B, H]`, `act` `[T·B, 3H]` (r, z, n),
 /// `ghn` `[T·B, H]` (the n block of h W_hhᵀ + b_hh, which r multiplies),
 /// `hprev` `[T·B, H]` (h_{t−1}). `gh` `[2·B, 3H]` is scratch.
-#[allow(clippy::too_many_arguments)]
 #[track_caller]
-pub fn gru_seq_fwd(
-    hs: &mut [f32],
-    act: &mut [f32],
-    ghn: &mut [f32],
-    hprev: &mut [f32],
-    gh: &mut [f32],
-    gi: &[f32],
-    w_hh: &[f32],
-    b_hh: Option<&[f32]>,
-    h0: &[f32],
-    d: SeqDims,
-) {
+pub fn gru_seq_fwd(out: GruSeqOut<'_>, inp: GruSeqIn<'_>, d: SeqDims) {
+    let GruSeqOut {
+        hs,
+        act,
+        ghn,
+        hprev,
+        gh,
+    } = out;
+    let GruSeqIn { gi, w_hh, b_hh, h0 } = inp;
     let SeqDims {
         steps: t_len,
         batch: b,
@@ -1166,6 +1236,27 @@ pub fn gru_seq_fwd(
     }
 }
 
+/// What [`gru_seq_bwd`] writes: `dgi`, `dgh` `[T·B, 3H]`, `dh0` `[B, H]`;
+/// `partials` is scratch.
+#[derive(Debug)]
+pub struct GruSeqGrads<'a> {
+    pub dgi: &'a mut [f32],
+    pub dgh: &'a mut [f32],
+    pub dh0: &'a mut [f32],
+    pub partials: &'a mut [f32],
+}
+
+/// What [`gru_seq_bwd`] reads: the seed `ghs` `[T·B, H]` and from the
+/// forward `act`, `ghn`, `hprev`, `w_hh`.
+#[derive(Clone, Copy, Debug)]
+pub struct GruSeqBwdIn<'a> {
+    pub ghs: &'a [f32],
+    pub act: &'a [f32],
+    pub ghn: &'a [f32],
+    pub hprev: &'a [f32],
+    pub w_hh: &'a [f32],
+}
+
 /// Backward of [`gru_seq_fwd`] through time, given `ghs = ∂L/∂hs` `[T·B, H]`.
 ///
 /// Writes (replace) `dgi` `[T·B, 3H]` (= ∂L/∂gi), `dgh` `[T·B, 3H]`
@@ -1174,20 +1265,21 @@ pub fn gru_seq_fwd(
 /// scratch. Per step, with `dh = ghs_t + dh⁺`:
 /// `dn = dh(1−z)(1−n²)`, `dz = dh(h_{t−1}−n)z(1−z)`, `dr = dn·ghn·r(1−r)`;
 /// `dgi = (dr, dz, dn)`, `dgh = (dr, dz, dn·r)`, `dh⁺ = dh·z + dgh·W_hh`.
-#[allow(clippy::too_many_arguments)]
 #[track_caller]
-pub fn gru_seq_bwd(
-    dgi: &mut [f32],
-    dgh: &mut [f32],
-    dh0: &mut [f32],
-    partials: &mut [f32],
-    ghs: &[f32],
-    act: &[f32],
-    ghn: &[f32],
-    hprev: &[f32],
-    w_hh: &[f32],
-    d: SeqDims,
-) {
+pub fn gru_seq_bwd(grads: GruSeqGrads<'_>, inp: GruSeqBwdIn<'_>, d: SeqDims) {
+    let GruSeqGrads {
+        dgi,
+        dgh,
+        dh0,
+        partials,
+    } = grads;
+    let GruSeqBwdIn {
+        ghs,
+        act,
+        ghn,
+        hprev,
+        w_hh,
+    } = inp;
     let SeqDims {
         steps: t_len,
         batch: b,
@@ -1282,10 +1374,15 @@ mod tests {
         let gh: Vec<f32> = (0..b * 4 * h).map(|k| (k as f32 * 0.11).cos()).collect();
         let c: Vec<f32> = (0..b * h).map(|k| k as f32 * 0.2 - 0.5).collect();
         let (mut c1, mut h1) = (vec![0.0; b * h], vec![0.0; b * h]);
-        lstm_fwd(&mut c1, &mut h1, &gi, Some(&gh), &c, b, h);
+        let split = Pre {
+            gi: &gi,
+            gh: Some(&gh),
+        };
+        lstm_fwd(&mut c1, &mut h1, split, &c, b, h);
         let sum: Vec<f32> = gi.iter().zip(&gh).map(|(a, b)| a + b).collect();
         let (mut c2, mut h2) = (vec![0.0; b * h], vec![0.0; b * h]);
-        lstm_fwd(&mut c2, &mut h2, &sum, None, &c, b, h);
+        let summed = Pre { gi: &sum, gh: None };
+        lstm_fwd(&mut c2, &mut h2, summed, &c, b, h);
         assert_eq!((&c1, &h1), (&c2, &h2));
         for r in 0..b {
             for j in 0..h {

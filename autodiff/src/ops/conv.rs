@@ -188,7 +188,6 @@ enum DxTo<'t> {
 
 /// A convolution's backward with scratch from the pool: dW accumulated into
 /// w's gradient (when it needs one) and the input gradient into `dx`.
-#[allow(clippy::too_many_arguments)]
 fn conv_grads(
     ctx: &mut BackwardCtx,
     dy: &Tensor,

@@ -163,7 +163,6 @@ impl Tape {
     ///
     /// # Panics
     /// On any shape mismatch (the message lists every shape).
-    #[allow(clippy::too_many_arguments)]
     #[track_caller]
     pub fn gru_cell(&mut self, x: Var, h: Var, w_ih: Var, w_hh: Var, b_ih: Var, b_hh: Var) -> Var {
         self.check_cell("gru_cell", 3, [x, h, w_ih, w_hh, b_ih, b_hh], None);
@@ -212,17 +211,21 @@ impl Tape {
         let mut hprev = self.alloc(&[rows, h]);
         let mut scratch = self.alloc(&[d.batch, 4 * h]);
         k::lstm_seq_fwd(
-            hs.data_mut(),
-            cs.data_mut(),
-            act.data_mut(),
-            hprev.data_mut(),
-            scratch.data_mut(),
-            self.value(gi).data(),
-            self.value(w_hh).data(),
-            b_hh.map(|b| self.value(b).data()),
-            self.value(h0).data(),
-            self.value(c0).data(),
-            keep,
+            k::LstmSeqOut {
+                hs: hs.data_mut(),
+                cs: cs.data_mut(),
+                act: act.data_mut(),
+                hprev: hprev.data_mut(),
+                scratch: scratch.data_mut(),
+            },
+            k::LstmSeqIn {
+                gi: self.value(gi).data(),
+                w_hh: self.value(w_hh).data(),
+                b_hh: b_hh.map(|b| self.value(b).data()),
+                h0: self.value(h0).data(),
+                c0: self.value(c0).data(),
+                keep,
+            },
             d,
         );
         self.pool.put(scratch.into_vec());
@@ -274,15 +277,19 @@ impl Tape {
         let mut hprev = self.alloc(&[rows, h]);
         let mut gh = self.alloc(&[2 * d.batch, 3 * h]);
         k::gru_seq_fwd(
-            hs.data_mut(),
-            act.data_mut(),
-            ghn.data_mut(),
-            hprev.data_mut(),
-            gh.data_mut(),
-            self.value(gi).data(),
-            self.value(w_hh).data(),
-            b_hh.map(|b| self.value(b).data()),
-            self.value(h0).data(),
+            k::GruSeqOut {
+                hs: hs.data_mut(),
+                act: act.data_mut(),
+                ghn: ghn.data_mut(),
+                hprev: hprev.data_mut(),
+                gh: gh.data_mut(),
+            },
+            k::GruSeqIn {
+                gi: self.value(gi).data(),
+                w_hh: self.value(w_hh).data(),
+                b_hh: b_hh.map(|b| self.value(b).data()),
+                h0: self.value(h0).data(),
+            },
             d,
         );
         self.pool.put(gh.into_vec());
@@ -358,7 +365,8 @@ impl Tape {
         {
             let ghv = gh.map(|v| self.value(v).data());
             let (giv, cv) = (self.value(gi).data(), self.value(c).data());
-            k::lstm_fwd(c_new.data_mut(), h_new.data_mut(), giv, ghv, cv, b, hs);
+            let pre = k::Pre { gi: giv, gh: ghv };
+            k::lstm_fwd(c_new.data_mut(), h_new.data_mut(), pre, cv, b, hs);
         }
         let mut parents = vec![gi];
         parents.extend(gh);
@@ -459,18 +467,22 @@ fn backward_lstm_seq(
     let mut partials = ctx.alloc(&[k::SEQ_PIECES_MAX * b, h]);
     let keep = s.keep.map(|k| ctx.value(k).data());
     k::lstm_seq_bwd(
-        dgates.data_mut(),
-        dh0.data_mut(),
-        dc0.data_mut(),
-        carry.data_mut(),
-        partials.data_mut(),
-        ghs,
-        gc,
-        ctx.value(s.act).data(),
-        ctx.value(s.cs).data(),
-        ctx.value(s.c0).data(),
-        ctx.value(s.w_hh).data(),
-        keep,
+        k::LstmSeqGrads {
+            dgates: dgates.data_mut(),
+            dh0: dh0.data_mut(),
+            dc0: dc0.data_mut(),
+            carry: carry.data_mut(),
+            partials: partials.data_mut(),
+        },
+        k::LstmSeqBwdIn {
+            ghs,
+            gc_last: gc,
+            act: ctx.value(s.act).data(),
+            cs: ctx.value(s.cs).data(),
+            c0: ctx.value(s.c0).data(),
+            w_hh: ctx.value(s.w_hh).data(),
+            keep,
+        },
         d,
     );
     recurrent_weight_grads(ctx, &dgates, s.hprev, s.w_hh, s.b_hh);
@@ -490,15 +502,19 @@ fn backward_gru_seq(ctx: &mut BackwardCtx, s: &GruSeqCtx, ghs: &[f32]) {
     let mut dh0 = ctx.alloc(&[b, h]);
     let mut partials = ctx.alloc(&[k::SEQ_PIECES_MAX * b, h]);
     k::gru_seq_bwd(
-        dgi.data_mut(),
-        dgh.data_mut(),
-        dh0.data_mut(),
-        partials.data_mut(),
-        ghs,
-        ctx.value(s.act).data(),
-        ctx.value(s.ghn).data(),
-        ctx.value(s.hprev).data(),
-        ctx.value(s.w_hh).data(),
+        k::GruSeqGrads {
+            dgi: dgi.data_mut(),
+            dgh: dgh.data_mut(),
+            dh0: dh0.data_mut(),
+            partials: partials.data_mut(),
+        },
+        k::GruSeqBwdIn {
+            ghs,
+            act: ctx.value(s.act).data(),
+            ghn: ctx.value(s.ghn).data(),
+            hprev: ctx.value(s.hprev).data(),
+            w_hh: ctx.value(s.w_hh).data(),
+        },
         d,
     );
     recurrent_weight_grads(ctx, &dgh, s.hprev, s.w_hh, s.b_hh);
@@ -528,7 +544,8 @@ fn backward_lstm_c(ctx: &mut BackwardCtx, g: &Tensor, gi: Var, gh: Option<Var>, 
     let ghv = gh.map(|v| ctx.value(v).data());
     let mut d_ifg = ctx.alloc(&[b, 3 * hs]);
     let dc = ctx.grad_mut(c);
-    k::lstm_bwd_c(d_ifg.data_mut(), dc, g.data(), giv, ghv, cv, b, hs);
+    let pre = k::Pre { gi: giv, gh: ghv };
+    k::lstm_bwd_c(d_ifg.data_mut(), dc, g.data(), pre, cv, b, hs);
     scatter_pre(ctx, d_ifg, [Some(gi), gh], 0);
 }
 
@@ -538,7 +555,8 @@ fn backward_lstm_h(ctx: &mut BackwardCtx, g: &Tensor, gi: Var, gh: Option<Var>, 
     let ghv = gh.map(|v| ctx.value(v).data());
     let mut d_o = ctx.alloc(&[b, hs]);
     let dcn = ctx.grad_mut(c_new);
-    k::lstm_bwd_h(d_o.data_mut(), dcn, g.data(), giv, ghv, cn, b, hs);
+    let pre = k::Pre { gi: giv, gh: ghv };
+    k::lstm_bwd_h(d_o.data_mut(), dcn, g.data(), pre, cn, b, hs);
     scatter_pre(ctx, d_o, [Some(gi), gh], 3 * hs);
 }
 
@@ -547,17 +565,12 @@ fn backward_gru(ctx: &mut BackwardCtx, g: &Tensor, gi: Var, gh: Var, h: Var) {
     let (giv, ghv, hv) = (ctx.value(gi), ctx.value(gh), ctx.value(h));
     let (mut dgi, mut dgh) = (ctx.alloc(giv.shape()), ctx.alloc(ghv.shape()));
     let dh = ctx.grad_mut(h);
-    k::gru_bwd(
-        dgi.data_mut(),
-        dgh.data_mut(),
+    let grads = k::GruGrads {
+        dgi: dgi.data_mut(),
+        dgh: dgh.data_mut(),
         dh,
-        g.data(),
-        giv.data(),
-        ghv.data(),
-        hv.data(),
-        b,
-        hs,
-    );
+    };
+    k::gru_bwd(grads, g.data(), giv.data(), ghv.data(), hv.data(), b, hs);
     ctx.accumulate(gi, dgi);
     ctx.accumulate(gh, dgh);
 }
