@@ -25,7 +25,7 @@ use common::rng;
 use criterion::{criterion_group, BenchmarkId, Criterion};
 use ether::config::Config;
 use ether::r2d2::learner::{Learner, UpdatePhases};
-use ether::r2d2::network::{AgentNet, GOAL_LEN, N_ACTIONS};
+use ether::r2d2::network::{ActInputs, AgentNet, GOAL_LEN, N_ACTIONS};
 use ether::r2d2::replay::{Replay, SampledBatch, Sequence, Transition};
 use nn::Mode;
 use rand::Rng;
@@ -173,16 +173,13 @@ fn acting(c: &mut Criterion) {
     g.sample_size(20).measurement_time(Duration::from_secs(5));
     g.bench_function(BenchmarkId::new("step", n), |bench| {
         bench.iter(|| {
-            let (q, h2, c2) = net.act(
-                &mut tape,
-                &p,
-                &obs,
-                &e,
-                &prev_a,
-                &prev_r,
-                (&h, &cs),
-                Mode::Train,
-            );
+            let inputs = ActInputs {
+                obs: &obs,
+                goal_enc: &e,
+                prev_actions: &prev_a,
+                prev_rewards: &prev_r,
+            };
+            let (q, h2, c2) = net.act(&mut tape, &p, inputs, (&h, &cs), Mode::Train);
             AgentNet::fold_bn(&mut p, &tape);
             tape.clear();
             (q, h2, c2)

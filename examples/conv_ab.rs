@@ -21,7 +21,7 @@ use autodiff::{Params, Tape, Tensor};
 use common::{arg, median};
 use ether::config::Config;
 use ether::nets::Encoder;
-use ether::r2d2::network::{AgentNet, N_ACTIONS};
+use ether::r2d2::network::{ActInputs, AgentNet, N_ACTIONS};
 use nn::Mode;
 use rand::{Rng, SeedableRng};
 use std::sync::Arc;
@@ -127,16 +127,13 @@ fn child(work: &str, n: usize, reps: usize) {
         let mut tape = Tape::no_grad();
         let p = &p;
         Box::new(move || {
-            let (q, _, _) = net.act(
-                &mut tape,
-                p,
-                &obs,
-                &e,
-                &prev_a,
-                &prev_r,
-                (&h, &c),
-                Mode::Train,
-            );
+            let inputs = ActInputs {
+                obs: &obs,
+                goal_enc: &e,
+                prev_actions: &prev_a,
+                prev_rewards: &prev_r,
+            };
+            let (q, _, _) = net.act(&mut tape, p, inputs, (&h, &c), Mode::Train);
             std::hint::black_box(q);
             tape.clear();
         })

@@ -13,7 +13,7 @@ use crate::env::level::PickupDist;
 use crate::env::render::TileAtlas;
 use crate::env::vec_env::stream_seed;
 use crate::env::wrappers::{Outcome, PaperConfig, PaperEnv, Shared};
-use crate::r2d2::network::{distinct_goals, AgentNet, GOAL_LEN, N_ACTIONS};
+use crate::r2d2::network::{distinct_goals, ActInputs, AgentNet, GOAL_LEN, N_ACTIONS};
 use autodiff::{Params, Tape, Tensor};
 use nn::Mode;
 use rand::SeedableRng;
@@ -134,16 +134,16 @@ impl Policy for NetPolicy<'_> {
         let e = self.cache.rows(self.net, self.params, &g);
         let pa: Vec<usize> = envs.iter().map(|e| e.prev_action() as usize).collect();
         let pr: Vec<f32> = envs.iter().map(|e| e.prev_reward()).collect();
-        let (q, h2, c2) = self.net.act(
-            &mut self.tape,
-            self.params,
-            &self.obs,
-            &e,
-            &pa,
-            &pr,
-            (&self.h, &self.c),
-            Mode::Eval,
-        );
+        let inputs = ActInputs {
+            obs: &self.obs,
+            goal_enc: &e,
+            prev_actions: &pa,
+            prev_rewards: &pr,
+        };
+        let state = (&self.h, &self.c);
+        let (q, h2, c2) = self
+            .net
+            .act(&mut self.tape, self.params, inputs, state, Mode::Eval);
         self.tape.clear();
         (self.h, self.c) = (h2, c2);
         q.data().chunks_exact(N_ACTIONS).map(argmax).collect()

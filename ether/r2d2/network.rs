@@ -123,6 +123,18 @@ pub struct StepInputs {
     pub reset: Vec<bool>,
 }
 
+/// The inputs of one acting step of N actors ([`AgentNet::act`]).
+#[derive(Clone, Copy, Debug)]
+pub struct ActInputs<'a> {
+    /// Frames `[N, C, S, S]` in [0, 1].
+    pub obs: &'a Arc<Tensor>,
+    /// Goal encodings `[N, goal_out]`.
+    pub goal_enc: &'a Tensor,
+    /// Previous action and env reward of each actor, `[N]`.
+    pub prev_actions: &'a [usize],
+    pub prev_rewards: &'a [f32],
+}
+
 /// Output of [`AgentNet::unroll`].
 #[derive(Clone, Copy, Debug)]
 pub struct Unrolled {
@@ -425,19 +437,21 @@ impl AgentNet {
     /// → (Q `[N, 7]`, h′, c′). BatchNorm in `mode` (train while acting, spec
     /// §3.1); in train mode the batch statistics stay on the tape for
     /// [`AgentNet::fold_bn`].
-    #[allow(clippy::too_many_arguments)]
     #[track_caller]
     pub fn act(
         &self,
         tape: &mut Tape,
         params: &Params,
-        obs: &Arc<Tensor>,
-        goal_enc: &Tensor,
-        prev_actions: &[usize],
-        prev_rewards: &[f32],
+        inputs: ActInputs<'_>,
         state: (&Tensor, &Tensor),
         mode: Mode,
     ) -> (Tensor, Tensor, Tensor) {
+        let ActInputs {
+            obs,
+            goal_enc,
+            prev_actions,
+            prev_rewards,
+        } = inputs;
         tape.clear();
         let n = prev_actions.len();
         let shape = self.obs_shape(n);
@@ -539,16 +553,13 @@ pub(crate) mod tests {
         let obs = Arc::new(Tensor::from_vec(&net.obs_shape(n), obs));
         let e = t.value(g).clone();
         let h = Tensor::zeros(&[n, 1024]);
-        let (q, h2, c2) = net.act(
-            &mut t,
-            &p,
-            &obs,
-            &e,
-            &[0, 3],
-            &[0.0, 1.0],
-            (&h, &h),
-            Mode::Train,
-        );
+        let inputs = ActInputs {
+            obs: &obs,
+            goal_enc: &e,
+            prev_actions: &[0, 3],
+            prev_rewards: &[0.0, 1.0],
+        };
+        let (q, h2, c2) = net.act(&mut t, &p, inputs, (&h, &h), Mode::Train);
         assert_eq!(q.shape(), &[2, 7]);
         assert_eq!(h2.shape(), &[2, 1024]);
         assert_eq!(c2.shape(), &[2, 1024]);
@@ -596,16 +607,13 @@ pub(crate) mod tests {
                 &net.obs_shape(b),
                 obs.data()[r.start * ol..r.end * ol].to_vec(),
             );
-            let (q, h2, c2) = net.act(
-                &mut t2,
-                &p,
-                &Arc::new(o),
-                &eo,
-                &inp.prev_actions[r.clone()],
-                &inp.prev_rewards[r.clone()],
-                (&h, &c),
-                Mode::Eval,
-            );
+            let inputs = ActInputs {
+                obs: &Arc::new(o),
+                goal_enc: &eo,
+                prev_actions: &inp.prev_actions[r.clone()],
+                prev_rewards: &inp.prev_rewards[r.clone()],
+            };
+            let (q, h2, c2) = net.act(&mut t2, &p, inputs, (&h, &c), Mode::Eval);
             for (a, bq) in q.data().iter().zip(&q_all.data()[r.start * 7..r.end * 7]) {
                 assert!((a - bq).abs() < 1e-5, "step {s}: {a} vs {bq}");
             }

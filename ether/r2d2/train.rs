@@ -31,7 +31,7 @@
 use super::epsilon::epsilon;
 use super::feedback::feedbacks;
 use super::learner::Learner;
-use super::network::{AgentNet, GOAL_LEN, N_ACTIONS};
+use super::network::{ActInputs, AgentNet, GOAL_LEN, N_ACTIONS};
 use super::progress::Progress;
 use super::replay::{Replay, SequenceDeque, Transition};
 use super::snapshot::{read_snapshot, write_snapshot};
@@ -670,14 +670,18 @@ impl<'a> ActorLoop<'a> {
         let learner = &mut self.learner;
         let goal_enc = self.goal_cache.rows(&learner.net, &learner.online, &goals);
         let prev_actions: Vec<usize> = self.prev_actions.iter().map(|&a| a as usize).collect();
+        let inputs = ActInputs {
+            obs: &self.obs,
+            goal_enc: &goal_enc,
+            prev_actions: &prev_actions,
+            prev_rewards: &self.prev_rewards,
+        };
+        let state = (&self.h, &self.c);
         let (q, h, c) = learner.net.act(
             &mut self.act_tape,
             &learner.online,
-            &self.obs,
-            &goal_enc,
-            &prev_actions,
-            &self.prev_rewards,
-            (&self.h, &self.c),
+            inputs,
+            state,
             Mode::Train,
         );
         AgentNet::fold_bn(&mut learner.online, &self.act_tape);

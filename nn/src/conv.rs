@@ -3,7 +3,7 @@
 //!
 //! Parameters: `<prefix>.weight` [O, C, k, k], `<prefix>.bias` `[O]` (optional).
 
-use crate::init::{join, Init};
+use crate::init::Init;
 use autodiff::{ParamId, Params, Tape, Var};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -98,11 +98,10 @@ impl Conv2d {
     ) -> Self {
         let (c, o, k) = (cfg.in_channels, cfg.out_channels, cfg.kernel_size);
         let (fan_in, fan_out) = (c * k * k, o * k * k);
-        let w = cfg.init.weight(&[o, c, k, k], fan_in, fan_out, rng);
-        let weight = params.add(&join(prefix, "weight"), w);
-        let bias = cfg
-            .bias
-            .then(|| params.add(&join(prefix, "bias"), cfg.init.bias(o, fan_in, rng)));
+        let shape = [o, c, k, k];
+        let (weight, bias) =
+            cfg.init
+                .register(params, prefix, &shape, (fan_in, fan_out), cfg.bias, rng);
         Self {
             cfg: *cfg,
             weight,

@@ -7,10 +7,13 @@
 //!   U(−0.08, 0.08): the original code's encoder/MLP layers — spec §4.1;
 //! - N(0, 1) for embedding tables — PyTorch's `nn.Embedding`.
 //!
+//! Layers with a weight and an optional bias register both through
+//! [`Init::register`].
+//!
 //! To add a scheme: a variant of [`Init`] (serde, documented) and its arm in
 //! [`Init::weight`] / [`Init::bias`].
 
-use autodiff::Tensor;
+use autodiff::{ParamId, Params, Tensor};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -71,6 +74,31 @@ impl Init {
             Init::Default => uniform_sym(&[n], 1.0 / (fan_in as f32).sqrt(), rng),
             Init::KaimingNormalFanOut { bias_bound, .. } => uniform_sym(&[n], bias_bound, rng),
         }
+    }
+}
+
+impl Init {
+    /// Register a layer's `<prefix>.weight` of `shape` and, with `bias`,
+    /// `<prefix>.bias` of `shape[0]` elements (weight drawn first): the
+    /// parameters of a linear or convolution layer, `fans` = (fan_in, fan_out).
+    ///
+    /// # Panics
+    /// If a name is already registered.
+    #[track_caller]
+    pub fn register<R: Rng + ?Sized>(
+        &self,
+        params: &mut Params,
+        prefix: &str,
+        shape: &[usize],
+        (fan_in, fan_out): (usize, usize),
+        bias: bool,
+        rng: &mut R,
+    ) -> (ParamId, Option<ParamId>) {
+        let w = self.weight(shape, fan_in, fan_out, rng);
+        let weight = params.add(&join(prefix, "weight"), w);
+        let bias =
+            bias.then(|| params.add(&join(prefix, "bias"), self.bias(shape[0], fan_in, rng)));
+        (weight, bias)
     }
 }
 

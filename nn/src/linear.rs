@@ -2,7 +2,7 @@
 //!
 //! Parameters: `<prefix>.weight` [out, in], `<prefix>.bias` `[out]` (optional).
 
-use crate::init::{join, Init};
+use crate::init::Init;
 use autodiff::{ParamId, Params, Tape, Var};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -71,11 +71,9 @@ impl Linear {
         rng: &mut R,
     ) -> Self {
         let (fi, fo) = (cfg.in_features, cfg.out_features);
-        let w = cfg.init.weight(&[fo, fi], fi, fo, rng);
-        let weight = params.add(&join(prefix, "weight"), w);
-        let bias = cfg
-            .bias
-            .then(|| params.add(&join(prefix, "bias"), cfg.init.bias(fo, fi, rng)));
+        let (weight, bias) = cfg
+            .init
+            .register(params, prefix, &[fo, fi], (fi, fo), cfg.bias, rng);
         Self {
             cfg: *cfg,
             weight,
