@@ -840,6 +840,38 @@ pub fn col_sums_add(dst: &mut [f32], src: &[f32], cols: usize) {
     }
 }
 
+/// The time loop of the sequence forwards, shared by the LSTM and the GRU:
+/// for each step t, `hprev_t ← keep_t ⊙ h_{t−1}` (h0 at t = 0; no `keep` =
+/// all ones), then `cell(t, hprev_t, h_t)`, the variant's recurrent GEMM and
+/// gate maths, which writes h_t `[B, H]`.
+fn forward_steps(
+    d: SeqDims,
+    hs: &mut [f32],
+    hprev: &mut [f32],
+    h0: &[f32],
+    keep: Option<&[f32]>,
+    mut cell: impl FnMut(usize, &[f32], &mut [f32]),
+) {
+    let (b, h) = (d.batch, d.hidden);
+    let bh = b * h;
+    for t in 0..d.steps {
+        let (done_h, cur_h) = hs.split_at_mut(t * bh);
+        let h_last = if t == 0 { h0 } else { &done_h[(t - 1) * bh..] };
+        let hp = &mut hprev[t * bh..(t + 1) * bh];
+        for (r, (dst, src)) in hp
+            .chunks_exact_mut(h)
+            .zip(h_last.chunks_exact(h))
+            .enumerate()
+        {
+            let k = keep_at(keep, t, b, r);
+            for (x, &y) in dst.iter_mut().zip(src) {
+                *x = k * y;
+            }
+        }
+        cell(t, hp, &mut cur_h[..bh]);
+    }
+}
+
 /// What [`lstm_seq_fwd`] writes: `hs`, `cs` `[T·B, H]`, `act` `[T·B, 4H]`,
 /// `hprev` `[T·B, H]`; `scratch` `[B, 4H]`.
 #[derive(Debug)]
@@ -931,53 +963,30 @@ pub fn lstm_seq_fwd(out: LstmSeqOut<'_>, inp: LstmSeqIn<'_>, d: SeqDims) {
     }
     let par = crate::par::faer_par(b * h * g);
     let rec = Recurrent::new(w_hh, g, h, b, t_len >= PACK_MIN_STEPS);
-    for t in 0..t_len {
-        let (done_h, cur_h) = hs.split_at_mut(t * bh);
+    forward_steps(d, hs, hprev, h0, keep, |t, hp, h_t| {
         let (done_c, cur_c) = cs.split_at_mut(t * bh);
-        let h_last = if t == 0 { h0 } else { &done_h[(t - 1) * bh..] };
         let c_last = if t == 0 { c0 } else { &done_c[(t - 1) * bh..] };
-        let hp = &mut hprev[t * bh..(t + 1) * bh];
-        for (r, (dst, src)) in hp
-            .chunks_exact_mut(h)
-            .zip(h_last.chunks_exact(h))
-            .enumerate()
-        {
-            let k = keep_at(keep, t, b, r);
-            for (x, &y) in dst.iter_mut().zip(src) {
-                *x = k * y;
-            }
-        }
         let a_t = &mut act[t * b * g..(t + 1) * b * g];
         recurrent_gemm(a_t, scratch, hp, &rec, b, h, g, par);
-        for_rows(
-            b,
-            g,
-            a_t,
-            g,
-            &mut cur_c[..bh],
-            h,
-            &mut cur_h[..bh],
-            h,
-            |r, a, c, ho| {
-                let k = f32x8::splat(keep_at(keep, t, b, r));
-                let cp = &c_last[r * h..(r + 1) * h];
-                for j in (0..h).step_by(L) {
-                    let n = L.min(h - j);
-                    let i = sigmoid8(ld(a, j, n));
-                    let f = sigmoid8(ld(a, h + j, n));
-                    let gg = tanh8(ld(a, 2 * h + j, n));
-                    let o = sigmoid8(ld(a, 3 * h + j, n));
-                    let cn = f * (k * ld(cp, j, n)) + i * gg;
-                    st(a, j, n, i);
-                    st(a, h + j, n, f);
-                    st(a, 2 * h + j, n, gg);
-                    st(a, 3 * h + j, n, o);
-                    st(c, j, n, cn);
-                    st(ho, j, n, o * tanh8(cn));
-                }
-            },
-        );
-    }
+        for_rows(b, g, a_t, g, &mut cur_c[..bh], h, h_t, h, |r, a, c, ho| {
+            let k = f32x8::splat(keep_at(keep, t, b, r));
+            let cp = &c_last[r * h..(r + 1) * h];
+            for j in (0..h).step_by(L) {
+                let n = L.min(h - j);
+                let i = sigmoid8(ld(a, j, n));
+                let f = sigmoid8(ld(a, h + j, n));
+                let gg = tanh8(ld(a, 2 * h + j, n));
+                let o = sigmoid8(ld(a, 3 * h + j, n));
+                let cn = f * (k * ld(cp, j, n)) + i * gg;
+                st(a, j, n, i);
+                st(a, h + j, n, f);
+                st(a, 2 * h + j, n, gg);
+                st(a, 3 * h + j, n, o);
+                st(c, j, n, cn);
+                st(ho, j, n, o * tanh8(cn));
+            }
+        });
+    });
 }
 
 /// What [`lstm_seq_bwd`] writes: `dgates` `[T·B, 4H]`, `dh0`, `dc0`
@@ -1197,15 +1206,12 @@ pub fn gru_seq_fwd(out: GruSeqOut<'_>, inp: GruSeqIn<'_>, d: SeqDims) {
     let bias = b_hh.unwrap_or(&zero_bias);
     let par = crate::par::faer_par(b * h * g);
     let rec = Recurrent::new(w_hh, g, h, b, t_len >= PACK_MIN_STEPS);
-    for t in 0..t_len {
-        let (done_h, cur_h) = hs.split_at_mut(t * bh);
-        let h_last = if t == 0 { h0 } else { &done_h[(t - 1) * bh..] };
-        let hp = &mut hprev[t * bh..(t + 1) * bh];
-        hp.copy_from_slice(&h_last[..bh]);
+    // No resets: hprev_t is h_{t−1} itself.
+    forward_steps(d, hs, hprev, h0, None, |t, hp_ro, h_t| {
         gh[..b * g].fill(0.0);
         let (gh, ght) = gh.split_at_mut(b * g);
-        recurrent_gemm(gh, ght, hp, &rec, b, h, g, par);
-        let (gh_ro, hp_ro): (&[f32], &[f32]) = (gh, hp);
+        recurrent_gemm(gh, ght, hp_ro, &rec, b, h, g, par);
+        let gh_ro: &[f32] = gh;
         let gi_t = &gi[t * b * g..(t + 1) * b * g];
         for_rows(
             b,
@@ -1214,7 +1220,7 @@ pub fn gru_seq_fwd(out: GruSeqOut<'_>, inp: GruSeqIn<'_>, d: SeqDims) {
             g,
             &mut ghn[t * bh..(t + 1) * bh],
             h,
-            &mut cur_h[..bh],
+            h_t,
             h,
             |r, a, gn, ho| {
                 let (x, y) = (&gi_t[r * g..(r + 1) * g], &gh_ro[r * g..(r + 1) * g]);
@@ -1233,7 +1239,7 @@ pub fn gru_seq_fwd(out: GruSeqOut<'_>, inp: GruSeqIn<'_>, d: SeqDims) {
                 }
             },
         );
-    }
+    });
 }
 
 /// What [`gru_seq_bwd`] writes: `dgi`, `dgh` `[T·B, 3H]`, `dh0` `[B, H]`;
