@@ -20,7 +20,7 @@ use crate::config::Config;
 use crate::eval::EvalFile;
 use crate::her::{preset_sets, AgentKind, Preset};
 use crate::logging::plot::{fmt_tick, write_chart, Chart, RefLine, Series};
-use crate::run_summary::{RunSummary, WallSeconds};
+use crate::run_summary::{LanguageSummary, RunSummary, WallSeconds};
 use anyhow::{anyhow, bail, Context, Result};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -65,6 +65,9 @@ pub struct Run {
     /// Alignment of the last RG validation pass, %.
     pub any_colour: Option<f64>,
     pub any_shape: Option<f64>,
+    /// The language of the last RG round (`summary.json`, else the last
+    /// `rg_lang/*` row of `metrics.jsonl`).
+    pub language: Option<LanguageSummary>,
 }
 
 /// Keys that never define a group.
@@ -91,12 +94,28 @@ fn flatten(t: &toml::Table, prefix: &str, out: &mut BTreeMap<String, String>) {
     }
 }
 
+/// The rows of a JSONL file; where it is missing, those of its gzipped copy
+/// `<path>.gz` (how `tools/collect-run.sh` stores a large `metrics.jsonl`);
+/// neither: none.
 fn read_jsonl(path: &Path) -> Result<Vec<serde_json::Value>> {
-    if !path.exists() {
+    let gz = path.with_extension("jsonl.gz");
+    let (path, text) = if path.exists() {
+        let t = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        (path.to_path_buf(), t)
+    } else if gz.exists() {
+        use std::io::Read;
+        let f =
+            std::fs::File::open(&gz).with_context(|| format!("cannot read {}", gz.display()))?;
+        let mut t = String::new();
+        flate2::read::GzDecoder::new(f)
+            .read_to_string(&mut t)
+            .with_context(|| format!("{} is not a readable gzip of JSON lines", gz.display()))?;
+        (gz, t)
+    } else {
         return Ok(Vec::new());
-    }
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    };
+    let path = path.as_path();
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
@@ -183,7 +202,11 @@ pub fn read_run(dir: &Path) -> Result<Run> {
     let metrics = read_jsonl(&dir.join("metrics.jsonl"))?;
     let mut curve = Vec::new();
     let (mut last_step, mut any_colour, mut any_shape) = (0u64, None, None);
+    let mut language = None;
     for row in &metrics {
+        if let Some(l) = LanguageSummary::from_row(row) {
+            language = Some(l);
+        }
         let step = row["step"].as_u64().unwrap_or(0);
         last_step = last_step.max(step);
         if let Some(v) = row["train/success_ratio"].as_f64() {
@@ -211,6 +234,7 @@ pub fn read_run(dir: &Path) -> Result<Run> {
     if let Some(h) = s.and_then(|s| s.hindsight.as_ref()) {
         any_colour = h.any_colour.or(any_colour);
         any_shape = h.any_shape.or(any_shape);
+        language = h.language.clone().or(language);
     }
     let mut evals = Vec::new();
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
@@ -262,6 +286,7 @@ pub fn read_run(dir: &Path) -> Result<Run> {
         commit,
         any_colour,
         any_shape,
+        language,
     })
 }
 
@@ -551,6 +576,53 @@ fn section_alignment(s: &mut String, groups: &[Group]) {
     s.push('\n');
 }
 
+/// The emergent language of the last RG round (`rg::language`), for the
+/// groups whose runs measured it; left out when none did.
+fn section_language(s: &mut String, groups: &[Group]) {
+    let rows: Vec<(&Group, Vec<&Run>, bool)> = groups
+        .iter()
+        .map(|g| {
+            let (runs, fin) = g.shown();
+            (g, runs, fin)
+        })
+        .filter(|(_, runs, _)| runs.iter().any(|r| r.language.is_some()))
+        .collect();
+    if rows.is_empty() {
+        return;
+    }
+    s.push_str("## Language\n\nThe speaker's greedy messages on the first `rg.language_sample` validation stimuli of \
+        the last RG round (`rg::language`; the paper has no such table): topographic similarity against the view's \
+        cells and against its set of visible objects, positional and bag-of-symbols disentanglement over the \
+        goal-relevant object's colour and shape, message entropy (nats), distinct messages and mean length; \
+        mean ± std over the runs shown that measured it.\n\n\
+        | group | agent | runs (seeds) | topsim cells | topsim objects | posdis | bosdis | entropy | distinct | length |\n\
+        |---|---|---|---|---|---|---|---|---|---|\n");
+    for (g, runs, fin) in rows {
+        let with: Vec<&LanguageSummary> = runs.iter().filter_map(|r| r.language.as_ref()).collect();
+        let col = |f: &dyn Fn(&LanguageSummary) -> Option<f64>| {
+            let v: Vec<f64> = with.iter().filter_map(|l| f(l)).collect();
+            pm(&v)
+        };
+        let _ = writeln!(
+            s,
+            "| {} | {} | {}{} ({}) | {} | {} | {} | {} | {} | {} | {} |",
+            g.id,
+            g.label(),
+            with.len(),
+            if fin { "" } else { " unfinished" },
+            seeds(&runs),
+            col(&|l| l.topsim_cells),
+            col(&|l| l.topsim_objects),
+            col(&|l| l.posdis),
+            col(&|l| l.bosdis),
+            col(&|l| l.msg_entropy),
+            col(&|l| l.distinct_messages),
+            col(&|l| l.mean_length),
+        );
+    }
+    s.push('\n');
+}
+
 fn section_cost(s: &mut String, groups: &[Group]) {
     s.push_str("## Cost\n\nWall seconds per 1 000 observations by phase (from `summary.json`; a run without one \
         has only its total from the last `time/sps`), mean over the runs shown, and the machine.\n\n\
@@ -784,7 +856,8 @@ pub fn csv(runs: &[Run], groups: &[Group]) -> String {
             ",eval_{n}_success_pct,eval_{n}_wrong_pickup_pct,eval_{n}_timeout_pct"
         );
     }
-    s.push_str(",any_colour_pct,any_shape_pct,s_per_1k_total,s_per_1k_learner,s_per_1k_acting,s_per_1k_supervised,s_per_1k_rg,machine,commit\n");
+    s.push_str(",any_colour_pct,any_shape_pct,s_per_1k_total,s_per_1k_learner,s_per_1k_acting,s_per_1k_supervised,s_per_1k_rg,machine,commit,\
+        lang_topsim_cells,lang_topsim_objects,lang_posdis,lang_bosdis,lang_msg_entropy,lang_distinct_messages,lang_mean_length\n");
     let f = |v: Option<f64>| v.map_or(String::new(), |x| format!("{x:.4}"));
     for g in groups {
         for r in &g.runs {
@@ -826,6 +899,19 @@ pub fn csv(runs: &[Run], groups: &[Group]) -> String {
             }
             row.push(csv_field(&r.machine));
             row.push(csv_field(&r.commit));
+            // the language of the last RG round, after the older columns
+            let l = r.language.as_ref();
+            for v in [
+                l.and_then(|l| l.topsim_cells),
+                l.and_then(|l| l.topsim_objects),
+                l.and_then(|l| l.posdis),
+                l.and_then(|l| l.bosdis),
+                l.and_then(|l| l.msg_entropy),
+                l.and_then(|l| l.distinct_messages),
+                l.and_then(|l| l.mean_length),
+            ] {
+                row.push(f(v));
+            }
             s.push_str(&row.join(","));
             s.push('\n');
         }
@@ -843,6 +929,7 @@ pub fn render(groups: &[Group]) -> String {
     section_success(&mut s, groups);
     section_eval(&mut s, groups);
     section_alignment(&mut s, groups);
+    section_language(&mut s, groups);
     section_cost(&mut s, groups);
     section_overrides(&mut s, groups);
     s
@@ -948,6 +1035,26 @@ pub fn write_learning_curve(dir: &Path, agent: AgentKind) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_gzipped_metrics_file_reads_as_the_plain_one() {
+        use std::io::Write;
+        let dir = std::env::temp_dir().join(format!("ether-report-gz-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let plain = dir.join("metrics.jsonl");
+        std::fs::write(&plain, "{\"step\":1,\"x\":0.5}\n\n{\"step\":2}\n").unwrap();
+        let want = read_jsonl(&plain).unwrap();
+        assert_eq!(want.len(), 2);
+        let mut z = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+        z.write_all(&std::fs::read(&plain).unwrap()).unwrap();
+        std::fs::write(dir.join("metrics.jsonl.gz"), z.finish().unwrap()).unwrap();
+        std::fs::remove_file(&plain).unwrap();
+        assert_eq!(read_jsonl(&plain).unwrap(), want);
+        std::fs::write(dir.join("metrics.jsonl.gz"), b"not gzip").unwrap();
+        let e = format!("{:#}", read_jsonl(&plain).unwrap_err());
+        assert!(e.contains("metrics.jsonl.gz is not a readable gzip"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     #[test]
     fn mean_band_interpolates_within_each_curve() {

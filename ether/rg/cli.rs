@@ -4,8 +4,10 @@
 //! accuracy and the alignment metrics, and write a run folder
 //! (`config.toml`, `metrics.jsonl`, TensorBoard events, `accuracy.svg`, and
 //! after every epoch `checkpoint/` with the model, Adam and the game's RNG,
-//! from which `ether rg --resume DIR` continues bit for bit). [`rollout`] is
-//! shared with `ether cooccurrence`.
+//! from which `ether rg --resume DIR` continues bit for bit, and the
+//! epoch's language analysis `rg/round-NNNN/` with its `rg_lang/*` keys,
+//! see [`crate::rg::language`]). `ether rg show RUN` prints a sample of a
+//! round's message dump. [`rollout`] is shared with `ether cooccurrence`.
 
 use crate::config::Config;
 use crate::env::cli::Policy;
@@ -32,7 +34,11 @@ use std::path::{Path, PathBuf};
 
 /// Arguments of `ether rg`.
 #[derive(Debug, Args)]
+#[command(args_conflicts_with_subcommands = true)]
 pub struct RgArgs {
+    /// `ether rg show RUN --round N`: a sample of a round's message dump.
+    #[command(subcommand)]
+    pub action: Option<RgAction>,
     /// Who acts while the stimuli are collected.
     #[arg(long, value_enum, default_value_t = Policy::Expert)]
     pub stimuli: Policy,
@@ -61,6 +67,15 @@ pub struct RgArgs {
     /// `fp32`, `bf16` or `auto`.
     #[arg(long, value_name = "fp32|bf16|auto")]
     pub precision: Option<String>,
+}
+
+/// Subcommands of `ether rg`.
+#[derive(Debug, clap::Subcommand)]
+pub enum RgAction {
+    /// Print a sample of an RG round's message dump (stimulus, visible
+    /// objects, message words, the listener's choice) and write a PNG strip
+    /// of the stimuli; for `ether rg` and ETHER / ETHER+ run folders.
+    Show(crate::rg::language::ShowArgs),
 }
 
 /// What `checkpoint/state.json` of an `ether rg` run folder holds besides
@@ -143,6 +158,9 @@ pub fn collect_stimuli(policy: Policy, episodes: usize, cfg: &Config) -> Stimuli
 /// or unwritable run folder, or (with `--resume`) a missing or corrupt
 /// checkpoint.
 pub fn run(args: RgArgs) -> Result<()> {
+    if let Some(RgAction::Show(a)) = &args.action {
+        return crate::rg::language::show(a);
+    }
     if let Some(dir) = &args.resume {
         return resume(dir, &args.sets, kernels_cli(&args));
     }
@@ -171,6 +189,7 @@ pub fn run(args: RgArgs) -> Result<()> {
     // Collect and check the stimuli before anything is written.
     let data = collect_checked(args.stimuli, args.episodes, &cfg)?;
     prepare_dir(&out)?;
+    let _lock = crate::run_folder::lock_folder(&out)?;
     crate::kernels::write(&out, &kernels)?;
     write_atomic(
         &out.join("config.toml"),
@@ -214,6 +233,7 @@ fn resume(dir: &Path, sets: &[String], kernels: crate::kernels::Cli) -> Result<(
     })?;
     let mut cfg = Config::load(Some(&cp), sets)
         .with_context(|| format!("--resume: cannot use {}", cp.display()))?;
+    let _lock = crate::run_folder::lock_folder(dir)?;
     crate::kernels::resume_run(dir, kernels, &mut cfg)?;
     let sp = checkpoint_dir(dir).join("state.json");
     let st: RgState = serde_json::from_str(&std::fs::read_to_string(&sp).with_context(|| {
@@ -360,6 +380,15 @@ fn train_game(
         log.record("time/epoch_s", t0.elapsed().as_secs_f64());
         log.record("time/rg_update_ms", tr.ms_per_batch());
         log.record("time/rg_val_batch_ms", va.ms_per_batch());
+        // one RG round per epoch: rg_lang/* keys and rg/round-NNNN/
+        let lang = crate::rg::language::record_round(
+            &mut log,
+            epoch as u64,
+            data,
+            &tok,
+            &va,
+            cfg.rg.language_sample,
+        )?;
         log.dump(epoch as u64)?;
         // Every epoch reaches the disk (an epoch of a paper-size run takes minutes).
         log.flush()?;
@@ -392,6 +421,9 @@ fn train_game(
             t0.elapsed().as_secs_f64(),
             eta(epoch, cfg.rg.epochs, run_t0.elapsed().as_secs_f64() / (epoch + 1 - first) as f64)
         );
+        if let Some(l) = &lang {
+            println!("epoch {epoch}: {}", crate::rg::language::one_line(l));
+        }
         tr_curve.push((epoch as f64, tr.accuracy()));
         va_curve.push((epoch as f64, va.accuracy()));
         let state = RgState {
