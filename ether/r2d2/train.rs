@@ -349,8 +349,9 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&out)
         .with_context(|| format!("cannot create output folder {}", out.display()))?;
-    let _lock = crate::run_folder::lock_folder(&out)?;
+    // (a bad kernel policy removes the still empty folder)
     crate::kernels::start_run(&out, kernels_cli(args), &mut cfg)?;
+    let _lock = crate::run_folder::lock_folder(&out)?;
     let text = format!("# git commit {}\n{}", git_commit(), cfg.to_toml());
     std::fs::write(out.join("config.toml"), text)
         .with_context(|| format!("cannot write {}", out.join("config.toml").display()))?;
