@@ -197,7 +197,7 @@ impl ReplayReport {
 }
 
 fn hex(s: &str) -> Result<Vec<u8>> {
-    if s.len() % 2 != 0 {
+    if !s.len().is_multiple_of(2) {
         bail!("hex string has odd length {}", s.len());
     }
     (0..s.len() / 2)

@@ -115,7 +115,7 @@ impl SupData {
     /// frozen validation side is full), the rest to training.
     pub fn add_positive(&mut self, item: SupItem) {
         self.positives += 1;
-        let to_val = self.positives % self.val_every as u64 == 0
+        let to_val = self.positives.is_multiple_of(self.val_every as u64)
             && !(self.val_frozen && self.val.len() == self.val_capacity);
         if to_val {
             push_ring(&mut self.val, &mut self.val_head, self.val_capacity, item);

@@ -480,7 +480,10 @@ impl Learner {
                 Buffers::Keep,
             ),
             TargetUpdate::Hard => {
-                if self.updates % self.cfg.hard_update_interval as u64 == 0 {
+                if self
+                    .updates
+                    .is_multiple_of(self.cfg.hard_update_interval as u64)
+                {
                     nn::hard_update(&mut self.target, &self.online, Buffers::Keep);
                 }
             }

@@ -258,7 +258,7 @@ mod tests {
             prev_reward: i as f32 * 0.5,
             action: ((i + 1) % 7) as u8,
             reward: -1.0,
-            done: i % 3 == 0,
+            done: i.is_multiple_of(3),
             state_h: vec![i as f32; 2],
             state_c: vec![-(i as f32); 2],
         }

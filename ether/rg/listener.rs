@@ -287,7 +287,7 @@ impl Listener {
         let g = ms[0];
         let n = tape.shape(stimuli)[0];
         assert!(
-            n % g == 0 && n > 0,
+            n.is_multiple_of(g) && n > 0,
             "Listener::forward: {n} stimuli do not split into {g} games"
         );
         let f = self.features(tape, params, encoder, stimuli, mode);
