@@ -1008,32 +1008,7 @@ unsafe fn kernel_bf16<const R: usize, const PFA: bool>(
         a = a.add(R);
         b = b.add(32);
     }
-    let va = _mm512_set1_ps(alpha);
-    let m0: __mmask16 = if w >= 16 {
-        0xffff
-    } else {
-        (1u32 << w) as u16 - 1
-    };
-    let m1: __mmask16 = if w >= 32 {
-        0xffff
-    } else if w <= 16 {
-        0
-    } else {
-        (1u32 << (w - 16)) as u16 - 1
-    };
-    for r in 0..R {
-        let row = c.add(r * ldc);
-        let (x0, x1) = if add {
-            (
-                _mm512_fmadd_ps(lo[r], va, _mm512_maskz_loadu_ps(m0, row)),
-                _mm512_fmadd_ps(hi[r], va, _mm512_maskz_loadu_ps(m1, row.add(16))),
-            )
-        } else {
-            (_mm512_mul_ps(lo[r], va), _mm512_mul_ps(hi[r], va))
-        };
-        _mm512_mask_storeu_ps(row, m0, x0);
-        _mm512_mask_storeu_ps(row.add(16), m1, x1);
-    }
+    store_tile::<R>(c, ldc, alpha, add, w, &lo, &hi);
 }
 
 /// The portable bf16 register tile (32-wide B panels): [`kernel_bf16`]'s
@@ -1151,6 +1126,49 @@ unsafe fn tile(
     }
 }
 
+/// The end of an AVX-512 register tile (fp32 and bf16 kernels): row r's
+/// columns 0..16 in `lo[r]`, 16..32 in `hi[r]`, written as `C[r, 0..w] =
+/// alpha · acc`, or `C += alpha · acc` with `add`, masked to `w` ≤ 32 columns.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn store_tile<const R: usize>(
+    c: *mut f32,
+    ldc: usize,
+    alpha: f32,
+    add: bool,
+    w: usize,
+    lo: &[__m512; R],
+    hi: &[__m512; R],
+) {
+    let va = _mm512_set1_ps(alpha);
+    let m0: __mmask16 = if w >= 16 {
+        0xffff
+    } else {
+        (1u32 << w) as u16 - 1
+    };
+    let m1: __mmask16 = if w >= 32 {
+        0xffff
+    } else if w <= 16 {
+        0
+    } else {
+        (1u32 << (w - 16)) as u16 - 1
+    };
+    for r in 0..R {
+        let row = c.add(r * ldc);
+        let (x0, x1) = if add {
+            (
+                _mm512_fmadd_ps(lo[r], va, _mm512_maskz_loadu_ps(m0, row)),
+                _mm512_fmadd_ps(hi[r], va, _mm512_maskz_loadu_ps(m1, row.add(16))),
+            )
+        } else {
+            (_mm512_mul_ps(lo[r], va), _mm512_mul_ps(hi[r], va))
+        };
+        _mm512_mask_storeu_ps(row, m0, x0);
+        _mm512_mask_storeu_ps(row.add(16), m1, x1);
+    }
+}
+
 /// The AVX-512 register tile: `C[0..R, 0..w] (+)= alpha · Apanel · Bpanel`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
@@ -1185,32 +1203,7 @@ unsafe fn kernel<const R: usize, const PFA: bool>(
         a = a.add(R);
         b = b.add(32);
     }
-    let va = _mm512_set1_ps(alpha);
-    let m0: __mmask16 = if w >= 16 {
-        0xffff
-    } else {
-        (1u32 << w) as u16 - 1
-    };
-    let m1: __mmask16 = if w >= 32 {
-        0xffff
-    } else if w <= 16 {
-        0
-    } else {
-        (1u32 << (w - 16)) as u16 - 1
-    };
-    for r in 0..R {
-        let row = c.add(r * ldc);
-        let (x0, x1) = if add {
-            (
-                _mm512_fmadd_ps(lo[r], va, _mm512_maskz_loadu_ps(m0, row)),
-                _mm512_fmadd_ps(hi[r], va, _mm512_maskz_loadu_ps(m1, row.add(16))),
-            )
-        } else {
-            (_mm512_mul_ps(lo[r], va), _mm512_mul_ps(hi[r], va))
-        };
-        _mm512_mask_storeu_ps(row, m0, x0);
-        _mm512_mask_storeu_ps(row.add(16), m1, x1);
-    }
+    store_tile::<R>(c, ldc, alpha, add, w, &lo, &hi);
 }
 
 /// The AVX2 register tile: `C[0..R, 0..w] (+)= alpha · Apanel · Bpanel`
