@@ -18,7 +18,8 @@
 //! every training call, so both optimisers (R2D2's and the RG's / the
 //! supervised one's, each with its own moments, as in the original) update
 //! one set of weights and BN statistics. Nothing else runs in between, so
-//! this is the same function as one shared instance.
+//! this is the same function as one shared instance. Its values are saved
+//! once, with the agent (`online.safetensors`); a resume copies them in.
 //!
 //! Counts of "transitions" for the schedules are env transitions (all
 //! actors), checked once per loop iteration [O].
@@ -269,6 +270,12 @@ impl Hindsight {
             rg_seconds: 0.0,
             sup_profile: SupProfile::default(),
         })
+    }
+
+    /// The generator's ids of the encoder it shares with the agent (empty
+    /// when it has its own).
+    pub(super) fn shared_ids(&self) -> Vec<ParamId> {
+        self.enc_map.iter().map(|&(_, m)| m).collect()
     }
 
     /// Copy the agent's encoder into the generator.

@@ -3,8 +3,12 @@
 //!
 //! Three files in the checkpoint folder:
 //! - `generator.safetensors` ([`nn::checkpoint`]): the instruction
-//!   generator's / speaker's parameters and buffers, once, with the
-//!   supervised optimiser's moments;
+//!   generator's / speaker's parameters and buffers, with the supervised
+//!   optimiser's moments. With a shared encoder (ETHER family) its
+//!   `encoder.*` values are left out: they are the agent's
+//!   `r2d2.encoder.*`, in `online.safetensors`, and [`Hindsight::load`]
+//!   copies them from there (the supervised and RG optimisers' moments for
+//!   them are the generator's own and are kept);
 //! - `her.safetensors`: the RG optimiser's moments (`rg_adam.m.<param>`,
 //!   `rg_adam.v.<param>`, F32, one per trainable generator parameter), D_sup
 //!   (`dsup.train.obs` U8 `[n, obs_len]`, `dsup.train.goals` U8 `[n, 10]`,
@@ -18,8 +22,9 @@
 //!
 //! Checkpoints written before this module (`her.bin` with
 //! `generator_rg.safetensors`, which held the generator's parameters a
-//! second time) are still read, by [`legacy`]; the run's next checkpoint is
-//! written in this format.
+//! second time) are still read, by [`legacy`], and so are those whose
+//! `generator.safetensors` still holds the shared encoder (its values there
+//! are ignored); the run's next checkpoint is written in this format.
 //!
 //! To add state: a small value goes into [`HerFile`] (with
 //! `#[serde(default)]` so older checkpoints still load), an array into
@@ -32,6 +37,7 @@ use crate::env::view::VIEW_BYTES;
 use crate::env::world::{Color, Kind, Obj};
 use crate::run_folder::{rng_from, rng_state};
 use anyhow::{bail, Context, Result};
+use autodiff::Params;
 use nn::AdamState;
 use safetensors::tensor::{Dtype, TensorView};
 use safetensors::SafeTensors;
@@ -73,11 +79,12 @@ impl Hindsight {
     /// If a file cannot be written.
     pub fn save(&self, ck: &Path) -> Result<()> {
         let params = &self.model.params;
-        nn::checkpoint::save(
+        nn::checkpoint::save_except(
             &ck.join("generator.safetensors"),
             params,
             Some(&self.sup_adam),
             &BTreeMap::new(),
+            &self.shared_ids(),
         )?;
         let mut t = Arrays::default();
         let mut rg_adam_steps = BTreeMap::new();
@@ -139,17 +146,21 @@ impl Hindsight {
     }
 
     /// Restore what [`Hindsight::save`] wrote, or a checkpoint of an older
-    /// binary (`her.bin`, see [`legacy`]).
+    /// binary (`her.bin`, see [`legacy`]). `online` is the agent's restored
+    /// parameters, where a shared encoder is taken from.
     ///
     /// # Errors
     /// A missing, corrupt or mismatched file, named in the message.
-    pub fn load(&mut self, ck: &Path) -> Result<()> {
-        nn::checkpoint::load(
+    pub fn load(&mut self, ck: &Path, online: &Params) -> Result<()> {
+        let shared = self.shared_ids();
+        nn::checkpoint::load_except(
             &ck.join("generator.safetensors"),
             &mut self.model.params,
             Some(&mut self.sup_adam),
+            &shared,
         )
         .context("--resume: cannot load the instruction generator")?;
+        self.sync_in(online);
         let state = if ck.join("her.bin").exists() {
             legacy::load(self, ck)?
         } else {

@@ -663,7 +663,7 @@ impl<'a> ActorLoop<'a> {
         self.h = Tensor::from_vec(&[n, hsz], snap.h);
         self.c = Tensor::from_vec(&[n, hsz], snap.c);
         if let Some(her) = &mut self.her {
-            her.load(&ck)?;
+            her.load(&ck, &self.learner.online)?;
         }
         // Drop the rows written after the checkpoint (a killed run's tail).
         cut_back(&dir.join("metrics.jsonl"), self.state.metrics_bytes)

@@ -3,7 +3,8 @@
 //!
 //! Layout of a file (all tensors little-endian F32):
 //! - `<name>` for every parameter and buffer (dotted names, e.g.
-//!   `r2d2.core.lstm.w_ih`, `enc.bn0.running_mean`);
+//!   `r2d2.core.lstm.w_ih`, `enc.bn0.running_mean`), except those
+//!   [`save_except`] was told another file holds;
 //! - `adam.m.<name>`, `adam.v.<name>` for every trainable parameter when an
 //!   optimiser is saved (zeros for a parameter that has not stepped yet);
 //! - header metadata: `format` = [`FORMAT`], `adam.config` (JSON, informative),
@@ -25,7 +26,7 @@
 //! expected-key set in [`load`] so missing and extra keys stay errors.
 
 use crate::optim::{Adam, AdamState};
-use autodiff::{ParamKind, Params, Tensor};
+use autodiff::{ParamId, ParamKind, Params, Tensor};
 use safetensors::tensor::{Dtype, TensorView};
 use safetensors::SafeTensors;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
@@ -159,8 +160,28 @@ pub fn save(
     adam: Option<&Adam>,
     meta: &BTreeMap<String, String>,
 ) -> Result<(), CheckpointError> {
+    save_except(path, params, adam, meta, &[])
+}
+
+/// [`save`] without the values of the entries in `held_elsewhere`: tensors
+/// another file already stores (an encoder shared with another network).
+/// Their optimiser state, which is this `adam`'s own, is still written.
+/// Read such a file back with [`load_except`] and the same ids.
+///
+/// # Errors
+/// As [`save`].
+///
+/// # Panics
+/// As [`save`].
+pub fn save_except(
+    path: &Path,
+    params: &Params,
+    adam: Option<&Adam>,
+    meta: &BTreeMap<String, String>,
+    held_elsewhere: &[ParamId],
+) -> Result<(), CheckpointError> {
     let mut tensors: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
-    for id in params.ids() {
+    for id in params.ids().filter(|id| !held_elsewhere.contains(id)) {
         let name = params.name(id);
         assert!(
             !name.starts_with("adam."),
@@ -293,6 +314,27 @@ pub fn load(
     load_bytes(path, &bytes, params, adam)
 }
 
+/// [`load`] of a file written by [`save_except`]: the entries in
+/// `held_elsewhere` are left as they are (the caller fills them from where
+/// they are held). A file that does store them (written by [`save`]) is
+/// accepted too; their values are checked like any other and not installed.
+///
+/// # Errors
+/// As [`load`].
+pub fn load_except(
+    path: &Path,
+    params: &mut Params,
+    adam: Option<&mut Adam>,
+    held_elsewhere: &[ParamId],
+) -> Result<BTreeMap<String, String>, CheckpointError> {
+    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io {
+        path: path.to_path_buf(),
+        action: "read it",
+        source,
+    })?;
+    load_from(path, &bytes, params, adam, held_elsewhere)
+}
+
 /// [`load`] from the bytes of a checkpoint already in memory; `path` only
 /// names the source in errors.
 ///
@@ -303,6 +345,16 @@ pub fn load_bytes(
     bytes: &[u8],
     params: &mut Params,
     adam: Option<&mut Adam>,
+) -> Result<BTreeMap<String, String>, CheckpointError> {
+    load_from(path, bytes, params, adam, &[])
+}
+
+fn load_from(
+    path: &Path,
+    bytes: &[u8],
+    params: &mut Params,
+    adam: Option<&mut Adam>,
+    held_elsewhere: &[ParamId],
 ) -> Result<BTreeMap<String, String>, CheckpointError> {
     let p = || path.to_path_buf();
     let st = SafeTensors::deserialize(bytes).map_err(|e| CheckpointError::Format {
@@ -361,9 +413,17 @@ pub fn load_bytes(
     }
 
     // Expected keys, in model order: model entries, then the optimiser's.
+    let held = |id: &ParamId| held_elsewhere.contains(id);
     let mut expected: Vec<(String, Vec<usize>)> = params
         .ids()
+        .filter(|id| !held(id))
         .map(|id| (params.name(id).to_string(), params.get(id).shape().to_vec()))
+        .collect();
+    // Entries held elsewhere that the file stores anyway: checked, not installed.
+    let extra: Vec<(String, Vec<usize>)> = held_elsewhere
+        .iter()
+        .map(|&id| (params.name(id).to_string(), params.get(id).shape().to_vec()))
+        .filter(|(k, _)| st.names().iter().any(|n| *n == k))
         .collect();
     if adam.is_some() {
         for id in params.trainable_ids() {
@@ -381,7 +441,11 @@ pub fn load_bytes(
             });
         }
     }
-    let wanted: BTreeSet<&str> = expected.iter().map(|(k, _)| k.as_str()).collect();
+    let wanted: BTreeSet<&str> = expected
+        .iter()
+        .chain(&extra)
+        .map(|(k, _)| k.as_str())
+        .collect();
     for key in &in_file {
         // Without an optimiser to fill, the file's optimiser section is skipped.
         let skipped = adam.is_none() && (key.starts_with(ADAM_M) || key.starts_with(ADAM_V));
@@ -394,7 +458,7 @@ pub fn load_bytes(
     }
 
     let mut staged = Vec::with_capacity(expected.len());
-    for (key, shape) in &expected {
+    for (key, shape) in expected.iter().chain(&extra) {
         let view = st.tensor(key).map_err(|e| CheckpointError::Format {
             path: p(),
             key: Some(key.clone()),
@@ -449,7 +513,7 @@ pub fn load_bytes(
 
     // Everything is valid: install.
     let mut staged = staged.into_iter();
-    for id in params.ids().collect::<Vec<_>>() {
+    for id in params.ids().filter(|id| !held(id)).collect::<Vec<_>>() {
         let s = staged.next().expect("one staged tensor per entry");
         debug_assert_eq!(s.key, params.name(id));
         let shape = params.get(id).shape().to_vec();

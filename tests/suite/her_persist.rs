@@ -1,10 +1,13 @@
 //! The hindsight agents' checkpoint files (`ether/her/persist.rs`): a
 //! checkpoint in the format of the binaries before it (`her.bin`,
 //! `generator_rg.safetensors` holding the generator a second time, a bare
-//! `her.json`) still resumes, to the metrics of an uninterrupted run, and is
-//! rewritten in the new format. The old files are made here by
-//! [`write_legacy`], the old writer kept as test code: an ETHER+ smoke
-//! checkpoint is ~31 MB, too big for a fixture.
+//! `her.json`), and one whose `generator.safetensors` still holds the
+//! encoder shared with the agent (main at ab75962), still resume, to the
+//! metrics of an uninterrupted run, and are rewritten in the new format,
+//! which stores the shared encoder once. The old files are made here by
+//! [`write_legacy`] and [`write_generator_with_encoder`], the old writers
+//! kept as test code: an ETHER+ smoke checkpoint is ~31 MB, too big for a
+//! fixture.
 
 use crate::common::{resume_train, smoke_train, stderr, TmpDir};
 use autodiff::Params;
@@ -23,8 +26,9 @@ fn put_goal(o: &mut Vec<u8>, g: &[u32]) {
     o.extend(g.iter().map(|&w| w as u8));
 }
 
-/// The run in `dir`'s hindsight state, loaded from its checkpoint.
-fn load_hindsight(dir: &Path) -> Hindsight {
+/// The run in `dir`'s agent parameters and hindsight state, loaded from
+/// its checkpoint.
+fn load_hindsight(dir: &Path) -> (Params, Hindsight) {
     let cfg = Config::load(Some(&dir.join("config.toml")), &[]).expect("config.toml");
     let in_channels = 3 * paper_config(&cfg).frame_stack;
     let mut online = Params::new();
@@ -37,10 +41,34 @@ fn load_hindsight(dir: &Path) -> Hindsight {
         "r2d2",
         &mut rng,
     );
+    let ck = dir.join("checkpoint");
+    nn::checkpoint::load(&ck.join("online.safetensors"), &mut online, None).unwrap();
     let n = cfg.env.num_actors;
     let mut her = Hindsight::new(&cfg, &online, in_channels, n).expect("a hindsight agent");
-    her.load(&dir.join("checkpoint")).expect("checkpoint loads");
-    her
+    her.load(&ck, &online).expect("checkpoint loads");
+    (online, her)
+}
+
+/// `generator.safetensors` as main at ab75962 wrote it: every generator
+/// entry, the shared encoder included, with the supervised optimiser. The
+/// encoder there was the generator's copy from its last training call, older
+/// than the agent's; `stale` stands in for it.
+fn write_generator_with_encoder(her: &Hindsight, stale: &Params, ck: &Path) {
+    let mut params = her.model.params.clone();
+    for id in params.ids().collect::<Vec<_>>() {
+        if params.name(id).starts_with("encoder.") {
+            params.set(id, stale.get(id).clone());
+        }
+    }
+    let path = ck.join("generator.safetensors");
+    nn::checkpoint::save(&path, &params, Some(&her.sup_adam), &BTreeMap::new()).unwrap();
+}
+
+/// The tensor names in a safetensors file.
+fn keys(path: &Path) -> Vec<String> {
+    let bytes = std::fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    st.names().into_iter().cloned().collect()
 }
 
 /// `Hindsight::save` as the binaries before `her/persist.rs` wrote it,
@@ -113,7 +141,7 @@ fn an_old_format_checkpoint_resumes_exactly_and_is_rewritten_in_the_new_one() {
     let o = smoke_train("ether+", &a, &["--budget", "240"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let ck = a.join("checkpoint");
-    let her = load_hindsight(&a);
+    let (_, her) = load_hindsight(&a);
     std::fs::remove_file(ck.join("her.safetensors")).unwrap();
     write_legacy(&her, &ck);
     // The old files alone load to the same state: saving it again gives
@@ -122,7 +150,7 @@ fn an_old_format_checkpoint_resumes_exactly_and_is_rewritten_in_the_new_one() {
     let fresh = TmpDir::new("ether-her-persist", "fresh");
     std::fs::create_dir_all(&*again).unwrap();
     std::fs::create_dir_all(&*fresh).unwrap();
-    load_hindsight(&a).save(&again).unwrap();
+    load_hindsight(&a).1.save(&again).unwrap();
     her.save(&fresh).unwrap();
     for f in ["her.json", "her.safetensors"] {
         let read = |d: &Path| std::fs::read(d.join(f)).unwrap();
@@ -144,4 +172,71 @@ fn an_old_format_checkpoint_resumes_exactly_and_is_rewritten_in_the_new_one() {
     ] {
         assert_eq!(ck.join(f).exists(), there, "{f} after the resume");
     }
+}
+
+#[test]
+fn the_shared_encoder_is_saved_once_and_a_checkpoint_holding_it_twice_resumes_exactly() {
+    let r = TmpDir::new("ether-her-shared", "reference");
+    let o = smoke_train("ether+", &r, &["--budget", "480"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let want = std::fs::read_to_string(r.join("metrics.jsonl")).unwrap();
+
+    let a = TmpDir::new("ether-her-shared", "run");
+    let o = smoke_train("ether+", &a, &["--budget", "240"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let ck = a.join("checkpoint");
+    // Saved once: the values in online.safetensors only, the generator's
+    // own optimiser moments for them in generator.safetensors.
+    let gen = keys(&ck.join("generator.safetensors"));
+    assert!(!gen.iter().any(|k| k.starts_with("encoder.")), "{gen:?}");
+    assert!(gen.iter().any(|k| k == "adam.m.encoder.conv0.weight"));
+    assert!(gen.iter().any(|k| k == "speaker.gru.w_ih"));
+    assert!(keys(&ck.join("online.safetensors")).contains(&"r2d2.encoder.conv0.weight".into()));
+    // The load rebuilds the sharing: the generator reads the agent's encoder.
+    let (online, her) = load_hindsight(&a);
+    let p = &her.model.params;
+    let shared: Vec<_> = p
+        .ids()
+        .filter(|&id| p.name(id).starts_with("encoder."))
+        .collect();
+    assert_eq!(shared.len(), 15, "3 convs, 3 BNs with 2 buffers each");
+    for &id in &shared {
+        let agent = online.id(&format!("r2d2.{}", p.name(id))).unwrap();
+        assert!(p.get(id) == online.get(agent), "{}", p.name(id));
+    }
+
+    // The format of main at ab75962, its stale encoder copy included.
+    let cfg = Config::load(Some(&a.join("config.toml")), &[]).unwrap();
+    let in_channels = 3 * paper_config(&cfg).frame_stack;
+    let stale = Hindsight::new(&cfg, &online, in_channels, cfg.env.num_actors)
+        .unwrap()
+        .model
+        .params;
+    assert!(shared.iter().any(|&id| stale.get(id) != p.get(id)));
+    write_generator_with_encoder(&her, &stale, &ck);
+    let (_, again) = load_hindsight(&a);
+    for &id in &shared {
+        assert!(again.model.params.get(id) == p.get(id), "{}", p.name(id));
+    }
+    let o = resume_train(&a, &["--budget", "480"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let got = std::fs::read_to_string(a.join("metrics.jsonl")).unwrap();
+    assert_eq!(
+        got, want,
+        "resumed from a generator holding the encoder, ETHER+ differs"
+    );
+    let gen = keys(&ck.join("generator.safetensors"));
+    assert!(
+        !gen.iter().any(|k| k.starts_with("encoder.")),
+        "rewritten: {gen:?}"
+    );
+}
+
+#[test]
+fn higher_keeps_its_own_encoder_in_the_generator_file() {
+    let a = TmpDir::new("ether-her-own", "run");
+    let o = smoke_train("higher", &a, &["--budget", "240"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let gen = keys(&a.join("checkpoint").join("generator.safetensors"));
+    assert!(gen.iter().any(|k| k == "encoder.conv0.weight"), "{gen:?}");
 }

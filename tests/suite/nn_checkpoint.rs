@@ -138,6 +138,52 @@ fn round_trip_restores_parameters_buffers_and_adam_state() {
 }
 
 #[test]
+fn entries_held_elsewhere_are_left_out_but_keep_their_optimiser_state() {
+    let d = dir("held_elsewhere");
+    let (path, full) = (d.join("part.safetensors"), d.join("full.safetensors"));
+    let (p, opt) = trained(1);
+    let held: Vec<_> = p
+        .ids()
+        .filter(|&id| p.name(id).starts_with("enc."))
+        .collect();
+    checkpoint::save_except(&path, &p, Some(&opt), &BTreeMap::new(), &held).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let names = st.names();
+    assert!(names.iter().all(|n| !n.starts_with("enc.")), "{names:?}");
+    assert!(names.iter().any(|n| *n == "adam.m.enc.conv0.weight"));
+    assert!(names.iter().any(|n| *n == "head.weight"));
+
+    // The held entries keep the loader's values, everything else is restored.
+    let mut q = model(2, "");
+    let mut opt2 = Adam::new(*opt.config());
+    checkpoint::load_except(&path, &mut q, Some(&mut opt2), &held).unwrap();
+    let q2 = model(2, "");
+    for id in q.ids() {
+        let want = if held.contains(&id) { &q2 } else { &p };
+        assert!(q.get(id) == want.get(id), "{}", q.name(id));
+    }
+    assert!(same_adam(&p, &opt, &opt2), "Adam state differs");
+    // A plain load needs them.
+    let err = checkpoint::load(
+        &path,
+        &mut model(2, ""),
+        Some(&mut Adam::new(*opt.config())),
+    );
+    assert!(
+        matches!(err, Err(CheckpointError::MissingKey { .. })),
+        "{err:?}"
+    );
+
+    // A file that stores them anyway (written by `save`) loads the same way.
+    checkpoint::save(&full, &p, Some(&opt), &BTreeMap::new()).unwrap();
+    let mut r = model(2, "");
+    let mut opt3 = Adam::new(*opt.config());
+    checkpoint::load_except(&full, &mut r, Some(&mut opt3), &held).unwrap();
+    assert!(same_params(&q, &r) && same_adam(&p, &opt, &opt3));
+}
+
+#[test]
 fn save_overwrites_atomically() {
     let d = dir("overwrite");
     let path = d.join("ckpt.safetensors");
