@@ -19,6 +19,7 @@
 //! [`crate::par::ELEMENTWISE_MIN`] elements (no reduction: exact for any split).
 
 use crate::elementwise::{sigmoid8, tanh8};
+use crate::matmul::Acc;
 use rayon::prelude::*;
 use wide::f32x8;
 
@@ -377,25 +378,27 @@ fn st(d: &mut [f32], j: usize, n: usize, v: f32x8) {
     }
 }
 
-/// Run `f(r, rows...)` over rows `0..b` of per-row chunks, in parallel when
-/// big enough (rows are independent: exact for any split).
-#[allow(clippy::too_many_arguments)]
-fn for_rows<A, B2, C, F>(
-    b: usize,
-    work: usize,
-    a: &mut [A],
-    wa: usize,
-    bb: &mut [B2],
-    wb: usize,
-    c: &mut [C],
-    wc: usize,
-    f: F,
-) where
+/// Run `f(r, a_r, b_r, c_r)` over rows `r` in `0..b` of three buffers of
+/// `b` rows each (row widths `len / b`), in parallel when `b` rows of
+/// `work` values are big enough (rows are independent: exact for any split).
+fn for_rows<A, B2, C, F>(b: usize, work: usize, a: &mut [A], bb: &mut [B2], c: &mut [C], f: F)
+where
     A: Send,
     B2: Send,
     C: Send,
     F: Fn(usize, &mut [A], &mut [B2], &mut [C]) + Sync,
 {
+    assert!(
+        b > 0
+            && a.len().is_multiple_of(b)
+            && bb.len().is_multiple_of(b)
+            && c.len().is_multiple_of(b),
+        "for_rows: buffers of {}, {}, {} elements for {b} rows",
+        a.len(),
+        bb.len(),
+        c.len()
+    );
+    let (wa, wb, wc) = (a.len() / b, bb.len() / b, c.len() / b);
     if parallel(b, work) {
         a.par_chunks_mut(wa)
             .zip(bb.par_chunks_mut(wb))
@@ -695,7 +698,7 @@ fn recurrent_gemm(
             let gr = s.len() / b;
             crate::matmul::gemm(
                 s,
-                crate::matmul::Acc::Replace,
+                Acc::Replace,
                 w,
                 false,
                 hp,
@@ -722,7 +725,7 @@ fn recurrent_gemm(
 #[allow(clippy::too_many_arguments)]
 fn state_grad_gemm(
     dst: &mut [f32],
-    acc: crate::matmul::Acc,
+    acc: Acc,
     partials: &mut [f32],
     dpre: &[f32],
     rec: &Recurrent<'_>,
@@ -759,13 +762,7 @@ fn state_grad_gemm(
                 parts,
             );
         }
-        transpose_into(
-            dst,
-            acc == crate::matmul::Acc::Add,
-            &partials[..b * h],
-            b,
-            h,
-        );
+        transpose_into(dst, acc == Acc::Add, &partials[..b * h], b, h);
         return;
     }
     let w_hh = rec.w_hh;
@@ -803,7 +800,7 @@ fn state_grad_gemm(
             let out = faer::mat::MatMut::from_row_major_slice_mut(out, b, h);
             faer::linalg::matmul::matmul(out, faer::Accum::Replace, lhs, rhs, 1.0, faer::Par::Seq);
         });
-    if acc == crate::matmul::Acc::Replace {
+    if acc == Acc::Replace {
         dst.copy_from_slice(&partials[..b * h]);
     } else {
         crate::elementwise::add_assign(dst, &partials[..b * h]);
@@ -869,6 +866,37 @@ fn forward_steps(
             }
         }
         cell(t, hp, &mut cur_h[..bh]);
+    }
+}
+
+/// The time loop of the sequence backwards, shared by the LSTM and the GRU:
+/// for t = T−1 down to 0, `cell(t, dpre_t, carry)`, the variant's gate
+/// maths, writes step t's rows of `dpre` `[T·B, G]` (the gradient of the
+/// step's recurrent product `hprev_t · W_hhᵀ`) from `carry` `[B, H]`, the
+/// gradient that step t+1's product sent back (zeros before the first
+/// step); then `carry (acc)= dpre_t · W_hh`, the gradient of `hprev_t`.
+/// `partials` is [`state_grad_gemm`]'s scratch.
+fn backward_steps(
+    d: SeqDims,
+    w_hh: &[f32],
+    dpre: &mut [f32],
+    carry: &mut [f32],
+    acc: Acc,
+    partials: &mut [f32],
+    mut cell: impl FnMut(usize, &mut [f32], &mut [f32]),
+) {
+    let SeqDims {
+        steps: t_len,
+        batch: b,
+        hidden: h,
+    } = d;
+    let g = w_hh.len() / h;
+    let par = crate::par::faer_par(b * h * g);
+    let rec = Recurrent::new_transposed(w_hh, g, h, b, t_len >= PACK_MIN_STEPS);
+    for t in (0..t_len).rev() {
+        let dpre_t = &mut dpre[t * b * g..(t + 1) * b * g];
+        cell(t, dpre_t, carry);
+        state_grad_gemm(carry, acc, partials, dpre_t, &rec, b, g, h, par);
     }
 }
 
@@ -968,7 +996,7 @@ pub fn lstm_seq_fwd(out: LstmSeqOut<'_>, inp: LstmSeqIn<'_>, d: SeqDims) {
         let c_last = if t == 0 { c0 } else { &done_c[(t - 1) * bh..] };
         let a_t = &mut act[t * b * g..(t + 1) * b * g];
         recurrent_gemm(a_t, scratch, hp, &rec, b, h, g, par);
-        for_rows(b, g, a_t, g, &mut cur_c[..bh], h, h_t, h, |r, a, c, ho| {
+        for_rows(b, g, a_t, &mut cur_c[..bh], h_t, |r, a, c, ho| {
             let k = f32x8::splat(keep_at(keep, t, b, r));
             let cp = &c_last[r * h..(r + 1) * h];
             for j in (0..h).step_by(L) {
@@ -1074,61 +1102,51 @@ pub fn lstm_seq_bwd(grads: LstmSeqGrads<'_>, inp: LstmSeqBwdIn<'_>, d: SeqDims) 
         dh0.fill(0.0);
         return;
     }
-    let par = crate::par::faer_par(b * h * g);
-    let rec = Recurrent::new_transposed(w_hh, g, h, b, t_len >= PACK_MIN_STEPS);
-    for t in (0..t_len).rev() {
-        let c_last = if t == 0 {
-            c0
-        } else {
-            &cs[(t - 1) * bh..t * bh]
-        };
-        let c_t = &cs[t * bh..(t + 1) * bh];
-        let a_t = &act[t * b * g..(t + 1) * b * g];
-        let dg = &mut dgates[t * b * g..(t + 1) * b * g];
-        let carry_ro: &[f32] = carry;
-        // Scratch of no width: for_rows zips three row-chunked buffers.
-        let mut unit = vec![(); b];
-        for_rows(b, g, dg, g, dc0, h, &mut unit, 1, |r, dgr, dcr, _| {
-            let k = f32x8::splat(keep_at(keep, t, b, r));
-            let k_next = if t + 1 < t_len {
-                keep_at(keep, t + 1, b, r)
+    backward_steps(
+        d,
+        w_hh,
+        dgates,
+        carry,
+        Acc::Replace,
+        partials,
+        |t, dg, carry| {
+            let c_last = if t == 0 {
+                c0
             } else {
-                0.0
+                &cs[(t - 1) * bh..t * bh]
             };
-            let k_next = f32x8::splat(k_next);
-            let a = &a_t[r * g..(r + 1) * g];
-            let (c, cp) = (&c_t[r * h..(r + 1) * h], &c_last[r * h..(r + 1) * h]);
-            let cr = &carry_ro[r * h..(r + 1) * h];
-            let one = f32x8::ONE;
-            for j in (0..h).step_by(L) {
-                let n = L.min(h - j);
-                let mut dh = k_next * ld(cr, j, n);
-                if let Some(gh) = ghs {
-                    dh += ld(&gh[(t * b + r) * h..], j, n);
+            let c_t = &cs[t * bh..(t + 1) * bh];
+            let a_t = &act[t * b * g..(t + 1) * b * g];
+            for_rows(b, g, dg, dc0, carry, |r, dgr, dcr, cr| {
+                let k = f32x8::splat(keep_at(keep, t, b, r));
+                let k_next = if t + 1 < t_len {
+                    keep_at(keep, t + 1, b, r)
+                } else {
+                    0.0
+                };
+                let k_next = f32x8::splat(k_next);
+                let a = &a_t[r * g..(r + 1) * g];
+                let (c, cp) = (&c_t[r * h..(r + 1) * h], &c_last[r * h..(r + 1) * h]);
+                let one = f32x8::ONE;
+                for j in (0..h).step_by(L) {
+                    let n = L.min(h - j);
+                    let mut dh = k_next * ld(cr, j, n);
+                    if let Some(gh) = ghs {
+                        dh += ld(&gh[(t * b + r) * h..], j, n);
+                    }
+                    let (i, f) = (ld(a, j, n), ld(a, h + j, n));
+                    let (gg, o) = (ld(a, 2 * h + j, n), ld(a, 3 * h + j, n));
+                    let tc = tanh8(ld(c, j, n));
+                    let dc = ld(dcr, j, n) + dh * o * (one - tc * tc);
+                    st(dgr, 3 * h + j, n, dh * tc * o * (one - o));
+                    st(dgr, j, n, dc * gg * i * (one - i));
+                    st(dgr, h + j, n, dc * (k * ld(cp, j, n)) * f * (one - f));
+                    st(dgr, 2 * h + j, n, dc * i * (one - gg * gg));
+                    st(dcr, j, n, k * dc * f);
                 }
-                let (i, f) = (ld(a, j, n), ld(a, h + j, n));
-                let (gg, o) = (ld(a, 2 * h + j, n), ld(a, 3 * h + j, n));
-                let tc = tanh8(ld(c, j, n));
-                let dc = ld(dcr, j, n) + dh * o * (one - tc * tc);
-                st(dgr, 3 * h + j, n, dh * tc * o * (one - o));
-                st(dgr, j, n, dc * gg * i * (one - i));
-                st(dgr, h + j, n, dc * (k * ld(cp, j, n)) * f * (one - f));
-                st(dgr, 2 * h + j, n, dc * i * (one - gg * gg));
-                st(dcr, j, n, k * dc * f);
-            }
-        });
-        state_grad_gemm(
-            carry,
-            crate::matmul::Acc::Replace,
-            partials,
-            dg,
-            &rec,
-            b,
-            g,
-            h,
-            par,
-        );
-    }
+            });
+        },
+    );
     for (r, (dst, src)) in dh0
         .chunks_exact_mut(h)
         .zip(carry.chunks_exact(h))
@@ -1217,11 +1235,8 @@ pub fn gru_seq_fwd(out: GruSeqOut<'_>, inp: GruSeqIn<'_>, d: SeqDims) {
             b,
             g,
             &mut act[t * b * g..(t + 1) * b * g],
-            g,
             &mut ghn[t * bh..(t + 1) * bh],
-            h,
             h_t,
-            h,
             |r, a, gn, ho| {
                 let (x, y) = (&gi_t[r * g..(r + 1) * g], &gh_ro[r * g..(r + 1) * g]);
                 let hr = &hp_ro[r * h..(r + 1) * h];
@@ -1307,62 +1322,38 @@ pub fn gru_seq_bwd(grads: GruSeqGrads<'_>, inp: GruSeqBwdIn<'_>, d: SeqDims) {
             ("w_hh", w_hh.len(), g * h),
         ],
     );
-    // dh0 carries ∂L/∂h_t from the steps after t.
     dh0.fill(0.0);
     if rows == 0 || h == 0 {
         return;
     }
-    let par = crate::par::faer_par(b * h * g);
-    let rec = Recurrent::new_transposed(w_hh, g, h, b, t_len >= PACK_MIN_STEPS);
-    for t in (0..t_len).rev() {
+    // dh0 is the carry: ∂L/∂h_t from the steps after t.
+    backward_steps(d, w_hh, dgh, dh0, Acc::Add, partials, |t, dgh_t, carry| {
         let a_t = &act[t * b * g..(t + 1) * b * g];
         let (gn_t, hp_t) = (&ghn[t * bh..(t + 1) * bh], &hprev[t * bh..(t + 1) * bh]);
         let gs = &ghs[t * bh..(t + 1) * bh];
-        let dgh_t = &mut dgh[t * b * g..(t + 1) * b * g];
-        for_rows(
-            b,
-            g,
-            &mut dgi[t * b * g..(t + 1) * b * g],
-            g,
-            dgh_t,
-            g,
-            dh0,
-            h,
-            |r, di, dhh, carry| {
-                let a = &a_t[r * g..(r + 1) * g];
-                let (gn, hp) = (&gn_t[r * h..(r + 1) * h], &hp_t[r * h..(r + 1) * h]);
-                let gsr = &gs[r * h..(r + 1) * h];
-                let one = f32x8::ONE;
-                for j in (0..h).step_by(L) {
-                    let n = L.min(h - j);
-                    let dh = ld(gsr, j, n) + ld(carry, j, n);
-                    let (rg, z, nn) = (ld(a, j, n), ld(a, h + j, n), ld(a, 2 * h + j, n));
-                    let dn = dh * (one - z) * (one - nn * nn);
-                    let dz = dh * (ld(hp, j, n) - nn) * z * (one - z);
-                    let dr = dn * ld(gn, j, n) * rg * (one - rg);
-                    st(di, j, n, dr);
-                    st(di, h + j, n, dz);
-                    st(di, 2 * h + j, n, dn);
-                    st(dhh, j, n, dr);
-                    st(dhh, h + j, n, dz);
-                    st(dhh, 2 * h + j, n, dn * rg);
-                    st(carry, j, n, dh * z);
-                }
-            },
-        );
-        let dgh_t = &dgh[t * b * g..(t + 1) * b * g];
-        state_grad_gemm(
-            dh0,
-            crate::matmul::Acc::Add,
-            partials,
-            dgh_t,
-            &rec,
-            b,
-            g,
-            h,
-            par,
-        );
-    }
+        let dgi_t = &mut dgi[t * b * g..(t + 1) * b * g];
+        for_rows(b, g, dgi_t, dgh_t, carry, |r, di, dhh, carry| {
+            let a = &a_t[r * g..(r + 1) * g];
+            let (gn, hp) = (&gn_t[r * h..(r + 1) * h], &hp_t[r * h..(r + 1) * h]);
+            let gsr = &gs[r * h..(r + 1) * h];
+            let one = f32x8::ONE;
+            for j in (0..h).step_by(L) {
+                let n = L.min(h - j);
+                let dh = ld(gsr, j, n) + ld(carry, j, n);
+                let (rg, z, nn) = (ld(a, j, n), ld(a, h + j, n), ld(a, 2 * h + j, n));
+                let dn = dh * (one - z) * (one - nn * nn);
+                let dz = dh * (ld(hp, j, n) - nn) * z * (one - z);
+                let dr = dn * ld(gn, j, n) * rg * (one - rg);
+                st(di, j, n, dr);
+                st(di, h + j, n, dz);
+                st(di, 2 * h + j, n, dn);
+                st(dhh, j, n, dr);
+                st(dhh, h + j, n, dz);
+                st(dhh, 2 * h + j, n, dn * rg);
+                st(carry, j, n, dh * z);
+            }
+        });
+    });
 }
 
 #[cfg(test)]
