@@ -23,7 +23,8 @@ pub mod params;
 pub mod tape;
 
 pub use backward::Gradients;
-pub use ops::norm::BnMode;
+pub use ops::norm::{BnArgs, BnMode};
+pub use ops::rnn::CellWeights;
 pub use params::{ParamId, ParamKind, Params};
 pub use tape::{Node, Op, Tape, Var};
 pub use tensor::Tensor;

@@ -29,9 +29,10 @@ use super::replay::{Replay, SampledBatch, Sequence};
 use crate::config::{R2d2Config, TargetUpdate};
 use autodiff::tape::BnUpdate;
 use autodiff::{Params, Tape, Tensor, Var};
-use nn::{Adam, AdamConfig, Buffers, Mode};
+use nn::{Adam, AdamConfig, Buffers, LstmState, Mode};
 use rand::Rng;
 use rayon::prelude::*;
+use std::ops::Range;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -189,22 +190,24 @@ impl Batch {
     }
 }
 
-/// Observations of steps `t0..t1` as a `[(t1−t0)·B, C, S, S]` f32 tensor in
-/// [0, 1], in a buffer from `tape`'s pool. The online and target nets read
-/// the same frames, so [`Learner::forward`] converts each segment once and
-/// hands the tensor to both tapes; it is taken from the target tape, which is
-/// cleared last and so gets the buffer back for the next update.
-fn obs_tensor(
-    tape: &mut Tape,
-    net: &AgentNet,
-    seqs: &[&Sequence],
-    t0: usize,
-    t1: usize,
-) -> Arc<Tensor> {
+/// Steps `steps` of a batch with their frames, `[len·B, C, S, S]` f32 in
+/// [0, 1] (time-major).
+struct Segment {
+    steps: Range<usize>,
+    obs: Arc<Tensor>,
+}
+
+/// The [`Segment`] of steps `steps`, its frames in a buffer from `tape`'s
+/// pool. The online and target nets read the same frames, so
+/// [`Learner::forward`] converts each segment once and hands the tensor to
+/// both tapes; it is taken from the target tape, which is cleared last and
+/// so gets the buffer back for the next update.
+fn segment(tape: &mut Tape, net: &AgentNet, seqs: &[&Sequence], steps: Range<usize>) -> Segment {
     let ol = net.obs_len();
     let s = net.obs_size;
     let b = seqs.len();
-    let mut o = tape.alloc(&[(t1 - t0) * b, net.in_channels, s, s]);
+    let t0 = steps.start;
+    let mut o = tape.alloc(&[steps.len() * b, net.in_channels, s, s]);
     // One frame per row, rows split over the threads: each element is the
     // same division whatever the split.
     o.data_mut()
@@ -216,27 +219,27 @@ fn obs_tensor(
                 *d = v as f32 / 255.0;
             }
         });
-    Arc::new(o)
+    Segment {
+        steps,
+        obs: Arc::new(o),
+    }
 }
 
-/// Run `net` with `params` over steps `t0..t1` of the batch from (h, c).
-#[allow(clippy::too_many_arguments)]
+/// Run `net` with `params` over a segment of the batch from `state`.
 fn run_segment(
     tape: &mut Tape,
     net: &AgentNet,
     params: &Params,
     batch: &Batch,
-    obs: &Arc<Tensor>,
+    seg: &Segment,
     goal_enc: Var,
-    t0: usize,
-    t1: usize,
-    h: Var,
-    c: Var,
+    state: LstmState,
 ) -> Unrolled {
-    let obs = tape.input(Arc::clone(obs));
+    let (t0, t1) = (seg.steps.start, seg.steps.end);
+    let obs = tape.input(Arc::clone(&seg.obs));
     let e = tape.index_select(goal_enc, 0, &batch.goal_idx[t0 * batch.b..t1 * batch.b]);
     let inp = batch.segment(t0, t1);
-    net.unroll(tape, params, &inp, obs, e, h, c, Mode::Train)
+    net.unroll(tape, params, &inp, obs, e, state.h, state.c, Mode::Train)
 }
 
 /// `[T·B, A]` time-major rows → `[B, T, A]`, or back with `to_time_major`.
@@ -322,17 +325,17 @@ impl Learner {
 
         // The frames of both segments, converted once and shared by the
         // online and target tapes (the conversion counts under burn_in).
-        let obs_burn = (burn > 0).then(|| obs_tensor(&mut self.target_tape, net, &seqs, 0, burn));
-        let obs_win = obs_tensor(&mut self.target_tape, net, &seqs, burn, len);
+        let seg_burn = (burn > 0).then(|| segment(&mut self.target_tape, net, &seqs, 0..burn));
+        let seg_win = segment(&mut self.target_tape, net, &seqs, burn..len);
 
         // Online burn-in without gradient from the stored state.
         let (mut h_on, mut c_on) = (batch.h0.clone(), batch.c0.clone());
-        if let Some(obs) = &obs_burn {
+        if let Some(seg) = &seg_burn {
             let bt_ = &mut self.burn_tape;
             let e = bt_.input(self.train_tape.value(e_on).clone());
             let h = bt_.input(batch.h0.clone());
             let c = bt_.input(batch.c0.clone());
-            let u = run_segment(bt_, net, &self.online, &batch, obs, e, 0, burn, h, c);
+            let u = run_segment(bt_, net, &self.online, &batch, seg, e, LstmState { h, c });
             h_on = bt_.value(u.h).clone();
             c_on = bt_.value(u.c).clone();
         }
@@ -347,12 +350,9 @@ impl Learner {
             net,
             &self.online,
             &batch,
-            &obs_win,
+            &seg_win,
             e_on,
-            burn,
-            len,
-            h,
-            c,
+            LstmState { h, c },
         );
         self.phases.online_fwd = lap(&mut clock);
 
@@ -361,18 +361,15 @@ impl Learner {
         // changes nothing).
         let mut h_tg = self.target_tape.input(batch.h0.clone());
         let mut c_tg = self.target_tape.input(batch.c0.clone());
-        if let Some(obs) = &obs_burn {
+        if let Some(seg) = &seg_burn {
             let u = run_segment(
                 &mut self.target_tape,
                 net,
                 &self.target,
                 &batch,
-                obs,
+                seg,
                 e_tg,
-                0,
-                burn,
-                h_tg,
-                c_tg,
+                LstmState { h: h_tg, c: c_tg },
             );
             h_tg = u.h;
             c_tg = u.c;
@@ -382,12 +379,9 @@ impl Learner {
             net,
             &self.target,
             &batch,
-            &obs_win,
+            &seg_win,
             e_tg,
-            burn,
-            len,
-            h_tg,
-            c_tg,
+            LstmState { h: h_tg, c: c_tg },
         );
         self.phases.target_fwd = lap(&mut clock);
 

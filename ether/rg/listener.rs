@@ -81,69 +81,40 @@ impl Listener {
         let p = |s: &str| format!("{prefix}.{s}");
         let mut convs = Vec::new();
         let mut bns = Vec::new();
-        if let Some(feat) = shared_feat {
-            let mut fin = feat;
-            let mut convert = Vec::new();
-            for (i, &w) in cfg.listener_converter[1..].iter().enumerate() {
-                let lc = LinearConfig::new(fin, w).with_init(Init::kaiming_relu());
-                convert.push(Linear::new(&lc, params, &p(&format!("convert{i}")), rng));
-                fin = w;
+        // With the shared encoder, the converter's first layer is the
+        // encoder's own output: its widths start at the second entry.
+        let (mut fin, widths) = match shared_feat {
+            Some(feat) => (feat, &cfg.listener_converter[1..]),
+            None => {
+                let (mut cin, mut s) = (in_channels, side);
+                for (i, (&c, k)) in cfg.listener_channels.iter().zip([7, 4, 3]).enumerate() {
+                    let cc = Conv2dConfig::new(cin, c, k)
+                        .stride(2)
+                        .padding(1)
+                        .no_bias()
+                        .with_init(Init::kaiming_relu());
+                    s = cc.out_size(s);
+                    convs.push(Conv2d::new(&cc, params, &p(&format!("conv{i}")), rng));
+                    bns.push(BatchNorm::new(
+                        &BatchNormConfig::new(c),
+                        params,
+                        &p(&format!("bn{i}")),
+                    ));
+                    cin = c;
+                }
+                assert!(
+                    s > 0,
+                    "Listener::new: stimuli of side {side} vanish in the CNN"
+                );
+                (cin * s * s, &cfg.listener_converter[..])
             }
-            return Self::finish(
-                cfg,
-                Vec::new(),
-                Vec::new(),
-                convert,
-                fin,
-                true,
-                params,
-                prefix,
-                rng,
-            );
-        }
-        let (mut cin, mut s) = (in_channels, side);
-        for (i, (&c, k)) in cfg.listener_channels.iter().zip([7, 4, 3]).enumerate() {
-            let cc = Conv2dConfig::new(cin, c, k)
-                .stride(2)
-                .padding(1)
-                .no_bias()
-                .with_init(Init::kaiming_relu());
-            s = cc.out_size(s);
-            convs.push(Conv2d::new(&cc, params, &p(&format!("conv{i}")), rng));
-            bns.push(BatchNorm::new(
-                &BatchNormConfig::new(c),
-                params,
-                &p(&format!("bn{i}")),
-            ));
-            cin = c;
-        }
-        assert!(
-            s > 0,
-            "Listener::new: stimuli of side {side} vanish in the CNN"
-        );
-        let mut fin = cin * s * s;
+        };
         let mut convert = Vec::new();
-        for (i, &w) in cfg.listener_converter.iter().enumerate() {
+        for (i, &w) in widths.iter().enumerate() {
             let lc = LinearConfig::new(fin, w).with_init(Init::kaiming_relu());
             convert.push(Linear::new(&lc, params, &p(&format!("convert{i}")), rng));
             fin = w;
         }
-        Self::finish(cfg, convs, bns, convert, fin, false, params, prefix, rng)
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn finish<R: Rng + ?Sized>(
-        cfg: &RgConfig,
-        convs: Vec<Conv2d>,
-        bns: Vec<BatchNorm>,
-        convert: Vec<Linear>,
-        fin: usize,
-        shares_encoder: bool,
-        params: &mut Params,
-        prefix: &str,
-        rng: &mut R,
-    ) -> Self {
-        let p = |s: &str| format!("{prefix}.{s}");
         let convert_bns = [0, 1].map(|i| {
             BatchNorm::new(
                 &BatchNormConfig::new(fin),
@@ -170,7 +141,7 @@ impl Listener {
             msg_emb,
             lstm,
             nu,
-            shares_encoder,
+            shares_encoder: shared_feat.is_some(),
         }
     }
 

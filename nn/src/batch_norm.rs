@@ -145,14 +145,15 @@ impl BatchNorm {
             "BatchNorm::forward_relu_conv: the convolution {:?} has a bias; the fused op takes none",
             params.name(conv.weight)
         );
-        let m = self.mode(tape, params, mode);
-        let (g, b) = (
-            tape.param(params, self.weight),
-            tape.param(params, self.bias),
-        );
+        let bn = autodiff::BnArgs {
+            mode: self.mode(tape, params, mode),
+            gamma: tape.param(params, self.weight),
+            beta: tape.param(params, self.bias),
+            eps: self.cfg.eps,
+        };
         let w = tape.param(params, conv.weight);
         let (stride, pad) = (conv.cfg.stride, conv.cfg.padding);
-        tape.bn_relu_conv2d(x, g, b, m, self.cfg.eps, w, stride, pad)
+        tape.bn_relu_conv2d(x, bn, w, stride, pad)
     }
 
     /// Fold the updates this layer recorded on `tape` into its running buffers

@@ -306,12 +306,7 @@ pub fn load(
     params: &mut Params,
     adam: Option<&mut Adam>,
 ) -> Result<BTreeMap<String, String>, CheckpointError> {
-    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io {
-        path: path.to_path_buf(),
-        action: "read it",
-        source,
-    })?;
-    load_bytes(path, &bytes, params, adam)
+    load_except(path, params, adam, &[])
 }
 
 /// [`load`] of a file written by [`save_except`]: the entries in
@@ -423,7 +418,7 @@ fn load_from(
     let extra: Vec<(String, Vec<usize>)> = held_elsewhere
         .iter()
         .map(|&id| (params.name(id).to_string(), params.get(id).shape().to_vec()))
-        .filter(|(k, _)| st.names().iter().any(|n| *n == k))
+        .filter(|(k, _)| st.names().contains(&k))
         .collect();
     if adam.is_some() {
         for id in params.trainable_ids() {

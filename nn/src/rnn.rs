@@ -15,7 +15,7 @@
 //! layout directly, `forward` wraps it for batch-first [B, T, ·] tensors.
 
 use crate::init::{join, uniform_sym};
-use autodiff::{ParamId, Params, Tape, Var};
+use autodiff::{CellWeights, ParamId, Params, Tape, Var};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 use std::sync::{Arc, Mutex};
@@ -79,8 +79,10 @@ impl RnnWeights {
         }
     }
 
-    fn vars(&self, tape: &mut Tape, params: &Params) -> [Var; 4] {
-        [self.w_ih, self.w_hh, self.b_ih, self.b_hh].map(|id| tape.param(params, id))
+    fn vars(&self, tape: &mut Tape, params: &Params) -> CellWeights {
+        [self.w_ih, self.w_hh, self.b_ih, self.b_hh]
+            .map(|id| tape.param(params, id))
+            .into()
     }
 }
 
@@ -188,8 +190,8 @@ impl Lstm {
     /// On shape mismatch (see `Tape::lstm_cell`).
     #[track_caller]
     pub fn step(&self, tape: &mut Tape, params: &Params, x: Var, state: LstmState) -> LstmState {
-        let [w_ih, w_hh, b_ih, b_hh] = self.weights.vars(tape, params);
-        let (h, c) = tape.lstm_cell(x, state.h, state.c, w_ih, w_hh, b_ih, b_hh);
+        let w = self.weights.vars(tape, params);
+        let (h, c) = tape.lstm_cell(x, state.h, state.c, w);
         LstmState { h, c }
     }
 
@@ -238,9 +240,9 @@ impl Lstm {
         if self.packed_step_applies(tape, x, state) {
             return self.step_packed(tape, params, x, state, keep);
         }
-        let [w_ih, w_hh, b_ih, b_hh] = self.weights.vars(tape, params);
-        let gi = tape.linear(x, w_ih, Some(b_ih));
-        let (hs, h, c) = tape.lstm_seq(gi, w_hh, Some(b_hh), state.h, state.c, keep);
+        let w = self.weights.vars(tape, params);
+        let gi = tape.linear(x, w.w_ih, Some(w.b_ih));
+        let (hs, h, c) = tape.lstm_seq(gi, w.w_hh, Some(w.b_hh), state.h, state.c, keep);
         (hs, LstmState { h, c })
     }
 
@@ -423,8 +425,8 @@ impl Gru {
     /// On shape mismatch (see `Tape::gru_cell`).
     #[track_caller]
     pub fn step(&self, tape: &mut Tape, params: &Params, x: Var, h: Var) -> Var {
-        let [w_ih, w_hh, b_ih, b_hh] = self.weights.vars(tape, params);
-        tape.gru_cell(x, h, w_ih, w_hh, b_ih, b_hh)
+        let w = self.weights.vars(tape, params);
+        tape.gru_cell(x, h, w)
     }
 
     /// Unroll over x [B, T, I] (T ≥ 1) from `h0` (zeros if `None`) →
@@ -453,10 +455,10 @@ impl Gru {
         batch: usize,
         h0: Option<Var>,
     ) -> (Var, Var) {
-        let [w_ih, w_hh, b_ih, b_hh] = self.weights.vars(tape, params);
-        let gi = tape.linear(x, w_ih, Some(b_ih));
+        let w = self.weights.vars(tape, params);
+        let gi = tape.linear(x, w.w_ih, Some(w.b_ih));
         let h0 = h0.unwrap_or_else(|| self.zero_state(tape, batch));
-        tape.gru_seq(gi, w_hh, Some(b_hh), h0)
+        tape.gru_seq(gi, w.w_hh, Some(w.b_hh), h0)
     }
 }
 

@@ -203,7 +203,7 @@ fn lstm_cell_matches_composed() {
                 (h, c) = if composed {
                     lstm_composed(t, w, x, h, c)
                 } else {
-                    t.lstm_cell(x, h, c, w[0], w[1], w[2], w[3])
+                    t.lstm_cell(x, h, c, w.into())
                 };
                 outs.push(h);
             }
@@ -276,7 +276,7 @@ fn gru_cell_matches_composed() {
                 h = if composed {
                     gru_composed(t, w, x, h)
                 } else {
-                    t.gru_cell(x, h, w[0], w[1], w[2], w[3])
+                    t.gru_cell(x, h, w.into())
                 };
                 outs.push(h);
             }

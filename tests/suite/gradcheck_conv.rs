@@ -205,7 +205,13 @@ fn bn_relu_conv2d_gradcheck() {
                     var: v[2],
                 }
             };
-            t.bn_relu_conv2d(v[0], gv, bv, mode, 1e-5, wv, 2, 1)
+            let bn = autodiff::BnArgs {
+                gamma: gv,
+                beta: bv,
+                mode,
+                eps: 1e-5,
+            };
+            t.bn_relu_conv2d(v[0], bn, wv, 2, 1)
         };
         let mut inputs = vec![rnd(&xs, 10)];
         if !train {
@@ -281,7 +287,13 @@ fn bn_relu_conv2d_matches_batch_norm_relu_then_conv2d() {
                     autodiff::BnMode::Eval { mean: mv, var: vv }
                 };
                 let y = if fused {
-                    t.bn_relu_conv2d(xv, gv, bv, mode, 1e-5, wv, stride, 1)
+                    let bn = autodiff::BnArgs {
+                        gamma: gv,
+                        beta: bv,
+                        mode,
+                        eps: 1e-5,
+                    };
+                    t.bn_relu_conv2d(xv, bn, wv, stride, 1)
                 } else {
                     let a = t.batch_norm_relu(xv, gv, bv, mode, 1e-5);
                     t.conv2d(a, wv, None, stride, 1)

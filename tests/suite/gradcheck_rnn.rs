@@ -41,7 +41,7 @@ fn lstm_unroll(t: &mut Tape, p: &Params, ids: [ParamId; 4], v: &[Var]) -> (Var, 
     let [wi, wh, bi, bh] = ids.map(|id| t.param(p, id));
     let (mut h, mut c) = (v[STEPS], v[STEPS + 1]);
     for &x in &v[..STEPS] {
-        (h, c) = t.lstm_cell(x, h, c, wi, wh, bi, bh);
+        (h, c) = t.lstm_cell(x, h, c, [wi, wh, bi, bh].into());
     }
     (h, c)
 }
@@ -77,7 +77,7 @@ fn gru_cell_three_step_unroll() {
         let [wi, wh, bi, bh] = ids.map(|id| t.param(p, id));
         let mut h = v[STEPS];
         for &x in &v[..STEPS] {
-            h = t.gru_cell(x, h, wi, wh, bi, bh);
+            h = t.gru_cell(x, h, [wi, wh, bi, bh].into());
         }
         h
     };
@@ -163,5 +163,5 @@ fn lstm_cell_names_every_shape_on_mismatch() {
     let h = t.input(Tensor::zeros(&[B, H]));
     let c = t.input(Tensor::zeros(&[B, H]));
     let [wi, wh, bi, bh] = ids.map(|id| t.param(&p, id));
-    t.lstm_cell(x, h, c, wi, wh, bi, bh);
+    t.lstm_cell(x, h, c, [wi, wh, bi, bh].into());
 }

@@ -130,16 +130,22 @@ fn write_legacy(her: &Hindsight, ck: &Path) {
     std::fs::write(ck.join("her.json"), json).unwrap();
 }
 
-#[test]
-fn an_old_format_checkpoint_resumes_exactly_and_is_rewritten_in_the_new_one() {
-    let r = TmpDir::new("ether-her-persist", "reference");
+/// The metrics of an uninterrupted 480-observation ETHER+ smoke run, and
+/// the folder of one stopped at 240 with a checkpoint.
+fn reference_and_half(prefix: &str) -> (String, TmpDir) {
+    let r = TmpDir::new(prefix, "reference");
     let o = smoke_train("ether+", &r, &["--budget", "480"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let want = std::fs::read_to_string(r.join("metrics.jsonl")).unwrap();
-
-    let a = TmpDir::new("ether-her-persist", "legacy");
+    let a = TmpDir::new(prefix, "half");
     let o = smoke_train("ether+", &a, &["--budget", "240"]);
     assert!(o.status.success(), "{}", stderr(&o));
+    (want, a)
+}
+
+#[test]
+fn an_old_format_checkpoint_resumes_exactly_and_is_rewritten_in_the_new_one() {
+    let (want, a) = reference_and_half("ether-her-persist");
     let ck = a.join("checkpoint");
     let (_, her) = load_hindsight(&a);
     std::fs::remove_file(ck.join("her.safetensors")).unwrap();
@@ -176,14 +182,7 @@ fn an_old_format_checkpoint_resumes_exactly_and_is_rewritten_in_the_new_one() {
 
 #[test]
 fn the_shared_encoder_is_saved_once_and_a_checkpoint_holding_it_twice_resumes_exactly() {
-    let r = TmpDir::new("ether-her-shared", "reference");
-    let o = smoke_train("ether+", &r, &["--budget", "480"]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let want = std::fs::read_to_string(r.join("metrics.jsonl")).unwrap();
-
-    let a = TmpDir::new("ether-her-shared", "run");
-    let o = smoke_train("ether+", &a, &["--budget", "240"]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    let (want, a) = reference_and_half("ether-her-shared");
     let ck = a.join("checkpoint");
     // Saved once: the values in online.safetensors only, the generator's
     // own optimiser moments for them in generator.safetensors.

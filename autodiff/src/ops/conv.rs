@@ -11,7 +11,7 @@
 //! method below, a `backward_<op>` and a check in `tests/suite/gradcheck_conv.rs`.
 
 use crate::backward::BackwardCtx;
-use crate::ops::norm::{backward_batch_norm, bn_stat_parents, saved_affine, BnMode, BnSaved};
+use crate::ops::norm::{backward_batch_norm, bn_stat_parents, saved_affine, BnArgs, BnSaved};
 use crate::tape::{Op, Tape, Var};
 use tensor::conv::{
     conv2d_backward_pre, conv2d_bias_grad, conv2d_forward, conv2d_forward_pre, Conv2dGeom,
@@ -110,21 +110,20 @@ impl Tape {
     ///
     /// # Panics
     /// As [`Tape::batch_norm`] and [`Tape::conv2d`].
-    #[allow(clippy::too_many_arguments)]
     #[track_caller]
     pub fn bn_relu_conv2d(
         &mut self,
         x: Var,
-        gamma: Var,
-        beta: Var,
-        mode: BnMode,
-        eps: f32,
+        bn: BnArgs,
         w: Var,
         stride: usize,
         padding: usize,
     ) -> Var {
         let g = Conv2dGeom::new(self.shape(x), self.shape(w), stride, padding);
-        let (scale, shift, saved) = self.bn_prepare("bn_relu_conv2d", x, gamma, beta, mode, eps);
+        let (scale, shift, saved) = self.bn_prepare("bn_relu_conv2d", x, bn);
+        let BnArgs {
+            gamma, beta, mode, ..
+        } = bn;
         let mut out = self.alloc(&g.out_shape());
         let mut scratch = self.pool.take_uninit(g.scratch_len_pre());
         conv2d_forward_pre(

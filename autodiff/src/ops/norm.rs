@@ -45,6 +45,17 @@ pub enum BnMode {
     Eval { mean: Var, var: Var },
 }
 
+/// A batch norm's own arguments, for the ops that fold one into another
+/// ([`Tape::bn_relu_conv2d`](crate::Tape::bn_relu_conv2d)): γ, β `[C]`,
+/// which statistics, eps.
+#[derive(Clone, Copy, Debug)]
+pub struct BnArgs {
+    pub gamma: Var,
+    pub beta: Var,
+    pub mode: BnMode,
+    pub eps: f32,
+}
+
 /// Statistics a batch-norm backward needs.
 #[derive(Debug, Clone)]
 pub enum BnSaved {
@@ -90,7 +101,7 @@ impl Tape {
     /// train mode has only one value per channel (PyTorch refuses it too).
     #[track_caller]
     pub fn batch_norm(&mut self, x: Var, gamma: Var, beta: Var, mode: BnMode, eps: f32) -> Var {
-        self.batch_norm_impl("batch_norm", x, gamma, beta, mode, eps, false)
+        self.batch_norm_impl(x, gamma, beta, mode, eps, false)
     }
 
     /// ReLU(batch_norm(x, ...)) in one pass, with its own backward (dy is
@@ -104,14 +115,12 @@ impl Tape {
         mode: BnMode,
         eps: f32,
     ) -> Var {
-        self.batch_norm_impl("batch_norm_relu", x, gamma, beta, mode, eps, true)
+        self.batch_norm_impl(x, gamma, beta, mode, eps, true)
     }
 
-    #[allow(clippy::too_many_arguments)]
     #[track_caller]
     fn batch_norm_impl(
         &mut self,
-        name: &str,
         x: Var,
         gamma: Var,
         beta: Var,
@@ -119,9 +128,20 @@ impl Tape {
         eps: f32,
         relu: bool,
     ) -> Var {
+        let name = if relu {
+            "batch_norm_relu"
+        } else {
+            "batch_norm"
+        };
         let shape = self.shape(x).to_vec();
         let (n, c, s) = bn_dims(name, &shape);
-        let (scale, shift, saved) = self.bn_prepare(name, x, gamma, beta, mode, eps);
+        let bn = BnArgs {
+            gamma,
+            beta,
+            mode,
+            eps,
+        };
+        let (scale, shift, saved) = self.bn_prepare(name, x, bn);
         let mut out = self.alloc(&shape);
         bn_apply(
             out.data_mut(),
@@ -154,11 +174,14 @@ impl Tape {
         &mut self,
         name: &str,
         x: Var,
-        gamma: Var,
-        beta: Var,
-        mode: BnMode,
-        eps: f32,
+        bn: BnArgs,
     ) -> (Vec<f32>, Vec<f32>, BnSaved) {
+        let BnArgs {
+            gamma,
+            beta,
+            mode,
+            eps,
+        } = bn;
         let shape = self.shape(x).to_vec();
         let (n, c, s) = bn_dims(name, &shape);
         let mut checked = vec![("gamma", gamma), ("beta", beta)];

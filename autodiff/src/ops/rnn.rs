@@ -87,6 +87,28 @@ pub struct GruSeqCtx {
     pub dims: SeqDims,
 }
 
+/// The four weights of a recurrent cell as PyTorch names them: w_ih
+/// `[G·H, I]`, w_hh `[G·H, H]`, b_ih, b_hh `[G·H]` (G = 4 for the LSTM,
+/// 3 for the GRU). From `[w_ih, w_hh, b_ih, b_hh]`.
+#[derive(Clone, Copy, Debug)]
+pub struct CellWeights {
+    pub w_ih: Var,
+    pub w_hh: Var,
+    pub b_ih: Var,
+    pub b_hh: Var,
+}
+
+impl From<[Var; 4]> for CellWeights {
+    fn from([w_ih, w_hh, b_ih, b_hh]: [Var; 4]) -> Self {
+        Self {
+            w_ih,
+            w_hh,
+            b_ih,
+            b_hh,
+        }
+    }
+}
+
 impl Tape {
     /// LSTM gates on precomputed pre-activations `pre = x W_ihᵀ + b_ih + h W_hhᵀ + b_hh`
     /// `[B, 4H]` (blocks i, f, g, o) and cell state `c` `[B, H]` → `(h', c')`.
@@ -109,22 +131,18 @@ impl Tape {
     }
 
     /// One LSTM step (PyTorch `LSTMCell`): x `[B, I]`, h, c `[B, H]`,
-    /// w_ih `[4H, I]`, w_hh `[4H, H]`, b_ih, b_hh `[4H]` → `(h', c')`.
+    /// weights w_ih `[4H, I]`, w_hh `[4H, H]`, b_ih, b_hh `[4H]` → `(h', c')`.
     ///
     /// # Panics
     /// On any shape mismatch (the message lists every shape).
-    #[allow(clippy::too_many_arguments)]
     #[track_caller]
-    pub fn lstm_cell(
-        &mut self,
-        x: Var,
-        h: Var,
-        c: Var,
-        w_ih: Var,
-        w_hh: Var,
-        b_ih: Var,
-        b_hh: Var,
-    ) -> (Var, Var) {
+    pub fn lstm_cell(&mut self, x: Var, h: Var, c: Var, w: CellWeights) -> (Var, Var) {
+        let CellWeights {
+            w_ih,
+            w_hh,
+            b_ih,
+            b_hh,
+        } = w;
         self.check_cell("lstm_cell", 4, [x, h, w_ih, w_hh, b_ih, b_hh], Some(c));
         let gi = self.linear(x, w_ih, Some(b_ih));
         let gh = self.linear(h, w_hh, Some(b_hh));
@@ -158,13 +176,19 @@ impl Tape {
         self.push(out, Op::Rnn(RnnOp::Gru { gi, gh, h }), &[gi, gh, h])
     }
 
-    /// One GRU step (PyTorch `GRUCell`): x `[B, I]`, h `[B, H]`, w_ih `[3H, I]`,
-    /// w_hh `[3H, H]`, b_ih, b_hh `[3H]` → `h'`.
+    /// One GRU step (PyTorch `GRUCell`): x `[B, I]`, h `[B, H]`, weights
+    /// w_ih `[3H, I]`, w_hh `[3H, H]`, b_ih, b_hh `[3H]` → `h'`.
     ///
     /// # Panics
     /// On any shape mismatch (the message lists every shape).
     #[track_caller]
-    pub fn gru_cell(&mut self, x: Var, h: Var, w_ih: Var, w_hh: Var, b_ih: Var, b_hh: Var) -> Var {
+    pub fn gru_cell(&mut self, x: Var, h: Var, w: CellWeights) -> Var {
+        let CellWeights {
+            w_ih,
+            w_hh,
+            b_ih,
+            b_hh,
+        } = w;
         self.check_cell("gru_cell", 3, [x, h, w_ih, w_hh, b_ih, b_hh], None);
         let gi = self.linear(x, w_ih, Some(b_ih));
         let gh = self.linear(h, w_hh, Some(b_hh));
