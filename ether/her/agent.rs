@@ -43,7 +43,7 @@ use crate::rg::data::{Split, Stimuli};
 use crate::rg::game::RgModel;
 use crate::rg::losses;
 use crate::rg::metrics::message_length;
-use crate::rg::speaker::{argmax, one_hot_ids, MessageMode};
+use crate::rg::speaker::{argmax, one_hot_ids, MessageMode, SpeakerOutput};
 pub use crate::run_folder::RngState;
 use crate::run_folder::{rng_from, rng_state};
 use anyhow::Result;
@@ -325,10 +325,11 @@ impl Hindsight {
         Tensor::from_vec(&[obs.len(), c, s, s], data)
     }
 
-    /// Greedy descriptions (eval mode) of byte observations.
-    pub fn decode(&self, obs: &[&[u8]]) -> Vec<[u32; GOAL_LEN]> {
+    /// The speaker in eval mode on stimuli `input`, greedy (or teacher-forced
+    /// on `teacher`), on a fresh no-grad tape.
+    fn speak_eval(&self, input: Tensor, teacher: Option<&[u32]>) -> (Tape, SpeakerOutput) {
         let mut tape = Tape::no_grad();
-        let x = tape.input(self.batch_input(obs));
+        let x = tape.input(input);
         // Eval mode never draws from it (no dropout).
         let mut unused = ChaCha8Rng::seed_from_u64(0);
         let out = self.model.speaker.forward(
@@ -338,10 +339,15 @@ impl Hindsight {
             x,
             Mode::Eval,
             MessageMode::Greedy,
-            None,
+            teacher,
             &mut unused,
         );
-        out.ids
+        (tape, out)
+    }
+
+    /// Greedy descriptions (eval mode) of byte observations.
+    pub fn decode(&self, obs: &[&[u8]]) -> Vec<[u32; GOAL_LEN]> {
+        self.speak_eval(self.batch_input(obs), None).1.ids
     }
 
     /// Listener scores (eval mode, K = 0) of each stimulus under `goal`,
@@ -518,21 +524,9 @@ impl Hindsight {
     /// [`Self::val_accuracy`] on inputs from [`Self::val_inputs`].
     fn val_accuracy_on(&self, val: &[(Tensor, Vec<u32>)]) -> f64 {
         let (mut hit, mut n) = (0usize, 0usize);
-        let mut unused = ChaCha8Rng::seed_from_u64(0);
         for (input, goals) in val {
             let b = input.shape()[0];
-            let mut tape = Tape::no_grad();
-            let x = tape.input(input.clone());
-            let out = self.model.speaker.forward(
-                &mut tape,
-                &self.model.params,
-                &self.model.encoder,
-                x,
-                Mode::Eval,
-                MessageMode::Greedy,
-                Some(goals),
-                &mut unused,
-            );
+            let (tape, out) = self.speak_eval(input.clone(), Some(goals));
             let ids = greedy_rows(&tape, &out.logp, b);
             let (h, k) = losses::token_hits(&ids, goals);
             hit += h;

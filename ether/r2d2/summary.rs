@@ -103,13 +103,21 @@ fn read_metrics(path: &Path, f: &RunFacts) -> Result<Read> {
             .with_context(|| format!("{} line {}: not JSON", path.display(), i + 1))?;
         let num = |k: &str| v.get(k).and_then(Value::as_f64);
         let step = num("step").unwrap_or(0.0);
-        if let Some(s) = num("train/success_ratio") {
+        // A block's or an evaluation's outcome ratios: (success, wrong
+        // pickup, timeout), present when the success ratio is.
+        let ratios = |part: &str| {
+            let or_nan = |k: &str| num(&format!("{part}/{k}_ratio")).unwrap_or(f64::NAN);
+            num(&format!("{part}/success_ratio"))
+                .map(|s| (s, or_nan("wrong_pickup"), or_nan("timeout")))
+        };
+        if let Some((success, wrong_pickup, timeout)) = ratios("train") {
+            let episodes = f.block_episodes as u64;
             r.last_block = Some(BlockSummary {
                 observations: step as u64,
-                episodes: f.block_episodes as u64,
-                success: s,
-                wrong_pickup: num("train/wrong_pickup_ratio").unwrap_or(f64::NAN),
-                timeout: num("train/timeout_ratio").unwrap_or(f64::NAN),
+                episodes,
+                success,
+                wrong_pickup,
+                timeout,
             });
             if num("her/relabelled_frac").is_some() {
                 r.her_rows += 1;
@@ -119,13 +127,13 @@ fn read_metrics(path: &Path, f: &RunFacts) -> Result<Read> {
                 r.correct.add(num("her/relabel_correct"));
             }
         }
-        if let Some(s) = num("eval/success_ratio") {
+        if let Some((success, wrong_pickup, timeout)) = ratios("eval") {
             r.last_eval = Some(EvalSummary {
                 observations: step as u64,
                 episodes: f.eval_episodes as u64,
-                success: s,
-                wrong_pickup: num("eval/wrong_pickup_ratio").unwrap_or(f64::NAN),
-                timeout: num("eval/timeout_ratio").unwrap_or(f64::NAN),
+                success,
+                wrong_pickup,
+                timeout,
                 mean_length: num("eval/episode_length").unwrap_or(f64::NAN),
             });
         }

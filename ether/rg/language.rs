@@ -963,6 +963,17 @@ mod tests {
         (0..4).flat_map(|c| (0..4).map(move |s| [c, s])).collect()
     }
 
+    /// Hamming distance between the attribute tuples i and j of `attrs`.
+    fn hamming(attrs: &[[u32; 2]]) -> impl Fn(usize, usize) -> f64 + '_ {
+        |i, j| {
+            attrs[i]
+                .iter()
+                .zip(&attrs[j])
+                .filter(|(a, b)| a != b)
+                .count() as f64
+        }
+    }
+
     fn msg(toks: &[u32]) -> [u32; GOAL_LEN] {
         let mut m = [EOS; GOAL_LEN];
         m[..toks.len()].copy_from_slice(toks);
@@ -981,13 +992,7 @@ mod tests {
         assert!((bosdis(&attrs, &msgs).unwrap() - 1.0).abs() < 1e-12);
         // edit distance = substitutions = attribute Hamming distance → ρ = 1
         let cut: Vec<&[u32]> = msgs.iter().map(|m| &m[..3]).collect();
-        let ham = |i: usize, j: usize| {
-            attrs[i]
-                .iter()
-                .zip(&attrs[j])
-                .filter(|(a, b)| a != b)
-                .count() as f64
-        };
+        let ham = hamming(&attrs);
         assert!((topsim(&cut, ham).unwrap() - 1.0).abs() < 1e-12);
         // a holistic code (one arbitrary token per pair) is not compositional
         let hol: Vec<[u32; GOAL_LEN]> = (0..16).map(|i| msg(&[2 + (i * 7) % 16])).collect();
@@ -1033,13 +1038,7 @@ mod tests {
         assert!(p.abs() < 0.05 && b.abs() < 0.05, "posdis {p}, bosdis {b}");
         let m = 300;
         let cut: Vec<&[u32]> = msgs[..m].iter().map(|x| &x[..3]).collect();
-        let ham = |i: usize, j: usize| {
-            attrs[i]
-                .iter()
-                .zip(&attrs[j])
-                .filter(|(a, b)| a != b)
-                .count() as f64
-        };
+        let ham = hamming(&attrs);
         let t = topsim(&cut, ham).unwrap();
         assert!(t.abs() < 0.05, "random topsim {t}");
     }
