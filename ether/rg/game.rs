@@ -394,18 +394,18 @@ impl RgModel {
     }
 
     /// Forward one batch (and, when `train`, backward + one Adam step + BN fold);
-    /// adds its metrics to `stats`. `lazy_on` applies the lazy term.
-    #[allow(clippy::too_many_arguments)]
+    /// adds its metrics to `stats`, the pass so far. The lazy term applies in
+    /// training once the pass's running accuracy exceeds `rg.lazy_gate_acc`.
     pub fn batch<R: Rng>(
         &mut self,
         data: &Stimuli,
         tok: &Tokenizer,
         b: &Batch,
         train: bool,
-        lazy_on: bool,
         stats: &mut PassStats,
         rng: &mut R,
     ) {
+        let lazy_on = train && stats.accuracy() > self.cfg.lazy_gate_acc;
         let mode = if train { Mode::Train } else { Mode::Eval };
         let mut tape = if train { Tape::new() } else { Tape::no_grad() };
         let p = &self.params;
@@ -603,15 +603,13 @@ impl RgModel {
             if chunk.len() < 2 {
                 continue;
             }
-            // the lazy gate reads the running accuracy of this epoch so far
-            let lazy_on = train && stats.accuracy() > self.cfg.lazy_gate_acc;
             let t0 = std::time::Instant::now();
             let b = if shared {
                 self.assemble_shared(data, chunk, rng)
             } else {
                 self.assemble(data, split, chunk, rng)
             };
-            self.batch(data, tok, &b, train, lazy_on, &mut stats, rng);
+            self.batch(data, tok, &b, train, &mut stats, rng);
             stats.seconds += t0.elapsed().as_secs_f64();
             progress(stats.batches, total, &stats);
         }

@@ -331,12 +331,20 @@ fn affine_run(o: &mut [f32], x: &[f32], a: f32, b: f32, relu: bool) {
     }
 }
 
+/// A batch-norm tensor as `[n, c, s]`: n samples of c channels of s values
+/// each (s = 1 for `[N, C]`, H·W for `[N, C, H, W]`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Ncs {
+    pub n: usize,
+    pub c: usize,
+    pub s: usize,
+}
+
 /// Per-channel `Σ dy'` and `Σ dy'·(x − center[c])` over `[n, c, s]`, where
 /// `dy' = dy · [y > 0]` for the fused ReLU's output `y` when `mask` is given.
 ///
 /// # Panics
 /// If the lengths disagree.
-#[allow(clippy::too_many_arguments)]
 #[track_caller]
 pub fn bn_grad_sums(
     sum_dy: &mut [f32],
@@ -345,10 +353,9 @@ pub fn bn_grad_sums(
     x: &[f32],
     mask: Option<ReluMask<'_>>,
     center: &[f32],
-    n: usize,
-    c: usize,
-    s: usize,
+    dims: Ncs,
 ) {
+    let Ncs { n, c, s } = dims;
     let len = n * c * s;
     check_len("bn_grad_sums: dy", dy.len(), len);
     check_len("bn_grad_sums: x", x.len(), len);
@@ -398,7 +405,6 @@ pub struct BnGradCoef<'a> {
 ///
 /// # Panics
 /// If the lengths disagree.
-#[allow(clippy::too_many_arguments)]
 #[track_caller]
 pub fn bn_input_grad(
     dx: &mut [f32],
@@ -407,10 +413,9 @@ pub fn bn_input_grad(
     mask: Option<ReluMask<'_>>,
     k: BnGradCoef<'_>,
     acc: Acc,
-    n: usize,
-    c: usize,
-    s: usize,
+    dims: Ncs,
 ) {
+    let Ncs { n, c, s } = dims;
     let len = n * c * s;
     let add = acc == Acc::Add;
     check_len("bn_input_grad: dx", dx.len(), len);
@@ -517,23 +522,30 @@ pub fn film_forward(out: &mut [f32], x: &[f32], gamma: &[f32], beta: &[f32], nc:
     }
 }
 
+/// What [`film_backward`] adds to: `dx` `[nc, s]`, `dgamma`, `dbeta`
+/// `[nc]`, each optional.
+#[derive(Debug, Default)]
+pub struct FilmGrads<'a> {
+    pub dx: Option<&'a mut [f32]>,
+    pub dgamma: Option<&'a mut [f32]>,
+    pub dbeta: Option<&'a mut [f32]>,
+}
+
 /// FiLM backward, accumulated: `dx += gamma·dy`, `dgamma[n, c] += Σ dy·x`,
 /// `dbeta[n, c] += Σ dy` (each optional), in one pass over dy and x.
 ///
 /// # Panics
 /// If the lengths disagree.
-#[allow(clippy::too_many_arguments)]
 #[track_caller]
 pub fn film_backward(
-    dx: Option<&mut [f32]>,
-    dgamma: Option<&mut [f32]>,
-    dbeta: Option<&mut [f32]>,
+    grads: FilmGrads<'_>,
     dy: &[f32],
     x: &[f32],
     gamma: &[f32],
     nc: usize,
     s: usize,
 ) {
+    let FilmGrads { dx, dgamma, dbeta } = grads;
     check_len("film backward: dy", dy.len(), nc * s);
     check_len("film backward: x", x.len(), nc * s);
     check_len("film backward: gamma", gamma.len(), nc);
@@ -679,15 +691,15 @@ mod tests {
                     scale: &a,
                     shift: &b,
                 });
-                bn_input_grad(&mut dx, &dy, &x, mask, k, Acc::Add, n, c, s);
+                bn_input_grad(&mut dx, &dy, &x, mask, k, Acc::Add, Ncs { n, c, s });
                 // Replace ignores the old contents and drops the 0.5.
                 let mut fresh = vec![f32::NAN; len];
-                bn_input_grad(&mut fresh, &dy, &x, mask, k, Acc::Replace, n, c, s);
+                bn_input_grad(&mut fresh, &dy, &x, mask, k, Acc::Replace, Ncs { n, c, s });
                 for (f, d) in fresh.iter().zip(&dx) {
                     assert!((f + 0.5 - d).abs() < 1e-5, "replace {f} vs add {d}");
                 }
                 let (mut s1, mut s2) = (vec![0.0; c], vec![0.0; c]);
-                bn_grad_sums(&mut s1, &mut s2, &dy, &x, mask, &m, n, c, s);
+                bn_grad_sums(&mut s1, &mut s2, &dy, &x, mask, &m, Ncs { n, c, s });
                 let (mut w1, mut w2) = (vec![0f64; c], vec![0f64; c]);
                 for i in 0..len {
                     let ch = i / s % c;
@@ -738,10 +750,18 @@ mod tests {
             };
             let dy = rnd(len, 22, 0.5, 1.0);
             let mut dx = vec![f32::NAN; len];
-            bn_input_grad(&mut dx, &dy, &x, mask, k, Acc::Replace, n, c, s);
+            bn_input_grad(&mut dx, &dy, &x, mask, k, Acc::Replace, Ncs { n, c, s });
             let ones = vec![1.0; len];
             let (mut cnt, mut unused) = (vec![0.0; c], vec![0.0; c]);
-            bn_grad_sums(&mut cnt, &mut unused, &ones, &x, mask, &zero, n, c, s);
+            bn_grad_sums(
+                &mut cnt,
+                &mut unused,
+                &ones,
+                &x,
+                mask,
+                &zero,
+                Ncs { n, c, s },
+            );
             let mut want_cnt = vec![0.0f32; c];
             let mut both = [0usize; 2];
             for i in 0..len {
@@ -773,16 +793,12 @@ mod tests {
         let mut y = vec![0.0; nc * s];
         film_forward(&mut y, &x, &g, &b, nc, s);
         let (mut dx, mut dg, mut db) = (vec![1.0; nc * s], vec![1.0; nc], vec![1.0; nc]);
-        film_backward(
-            Some(&mut dx),
-            Some(&mut dg),
-            Some(&mut db),
-            &dy,
-            &x,
-            &g,
-            nc,
-            s,
-        );
+        let grads = FilmGrads {
+            dx: Some(&mut dx),
+            dgamma: Some(&mut dg),
+            dbeta: Some(&mut db),
+        };
+        film_backward(grads, &dy, &x, &g, nc, s);
         for i in 0..nc {
             let (mut sg, mut sb) = (1f32, 1f32);
             for j in 0..s {
@@ -810,7 +826,7 @@ mod tests {
                 let (mut m, mut v) = (vec![0.0; c], vec![0.0; c]);
                 bn_stats(&mut m, &mut v, &x, n, c, s);
                 let (mut s1, mut s2) = (vec![0.0; c], vec![0.0; c]);
-                bn_grad_sums(&mut s1, &mut s2, &dy, &x, None, &m, n, c, s);
+                bn_grad_sums(&mut s1, &mut s2, &dy, &x, None, &m, Ncs { n, c, s });
                 (m, v, s1, s2)
             })
         };

@@ -194,6 +194,8 @@ fn batch_game_loss_matches_the_composed_game() {
     let cfg = RgConfig {
         candidates: Candidates::Batch,
         cooccurrence: CoMode::Dual,
+        // The lazy term on from the first batch.
+        lazy_gate_acc: -1.0,
         ..RgConfig::default()
     };
     let (mut a, data, tok, mut rng) = tiny(cfg.clone());
@@ -208,16 +210,8 @@ fn batch_game_loss_matches_the_composed_game() {
         candidates: Vec::new(),
     };
     let (mut sa, mut sc) = (PassStats::default(), PassStats::default());
-    a.batch(&data, &tok, &fused, true, true, &mut sa, &mut rng.clone());
-    c.batch(
-        &data,
-        &tok,
-        &composed,
-        true,
-        true,
-        &mut sc,
-        &mut rng.clone(),
-    );
+    a.batch(&data, &tok, &fused, true, &mut sa, &mut rng.clone());
+    c.batch(&data, &tok, &composed, true, &mut sc, &mut rng.clone());
     assert!(sa.co > 0.0 && sa.hinge > 0.0);
     close(&[sa.loss as f32], &[sc.loss as f32], "total loss");
     close(&[sa.hinge as f32], &[sc.hinge as f32], "hinge");

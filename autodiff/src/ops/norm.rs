@@ -27,7 +27,7 @@ use crate::params::ParamId;
 use crate::tape::{BnUpdate, Op, Tape, Var};
 use tensor::norm::{
     bn_apply, bn_grad_sums, bn_input_grad, bn_stats, film_backward, film_forward, BnGradCoef,
-    ReluMask,
+    FilmGrads, Ncs, ReluMask,
 };
 use tensor::Tensor;
 
@@ -360,9 +360,7 @@ pub(crate) fn backward_batch_norm(
         xv.data(),
         mask,
         &mean,
-        n,
-        c,
-        s,
+        Ncs { n, c, s },
     );
     if let Some(db) = ctx.grad_mut(beta) {
         for (d, v) in db.iter_mut().zip(&sum_dy) {
@@ -407,7 +405,7 @@ pub(crate) fn backward_batch_norm(
             d: &d,
             center: &mean,
         };
-        bn_input_grad(dx, dy.data(), xv.data(), mask, coef, acc, n, c, s);
+        bn_input_grad(dx, dy.data(), xv.data(), mask, coef, acc, Ncs { n, c, s });
     }
 }
 
@@ -419,16 +417,12 @@ fn backward_film(ctx: &mut BackwardCtx, dy: &Tensor, x: Var, gamma: Var, beta: V
     // the dx slot can be borrowed at the same time.
     let mut dg = ctx.needs(gamma).then(|| ctx.alloc_zeroed(gv.shape()));
     let mut db = ctx.needs(beta).then(|| ctx.alloc_zeroed(gv.shape()));
-    film_backward(
-        ctx.grad_mut(x),
-        dg.as_mut().map(|t| t.data_mut()),
-        db.as_mut().map(|t| t.data_mut()),
-        dy.data(),
-        xv.data(),
-        gv.data(),
-        nc,
-        s,
-    );
+    let grads = FilmGrads {
+        dx: ctx.grad_mut(x),
+        dgamma: dg.as_mut().map(|t| t.data_mut()),
+        dbeta: db.as_mut().map(|t| t.data_mut()),
+    };
+    film_backward(grads, dy.data(), xv.data(), gv.data(), nc, s);
     if let Some(t) = dg {
         ctx.accumulate(gamma, t);
     }
