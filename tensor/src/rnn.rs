@@ -588,6 +588,9 @@ const PACK_MIN_STEPS: usize = 3;
 /// call.
 struct Recurrent<'a> {
     w_hh: &'a [f32],
+    /// W_hh is `[g, h]`: G = 4H (LSTM) or 3H (GRU) rows of H.
+    g: usize,
+    h: usize,
     packed: Option<crate::sgemm::PackedA>,
 }
 
@@ -602,25 +605,25 @@ impl<'a> Recurrent<'a> {
     /// `w_hh` `[G, H]` for steps of batch `b`; packed when the step product
     /// is large enough for our kernel and `allow_packed`.
     fn new(w_hh: &'a [f32], g: usize, h: usize, b: usize, allow_packed: bool) -> Self {
-        Self::packed_as(w_hh, g, h, b, allow_packed, true)
+        Self::packed_as(w_hh, (g, h), b, allow_packed, true)
     }
 
     /// `w_hh` `[G, H]` for the state-gradient products of a backward pass
     /// with batch `b`: packed as `W_hhᵀ` `[H, G]` when large enough.
     fn new_transposed(w_hh: &'a [f32], g: usize, h: usize, b: usize, allow_packed: bool) -> Self {
-        Self::packed_as(w_hh, h, g, b, allow_packed, false)
+        Self::packed_as(w_hh, (g, h), b, allow_packed, false)
     }
 
-    /// Packs `w_hh` as `[m, k]`: row-major (W_hh itself) or column-major
-    /// (W_hhᵀ).
+    /// `w_hh` `[g, h]`, packed as W_hh itself (`row_major`, `[m, k]` =
+    /// `[g, h]`) or as W_hhᵀ (`[h, g]`).
     fn packed_as(
         w_hh: &'a [f32],
-        m: usize,
-        k: usize,
+        (g, h): (usize, usize),
         b: usize,
         allow_packed: bool,
         row_major: bool,
     ) -> Self {
+        let (m, k) = if row_major { (g, h) } else { (h, g) };
         let use_ours =
             allow_packed && crate::sgemm::available() && m * k * b >= crate::matmul::SGEMM_MIN;
         let packed = use_ours.then(|| {
@@ -629,7 +632,7 @@ impl<'a> Recurrent<'a> {
             pa.repack(w_hh, m, k, row_major, threads);
             pa
         });
-        Self { w_hh, packed }
+        Self { w_hh, g, h, packed }
     }
 }
 
@@ -648,17 +651,15 @@ impl Drop for Recurrent<'_> {
 /// contiguous blocks of W_hh and `scratch`, one per thread. With a packed
 /// W_hh our kernel does the split itself (1.1–1.2× faer's at these shapes,
 /// `examples/gemm_cmp.rs` with `PACKED=1`).
-#[allow(clippy::too_many_arguments)]
 fn recurrent_gemm(
     dst: &mut [f32],
     scratch: &mut [f32],
     hp: &[f32],
     rec: &Recurrent<'_>,
     b: usize,
-    h: usize,
-    g: usize,
     par: faer::Par,
 ) {
+    let (g, h) = (rec.g, rec.h);
     let parts = pieces(par, g);
     if let Some(pa) = &rec.packed {
         assert!(
@@ -722,7 +723,6 @@ fn recurrent_gemm(
 /// partial product into `partials[p]` (`[pieces, B, H]` scratch), then the
 /// partials are added into `dst` in piece order (a fixed combination for a
 /// fixed thread count).
-#[allow(clippy::too_many_arguments)]
 fn state_grad_gemm(
     dst: &mut [f32],
     acc: Acc,
@@ -730,10 +730,9 @@ fn state_grad_gemm(
     dpre: &[f32],
     rec: &Recurrent<'_>,
     b: usize,
-    g: usize,
-    h: usize,
     par: faer::Par,
 ) {
+    let (g, h) = (rec.g, rec.h);
     let parts = pieces(par, g);
     if let Some(pa) = &rec.packed {
         assert!(
@@ -896,7 +895,7 @@ fn backward_steps(
     for t in (0..t_len).rev() {
         let dpre_t = &mut dpre[t * b * g..(t + 1) * b * g];
         cell(t, dpre_t, carry);
-        state_grad_gemm(carry, acc, partials, dpre_t, &rec, b, g, h, par);
+        state_grad_gemm(carry, acc, partials, dpre_t, &rec, b, par);
     }
 }
 
@@ -995,7 +994,7 @@ pub fn lstm_seq_fwd(out: LstmSeqOut<'_>, inp: LstmSeqIn<'_>, d: SeqDims) {
         let (done_c, cur_c) = cs.split_at_mut(t * bh);
         let c_last = if t == 0 { c0 } else { &done_c[(t - 1) * bh..] };
         let a_t = &mut act[t * b * g..(t + 1) * b * g];
-        recurrent_gemm(a_t, scratch, hp, &rec, b, h, g, par);
+        recurrent_gemm(a_t, scratch, hp, &rec, b, par);
         for_rows(b, g, a_t, &mut cur_c[..bh], h_t, |r, a, c, ho| {
             let k = f32x8::splat(keep_at(keep, t, b, r));
             let cp = &c_last[r * h..(r + 1) * h];
@@ -1228,7 +1227,7 @@ pub fn gru_seq_fwd(out: GruSeqOut<'_>, inp: GruSeqIn<'_>, d: SeqDims) {
     forward_steps(d, hs, hprev, h0, None, |t, hp_ro, h_t| {
         gh[..b * g].fill(0.0);
         let (gh, ght) = gh.split_at_mut(b * g);
-        recurrent_gemm(gh, ght, hp_ro, &rec, b, h, g, par);
+        recurrent_gemm(gh, ght, hp_ro, &rec, b, par);
         let gh_ro: &[f32] = gh;
         let gi_t = &gi[t * b * g..(t + 1) * b * g];
         for_rows(
@@ -1440,7 +1439,7 @@ mod tests {
                 }
                 let mut dst = base.clone();
                 let mut scratch = vec![0.0; b * g];
-                recurrent_gemm(&mut dst, &mut scratch, &hp, &rec, b, h, g, par);
+                recurrent_gemm(&mut dst, &mut scratch, &hp, &rec, b, par);
                 close(&dst, &want);
             }
             // faer pieces, then our kernel on a packed W_hhᵀ.
@@ -1455,19 +1454,9 @@ mod tests {
                 }
                 let mut partials = vec![0.0; SEQ_PIECES_MAX * b * h];
                 let mut dh = vec![f32::NAN; b * h];
-                state_grad_gemm(
-                    &mut dh,
-                    Acc::Replace,
-                    &mut partials,
-                    &dpre,
-                    &rec,
-                    b,
-                    g,
-                    h,
-                    par,
-                );
+                state_grad_gemm(&mut dh, Acc::Replace, &mut partials, &dpre, &rec, b, par);
                 close(&dh, &prod);
-                state_grad_gemm(&mut dh, Acc::Add, &mut partials, &dpre, &rec, b, g, h, par);
+                state_grad_gemm(&mut dh, Acc::Add, &mut partials, &dpre, &rec, b, par);
                 let twice: Vec<f32> = prod.iter().map(|p| 2.0 * p).collect();
                 close(&dh, &twice);
             }
