@@ -274,8 +274,8 @@ pub fn cosine_fwd(out: &mut [f32], na: &mut [f32], nb: &mut [f32], a: &[f32], b:
 }
 
 /// Backward of [`cosine_fwd`] for one side: with `x` the side being
-/// differentiated and `y` the other, `dx += g (y/(n'_x n'_y) − [n_x > eps] cos·x/n'_x²)`.
-#[allow(clippy::too_many_arguments)]
+/// differentiated and `y` the other (rows of `d = x.len() / g.len()`),
+/// `dx += g (y/(n'_x n'_y) − [n_x > eps] cos·x/n'_x²)`.
 #[track_caller]
 pub fn cosine_bwd_side(
     dx: &mut [f32],
@@ -285,8 +285,8 @@ pub fn cosine_bwd_side(
     y: &[f32],
     nx: &[f32],
     ny: &[f32],
-    d: usize,
 ) {
+    let d = x.len().checked_div(g.len()).unwrap_or(0);
     assert!(
         dx.len() == x.len() && x.len() == y.len() && x.len() == g.len() * d,
         "cosine_similarity backward: buffer lengths disagree"

@@ -220,12 +220,11 @@ pub(crate) fn backward(ctx: &mut BackwardCtx, out: Var, op: &LossOp, g: &Tensor)
         }
         LossOp::Cosine { a, b, na, nb } => {
             let (av, bv, cos) = (ctx.value(*a), ctx.value(*b), ctx.value(out));
-            let d = av.shape()[1];
             if let Some(da) = ctx.grad_mut(*a) {
-                k::cosine_bwd_side(da, g.data(), cos.data(), av.data(), bv.data(), na, nb, d);
+                k::cosine_bwd_side(da, g.data(), cos.data(), av.data(), bv.data(), na, nb);
             }
             if let Some(db) = ctx.grad_mut(*b) {
-                k::cosine_bwd_side(db, g.data(), cos.data(), bv.data(), av.data(), nb, na, d);
+                k::cosine_bwd_side(db, g.data(), cos.data(), bv.data(), av.data(), nb, na);
             }
         }
     }

@@ -217,7 +217,7 @@ impl Tape {
         c0: Var,
         keep: Option<&[f32]>,
     ) -> (Var, Var, Var) {
-        let d = self.check_seq("lstm_seq", 4, gi, w_hh, b_hh, h0, Some(c0));
+        let d = self.check_seq(gi, w_hh, b_hh, h0, Some(c0));
         if let Some(k) = keep {
             assert_eq!(
                 k.len(),
@@ -293,7 +293,7 @@ impl Tape {
     /// If the shapes do not fit (the message lists them).
     #[track_caller]
     pub fn gru_seq(&mut self, gi: Var, w_hh: Var, b_hh: Option<Var>, h0: Var) -> (Var, Var) {
-        let d = self.check_seq("gru_seq", 3, gi, w_hh, b_hh, h0, None);
+        let d = self.check_seq(gi, w_hh, b_hh, h0, None);
         let (rows, h) = (d.steps * d.batch, d.hidden);
         let mut hs = self.alloc(&[rows, h]);
         let mut act = self.alloc(&[rows, 3 * h]);
@@ -335,19 +335,21 @@ impl Tape {
         (hs, h_t)
     }
 
-    /// Shape check of a sequence op; returns its dims.
-    #[allow(clippy::too_many_arguments)]
+    /// Shape check of a sequence op, the LSTM's (with its cell state `c0`,
+    /// 4 gates) or the GRU's (3 gates); returns its dims.
     #[track_caller]
     fn check_seq(
         &self,
-        op: &str,
-        gates: usize,
         gi: Var,
         w_hh: Var,
         b_hh: Option<Var>,
         h0: Var,
         c0: Option<Var>,
     ) -> SeqDims {
+        let (op, gates) = match c0 {
+            Some(_) => ("lstm_seq", 4),
+            None => ("gru_seq", 3),
+        };
         let (sg, sw, sh) = (self.shape(gi), self.shape(w_hh), self.shape(h0));
         let sb = b_hh.map(|b| self.shape(b));
         let sc = c0.map(|c| self.shape(c));
