@@ -162,19 +162,18 @@ pub(crate) fn backward(ctx: &mut BackwardCtx, _out: Var, op: &MatmulOp, g: &Tens
             m,
             k,
             n,
-        } => backward_matmul(ctx, g, a, b, ta, tb, batch, (m, k, n)),
+        } => backward_matmul(ctx, g, (a, ta), (b, tb), batch, (m, k, n)),
         MatmulOp::Linear { x, w, bias } => backward_linear(ctx, g, x, w, bias),
     }
 }
 
-#[allow(clippy::too_many_arguments)]
+/// Backward of `op(A) · op(B)` over `batch` products `[m, k] · [k, n]`,
+/// each operand with whether it is stored transposed.
 fn backward_matmul(
     ctx: &mut BackwardCtx,
     g: &Tensor,
-    a: Var,
-    b: Var,
-    ta: bool,
-    tb: bool,
+    (a, ta): (Var, bool),
+    (b, tb): (Var, bool),
     batch: usize,
     (m, k, n): (usize, usize, usize),
 ) {
@@ -251,7 +250,7 @@ fn backward_linear(ctx: &mut BackwardCtx, g: &Tensor, x: Var, w: Var, bias: Opti
     if ctx.needs(w) {
         // dW = Gᵀ · x  [out, in].
         let xv = ctx.value(x).data();
-        add_weight_grad(ctx, w, g.data(), xv, nrow, fout, fin, TRANSPOSE_FIRST_MIN);
+        add_weight_grad(ctx, w, g.data(), xv, (nrow, fout, fin), TRANSPOSE_FIRST_MIN);
     }
 }
 
@@ -260,15 +259,12 @@ fn backward_linear(ctx: &mut BackwardCtx, g: &Tensor, x: Var, w: Var, bias: Opti
 /// anyway); for faer, products of at least `materialise_min` multiply-adds
 /// transpose G first, since faer runs a transposed long-k left operand at
 /// about half speed (see `tensor::matmul::transpose`).
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn add_weight_grad(
     ctx: &mut BackwardCtx,
     w: Var,
     g: &[f32],
     x: &[f32],
-    rows: usize,
-    out: usize,
-    inp: usize,
+    (rows, out, inp): (usize, usize, usize),
     materialise_min: usize,
 ) {
     let par = faer_par(rows * out * inp);

@@ -465,7 +465,7 @@ fn recurrent_weight_grads(
     let h = hp.shape()[1];
     if ctx.needs(w_hh) {
         // Always materialised for faer: it runs the plain orientation ~1.7× faster.
-        super::matmul::add_weight_grad(ctx, w_hh, dpre.data(), hp.data(), rows, g, h, 0);
+        super::matmul::add_weight_grad(ctx, w_hh, dpre.data(), hp.data(), (rows, g, h), 0);
     }
     if let Some(db) = b_hh.and_then(|b| ctx.grad_mut(b)) {
         k::col_sums_add(db, dpre.data(), g);
