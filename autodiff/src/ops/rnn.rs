@@ -137,16 +137,33 @@ impl Tape {
     /// On any shape mismatch (the message lists every shape).
     #[track_caller]
     pub fn lstm_cell(&mut self, x: Var, h: Var, c: Var, w: CellWeights) -> (Var, Var) {
+        let (gi, gh) = self.cell_projections("lstm_cell", 4, x, h, Some(c), w);
+        self.lstm_impl("lstm_cell", gi, Some(gh), c)
+    }
+
+    /// A cell step's two projections `x W_ihᵀ + b_ih` and `h W_hhᵀ + b_hh`,
+    /// after checking every shape (`gates` blocks of H; `c` the LSTM's cell
+    /// state).
+    #[track_caller]
+    fn cell_projections(
+        &mut self,
+        op: &str,
+        gates: usize,
+        x: Var,
+        h: Var,
+        c: Option<Var>,
+        w: CellWeights,
+    ) -> (Var, Var) {
         let CellWeights {
             w_ih,
             w_hh,
             b_ih,
             b_hh,
         } = w;
-        self.check_cell("lstm_cell", 4, [x, h, w_ih, w_hh, b_ih, b_hh], Some(c));
+        self.check_cell(op, gates, [x, h, w_ih, w_hh, b_ih, b_hh], c);
         let gi = self.linear(x, w_ih, Some(b_ih));
         let gh = self.linear(h, w_hh, Some(b_hh));
-        self.lstm_impl("lstm_cell", gi, Some(gh), c)
+        (gi, gh)
     }
 
     /// GRU gates on precomputed `gi = x W_ihᵀ + b_ih`, `gh = h W_hhᵀ + b_hh`
@@ -183,15 +200,7 @@ impl Tape {
     /// On any shape mismatch (the message lists every shape).
     #[track_caller]
     pub fn gru_cell(&mut self, x: Var, h: Var, w: CellWeights) -> Var {
-        let CellWeights {
-            w_ih,
-            w_hh,
-            b_ih,
-            b_hh,
-        } = w;
-        self.check_cell("gru_cell", 3, [x, h, w_ih, w_hh, b_ih, b_hh], None);
-        let gi = self.linear(x, w_ih, Some(b_ih));
-        let gh = self.linear(h, w_hh, Some(b_hh));
+        let (gi, gh) = self.cell_projections("gru_cell", 3, x, h, None, w);
         self.gru_gates(gi, gh, h)
     }
 
