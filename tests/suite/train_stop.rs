@@ -64,6 +64,31 @@ fn send(child: &Child, sig: &str) {
     assert!(ok.success(), "kill -{sig} {}", child.id());
 }
 
+/// Wait until signal `sig` is no longer pending for `child` (neither in the
+/// process-wide nor in any thread's pending set of `/proc/PID/task/*/status`).
+fn wait_delivered(child: &Child, sig: u32) {
+    let bit = 1u64 << (sig - 1);
+    let t0 = Instant::now();
+    let pending = || -> bool {
+        let Ok(tasks) = std::fs::read_dir(format!("/proc/{}/task", child.id())) else {
+            return false; // already gone
+        };
+        tasks.flatten().any(|t| {
+            let s = std::fs::read_to_string(t.path().join("status")).unwrap_or_default();
+            s.lines()
+                .filter(|l| l.starts_with("SigPnd:") || l.starts_with("ShdPnd:"))
+                .any(|l| {
+                    let hex = l.split_whitespace().nth(1).unwrap_or("0");
+                    u64::from_str_radix(hex, 16).unwrap_or(0) & bit != 0
+                })
+        })
+    };
+    while pending() {
+        assert!(t0.elapsed().as_secs() < 60, "signal {sig} still pending after 60 s");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
 const LONG: u32 = 4800;
 
 /// An uninterrupted run of `LONG` observations.
@@ -130,6 +155,11 @@ fn a_second_signal_exits_at_once() {
     let child = spawn("r2d2", &a, 48_000);
     wait_for(&a.join("checkpoint/state.json"), 120);
     send(&child, "TERM");
+    // Linux keeps one pending instance of a signal: a second TERM sent
+    // before the first is delivered merges with it (a loaded machine may not
+    // run the child in between). Wait until the first has left the pending
+    // sets, then send the second.
+    wait_delivered(&child, 15);
     send(&child, "TERM");
     let o = child.wait_with_output().expect("wait");
     assert_eq!(
