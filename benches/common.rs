@@ -111,3 +111,60 @@ pub fn bf16<R>(f: impl FnOnce() -> R) -> Option<R> {
     set_precision_override(None);
     Some(r)
 }
+
+/// `ETHER_BENCH_ITERS=N`: the benches that honour it skip criterion and run
+/// their work `N` times after one warm-up call ([`timed_iters`]), for A/B
+/// runs on a busy host where the process's CPU time says more than wall
+/// time.
+pub fn iters_from_env() -> Option<usize> {
+    let v = std::env::var("ETHER_BENCH_ITERS").ok()?;
+    match v.parse::<usize>() {
+        Ok(n) if n >= 1 => Some(n),
+        _ => panic!("ETHER_BENCH_ITERS={v:?}: not a whole number >= 1"),
+    }
+}
+
+/// This process's user + system CPU seconds (`/proc/self/stat`, clock
+/// ticks of 1/100 s), or NaN where it cannot be read.
+pub fn cpu_seconds() -> f64 {
+    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else {
+        return f64::NAN;
+    };
+    // Fields after the command name (in parentheses, may hold spaces).
+    let rest = s.rsplit_once(')').map_or("", |r| r.1);
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let tick = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok());
+    match (tick(11), tick(12)) {
+        (Some(u), Some(st)) => (u + st) / 100.0,
+        _ => f64::NAN,
+    }
+}
+
+/// Runs `f` once (warm-up), then `n` times, and prints `id`: wall ms per
+/// call (median and range) and CPU ms per call (all threads, total over the
+/// `n` calls divided by `n`).
+/// With `ETHER_BENCH_ONLY=S` set, only the ids containing `S` run.
+pub fn timed_iters(id: &str, n: usize, mut f: impl FnMut()) {
+    if let Ok(only) = std::env::var("ETHER_BENCH_ONLY") {
+        if !id.contains(&only) {
+            return;
+        }
+    }
+    f();
+    let mut walls = Vec::with_capacity(n);
+    let cpu0 = cpu_seconds();
+    for _ in 0..n {
+        let t = std::time::Instant::now();
+        f();
+        walls.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let cpu = (cpu_seconds() - cpu0) * 1e3 / n as f64;
+    walls.sort_by(f64::total_cmp);
+    eprintln!(
+        "ITERS {id} [{}]: wall ms median {:.1} (min {:.1}, max {:.1}), cpu ms/iter {cpu:.1}, n {n}",
+        tensor::KernelPolicy::current().kernels,
+        walls[n / 2],
+        walls[0],
+        walls[n - 1]
+    );
+}

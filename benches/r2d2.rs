@@ -19,7 +19,10 @@
 //!   `precision=bf16` (`common::bf16`: bf16 operands, f32 accumulation).
 //!
 //! Run: `cargo bench --bench r2d2` (phases only: `cargo bench --bench r2d2 --
-//! r2d2_update`).
+//! r2d2_update`). A/B on a busy host: `ETHER_BENCH_ITERS=N` skips criterion
+//! and times N updates (20·N acting steps) of every id in one process, wall
+//! and CPU time per call (`common::timed_iters`; `ETHER_BENCH_ONLY=S` keeps
+//! the ids containing S).
 
 #[macro_use]
 mod common;
@@ -128,12 +131,21 @@ fn r2d2_update_in(c: &mut Criterion, group: &str) {
     let (mut replay, batch) = paper_batch(&cfg, cfg.net.lstm_hidden);
     let mut learner = Learner::new(net, p, &cfg.r2d2);
     let mut phases: Vec<UpdatePhases> = Vec::new();
+    let id = format!("{group}/{}x{}", cfg.r2d2.batch_size, cfg.r2d2.unroll);
+    if let Some(n) = common::iters_from_env() {
+        common::timed_iters(&id, n, || {
+            learner.update(&mut replay, &batch);
+            phases.push(learner.phases);
+        });
+        print_phases(group, phases.get(1..).unwrap_or(&[]));
+        return;
+    }
     let mut g = c.benchmark_group(group);
     g.sample_size(10)
         .warm_up_time(Duration::from_secs(3))
         .measurement_time(Duration::from_secs(15));
-    let id = format!("{}x{}", cfg.r2d2.batch_size, cfg.r2d2.unroll);
-    g.bench_function(BenchmarkId::from_parameter(id), |bench| {
+    let param = format!("{}x{}", cfg.r2d2.batch_size, cfg.r2d2.unroll);
+    g.bench_function(BenchmarkId::from_parameter(param), |bench| {
         bench.iter(|| {
             let s = learner.update(&mut replay, &batch);
             phases.push(learner.phases);
@@ -141,6 +153,11 @@ fn r2d2_update_in(c: &mut Criterion, group: &str) {
         })
     });
     g.finish();
+    print_phases(group, &phases);
+}
+
+/// The medians of the update's phases, beside the peer's names.
+fn print_phases(group: &str, phases: &[UpdatePhases]) {
     if !phases.is_empty() {
         let names = UpdatePhases::default().named();
         let meds: Vec<String> = (0..names.len())
@@ -172,22 +189,27 @@ fn acting_in(c: &mut Criterion, group: &str) {
     let h = autodiff::Tensor::zeros(&[n, cfg.net.lstm_hidden]);
     let cs = autodiff::Tensor::zeros(&[n, cfg.net.lstm_hidden]);
     let mut tape = autodiff::Tape::no_grad();
+    let mut step = || {
+        let inputs = ActInputs {
+            obs: &obs,
+            goal_enc: &e,
+            prev_actions: &prev_a,
+            prev_rewards: &prev_r,
+        };
+        let out = net.act(&mut tape, &p, inputs, (&h, &cs), Mode::Train);
+        AgentNet::fold_bn(&mut p, &tape);
+        tape.clear();
+        out
+    };
+    if let Some(k) = common::iters_from_env() {
+        common::timed_iters(&format!("{group}/step/{n}"), k * 20, || {
+            step();
+        });
+        return;
+    }
     let mut g = c.benchmark_group(group);
     g.sample_size(20).measurement_time(Duration::from_secs(5));
-    g.bench_function(BenchmarkId::new("step", n), |bench| {
-        bench.iter(|| {
-            let inputs = ActInputs {
-                obs: &obs,
-                goal_enc: &e,
-                prev_actions: &prev_a,
-                prev_rewards: &prev_r,
-            };
-            let (q, h2, c2) = net.act(&mut tape, &p, inputs, (&h, &cs), Mode::Train);
-            AgentNet::fold_bn(&mut p, &tape);
-            tape.clear();
-            (q, h2, c2)
-        })
-    });
+    g.bench_function(BenchmarkId::new("step", n), |bench| bench.iter(&mut step));
     g.finish();
 }
 

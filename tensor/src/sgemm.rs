@@ -393,14 +393,14 @@ impl PackedA {
             let kp = kc.div_ceil(2);
             let block = &mut self.data16[pc / 2 * m..pc / 2 * m + kp * m];
             if parts == 1 {
-                pack_a_bf16(block, a, g.mr, 0, m, pc, kc);
+                pack_a_bf16(block, a, g.mr, 0, m, pc, kc, simd_packing());
             } else {
                 use rayon::prelude::*;
                 block
                     .par_chunks_mut(rows * kp)
                     .enumerate()
                     .for_each(|(i, d)| {
-                        pack_a_bf16(d, a, g.mr, i * rows, d.len() / kp, pc, kc);
+                        pack_a_bf16(d, a, g.mr, i * rows, d.len() / kp, pc, kc, simd_packing());
                     });
             }
         }
@@ -584,7 +584,7 @@ unsafe fn seq(
                 let add = accumulate || pc > 0;
                 for jc in (0..n).step_by(g.nc) {
                     let nc = (n - jc).min(g.nc);
-                    pack_b_bf16(bpack, b, g.nr, pc, kc, jc, nc);
+                    pack_b_bf16(bpack, b, g.nr, pc, kc, jc, nc, simd_packing());
                     block_bf16(g, ablock, bpack, rows, nc, kc, alpha, c.0.add(jc), ldc, add);
                 }
             }
@@ -727,6 +727,20 @@ unsafe fn pack_a(
     }
 }
 
+/// Whether the bf16 packing runs its AVX-512F code (the same bits as the
+/// scalar [`crate::bf16::pair`]; used where the CPU has AVX-512F, whatever
+/// the bf16 kernel).
+fn simd_packing() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// [`pack_b`] for a bf16 kernel: `B[p0..p0+kc, j0..j0+nc]` as `nr`-wide
 /// panels of k-pairs, each `⌈kc/2⌉ × nr` words, rounded to bf16
 /// ([`crate::bf16::pair`]); the last panel and an odd `kc`'s last high
@@ -739,13 +753,14 @@ unsafe fn pack_b_bf16(
     kc: usize,
     j0: usize,
     nc: usize,
+    simd: bool,
 ) {
     use crate::bf16::pair;
     let kp = kc.div_ceil(2);
-    // The AVX-512 rounding computes the same bits as `pair` (integer ops
-    // only); used where the CPU has AVX-512F, whatever the bf16 kernel.
-    #[cfg(target_arch = "x86_64")]
-    let simd = std::arch::is_x86_feature_detected!("avx512f");
+    // `simd` ([`simd_packing`]): the AVX-512 rounding, which computes the
+    // same bits as `pair` (integer ops only).
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = simd;
     for (jp, panel) in (0..nc).step_by(nr).zip(dst.chunks_exact_mut(kp * nr)) {
         let w = (nc - jp).min(nr);
         let base = b.ptr.add(p0 * b.rs + (j0 + jp) * b.cs);
@@ -754,7 +769,38 @@ unsafe fn pack_b_bf16(
             if w < nr {
                 panel.fill(0);
             }
-            for j in 0..w {
+            let mut j0 = 0;
+            #[cfg(target_arch = "x86_64")]
+            if simd {
+                // 16 columns × 16 pairs at a time, rounded and transposed in
+                // registers; the pairs past the last whole block of 32
+                // values go to the scalar loop below.
+                let qs = kc / 32 * 16;
+                while j0 + 16 <= w {
+                    for q0 in (0..qs).step_by(16) {
+                        pairs_transposed(
+                            panel.as_mut_ptr().add(q0 * nr + j0),
+                            nr,
+                            base.add(j0 * b.cs + 2 * q0),
+                            b.cs,
+                            16,
+                        );
+                    }
+                    for j in j0..j0 + 16 {
+                        let col = base.add(j * b.cs);
+                        for q in qs..kp {
+                            let x1 = if 2 * q + 1 < kc {
+                                *col.add(2 * q + 1)
+                            } else {
+                                0.0
+                            };
+                            *panel.get_unchecked_mut(q * nr + j) = pair(*col.add(2 * q), x1);
+                        }
+                    }
+                    j0 += 16;
+                }
+            }
+            for j in j0..w {
                 let col = base.add(j * b.cs);
                 for q in 0..kp {
                     let x1 = if 2 * q + 1 < kc {
@@ -824,7 +870,16 @@ unsafe fn pair_rows_avx512(d: &mut [u32], s0: &[f32], s1: &[f32]) {
 /// `d[q] = pair(x[2q], x[2q+1])` for `q < 16` (32 contiguous values).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
+#[cfg(test)]
 unsafe fn pairs_of_row_avx512(d: &mut [u32; 16], x: *const f32) {
+    _mm512_storeu_si512(d.as_mut_ptr().cast(), pairs16(x));
+}
+
+/// Lane `q` = `pair(x[2q], x[2q+1])` for `q < 16` (32 contiguous values).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn pairs16(x: *const f32) -> __m512i {
     // Rounded values in the low 16 bits of each 32-bit lane; two lanes
     // (one 64-bit lane) per pair: word = lo | hi << 16.
     let pack = |v: __m512i| -> __m256i {
@@ -834,8 +889,68 @@ unsafe fn pairs_of_row_avx512(d: &mut [u32; 16], x: *const f32) {
     };
     let r0 = pack(round16(_mm512_loadu_si512(x.cast())));
     let r1 = pack(round16(_mm512_loadu_si512(x.add(16).cast())));
-    _mm256_storeu_si256(d.as_mut_ptr().cast(), r0);
-    _mm256_storeu_si256(d.as_mut_ptr().add(8).cast(), r1);
+    _mm512_inserti64x4::<1>(_mm512_castsi256_si512(r0), r1)
+}
+
+/// `r[q]` lane `j` ← `r[j]` lane `q`: a 16 × 16 transpose of 32-bit lanes
+/// (pairs of rows, then 64-bit pairs, inside 128-bit blocks; then a 4 × 4
+/// transpose of the blocks).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn transpose16(r: &mut [__m512i; 16]) {
+    let mut t = [_mm512_setzero_si512(); 16];
+    for i in 0..8 {
+        t[2 * i] = _mm512_unpacklo_epi32(r[2 * i], r[2 * i + 1]);
+        t[2 * i + 1] = _mm512_unpackhi_epi32(r[2 * i], r[2 * i + 1]);
+    }
+    // u[4i + s], block L: lane q = 4L + s of rows 4i..4i + 4.
+    let mut u = [_mm512_setzero_si512(); 16];
+    for i in 0..4 {
+        u[4 * i] = _mm512_unpacklo_epi64(t[4 * i], t[4 * i + 2]);
+        u[4 * i + 1] = _mm512_unpackhi_epi64(t[4 * i], t[4 * i + 2]);
+        u[4 * i + 2] = _mm512_unpacklo_epi64(t[4 * i + 1], t[4 * i + 3]);
+        u[4 * i + 3] = _mm512_unpackhi_epi64(t[4 * i + 1], t[4 * i + 3]);
+    }
+    // Output 4L + s: block L of u[s], u[4 + s], u[8 + s], u[12 + s].
+    for s in 0..4 {
+        let v0 = _mm512_shuffle_i32x4::<0x88>(u[s], u[4 + s]);
+        let v1 = _mm512_shuffle_i32x4::<0xdd>(u[s], u[4 + s]);
+        let v2 = _mm512_shuffle_i32x4::<0x88>(u[8 + s], u[12 + s]);
+        let v3 = _mm512_shuffle_i32x4::<0xdd>(u[8 + s], u[12 + s]);
+        r[s] = _mm512_shuffle_i32x4::<0x88>(v0, v2);
+        r[4 + s] = _mm512_shuffle_i32x4::<0x88>(v1, v3);
+        r[8 + s] = _mm512_shuffle_i32x4::<0xdd>(v0, v2);
+        r[12 + s] = _mm512_shuffle_i32x4::<0xdd>(v1, v3);
+    }
+}
+
+/// `dst[q·ld + j] = pair(src[j·ss + 2q], src[j·ss + 2q + 1])` for
+/// `q < 16`, `j < rows ≤ 16`: 16 k-pairs of `rows` k-contiguous lines,
+/// rounded ([`crate::bf16::pair`]'s bits) and transposed in registers.
+/// Stores of fewer than 16 lanes are masked.
+///
+/// # Safety
+/// `src + j·ss + 0..32` readable for `j < rows`; `dst + q·ld + 0..rows`
+/// writable for `q < 16`; AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn pairs_transposed(dst: *mut u32, ld: usize, src: *const f32, ss: usize, rows: usize) {
+    let mut r = [_mm512_setzero_si512(); 16];
+    for (j, v) in r.iter_mut().enumerate().take(rows) {
+        *v = pairs16(src.add(j * ss));
+    }
+    transpose16(&mut r);
+    if rows == 16 {
+        for (q, v) in r.iter().enumerate() {
+            _mm512_storeu_si512(dst.add(q * ld).cast(), *v);
+        }
+    } else {
+        let m = ((1u32 << rows) - 1) as __mmask16;
+        for (q, v) in r.iter().enumerate() {
+            _mm512_mask_storeu_epi32(dst.add(q * ld).cast(), m, *v);
+        }
+    }
 }
 
 /// [`crate::bf16::round`] of 16 f32 (as bits), in the low 16 bits of each lane.
@@ -872,33 +987,31 @@ unsafe fn pack_a_bf16(
     mc: usize,
     p0: usize,
     kc: usize,
+    simd: bool,
 ) {
     use crate::bf16::pair;
     let kp = kc.div_ceil(2);
     // As in `pack_b_bf16`: the AVX-512 rounding gives `pair`'s bits.
-    #[cfg(target_arch = "x86_64")]
-    let simd = std::arch::is_x86_feature_detected!("avx512f");
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = simd;
     let mut off = 0;
     for ip in (0..mc).step_by(mr) {
         let h = (mc - ip).min(mr);
         let panel = &mut dst[off..off + kp * h];
         let base = a.ptr.add((i0 + ip) * a.rs + p0 * a.cs);
         if a.cs == 1 {
-            // k contiguous: walk each row.
+            // k contiguous: 16 pairs of the panel's h rows at a time,
+            // rounded and transposed in registers, then the rest row by row.
+            let mut q0 = 0;
+            #[cfg(target_arch = "x86_64")]
+            if simd {
+                while 2 * q0 + 32 <= kc {
+                    pairs_transposed(panel.as_mut_ptr().add(q0 * h), h, base.add(2 * q0), a.rs, h);
+                    q0 += 16;
+                }
+            }
             for r in 0..h {
                 let row = base.add(r * a.rs);
-                let mut q0 = 0;
-                #[cfg(target_arch = "x86_64")]
-                if simd {
-                    let mut tmp = [0u32; 16];
-                    while 2 * q0 + 32 <= kc {
-                        pairs_of_row_avx512(&mut tmp, row.add(2 * q0));
-                        for (t, &v) in tmp.iter().enumerate() {
-                            *panel.get_unchecked_mut((q0 + t) * h + r) = v;
-                        }
-                        q0 += 16;
-                    }
-                }
                 for q in q0..kp {
                     let x1 = if 2 * q + 1 < kc {
                         *row.add(2 * q + 1)
@@ -1524,6 +1637,62 @@ mod tests {
                         );
                     }
                 }
+            }
+        }
+    }
+
+    /// The AVX-512 bf16 packing (rounding, and the in-register transpose of
+    /// k-contiguous operands) writes the scalar packing's words, on both
+    /// operands, both layouts, every tail of rows, columns and pairs.
+    #[test]
+    fn bf16_simd_packing_equals_the_scalar_packing() {
+        if !simd_packing() {
+            eprintln!("bf16_simd_packing: no AVX-512F, skipped");
+            return;
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(23);
+        let g = Geom::BF16_AVX512;
+        for &(rows, kc, cols) in &[
+            (12, 64, 32),
+            (13, 65, 47),
+            (5, 31, 16),
+            (30, 100, 95),
+            (1, 33, 1),
+            (24, 512, 64),
+        ] {
+            // Enough for every stride pair below (at most (m + 5)·(kc + 5)).
+            let x: Vec<f32> = (0..(rows.max(cols) + 5) * (kc + 5))
+                .map(|_| rng.random_range(-4.0..4.0))
+                .collect();
+            for (rs, cs) in [(kc + 3, 1), (1, rows + 5)] {
+                // A[rows, kc] at stride (rs, cs).
+                let a = Strided {
+                    ptr: x.as_ptr(),
+                    rs,
+                    cs,
+                };
+                let len = rows * kc.div_ceil(2);
+                let (mut v, mut s) = (vec![7u32; len], vec![9u32; len]);
+                unsafe {
+                    pack_a_bf16(&mut v, a, g.mr, 0, rows, 0, kc, true);
+                    pack_a_bf16(&mut s, a, g.mr, 0, rows, 0, kc, false);
+                }
+                assert_eq!(v, s, "A [{rows}, {kc}] strides ({rs}, {cs})");
+            }
+            for (rs, cs) in [(cols + 3, 1), (1, kc + 5)] {
+                // B[kc, cols] at stride (rs, cs).
+                let b = Strided {
+                    ptr: x.as_ptr(),
+                    rs,
+                    cs,
+                };
+                let len = kc.div_ceil(2) * cols.div_ceil(g.nr) * g.nr;
+                let (mut v, mut s) = (vec![7u32; len], vec![9u32; len]);
+                unsafe {
+                    pack_b_bf16(&mut v, b, g.nr, 0, kc, 0, cols, true);
+                    pack_b_bf16(&mut s, b, g.nr, 0, kc, 0, cols, false);
+                }
+                assert_eq!(v, s, "B [{kc}, {cols}] strides ({rs}, {cs})");
             }
         }
     }
