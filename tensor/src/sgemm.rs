@@ -745,6 +745,7 @@ fn simd_packing() -> bool {
 /// panels of k-pairs, each `⌈kc/2⌉ × nr` words, rounded to bf16
 /// ([`crate::bf16::pair`]); the last panel and an odd `kc`'s last high
 /// halves zero-padded.
+#[allow(clippy::too_many_arguments)]
 unsafe fn pack_b_bf16(
     dst: &mut [u32],
     b: Strided,
@@ -979,6 +980,7 @@ unsafe fn round16(x: __m512i) -> __m512i {
 
 /// [`pack_a`] for a bf16 kernel: `mr`-tall panels of k-pairs, each
 /// `⌈kc/2⌉ × h` words (a panel's column of pairs contiguous).
+#[allow(clippy::too_many_arguments)]
 unsafe fn pack_a_bf16(
     dst: &mut [u32],
     a: Strided,
