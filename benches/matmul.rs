@@ -4,6 +4,12 @@
 //! and f32 accumulation (`precision=bf16`, `common::bf16`).
 //!
 //! Run: `cargo bench --bench matmul`.
+//!
+//! `ETHER_BENCH_ITERS=N cargo bench --bench matmul` skips criterion and
+//! times, one thread, the products of one R2D2 update that are small enough
+//! to go to faer in fp32 (conv weight and input gradients, the Winograd-domain
+//! products, FiLM's 1×1) under fp32 and bf16, alternated N times; it prints
+//! the fastest µs per call of each (the least disturbed by other processes).
 
 #[macro_use]
 mod common;
@@ -15,6 +21,10 @@ use tensor::matmul::{gemm, Acc};
 use tensor::Tensor;
 
 fn matmul(c: &mut Criterion) {
+    if common::iters_from_env().is_some() {
+        small_products();
+        return;
+    }
     matmul_group(c, "matmul");
     common::bf16(|| matmul_group(c, "matmul_bf16"));
 }
@@ -46,6 +56,69 @@ fn matmul_group(c: &mut Criterion, name: &str) {
         })
     });
     g.finish();
+}
+
+/// `(m, k, n, ta, tb, what)` of the R2D2 update's small products.
+const SMALL: [(usize, usize, usize, bool, bool, &str); 9] = [
+    (64, 64, 128, false, false, "winograd fwd M=U·V"),
+    (64, 64, 128, true, false, "winograd dV=Uᵀ·dM"),
+    (64, 128, 64, false, true, "winograd dU=dM·Vᵀ"),
+    (32, 784, 108, false, true, "conv0 dW=dY·colᵀ"),
+    (32, 392, 288, false, true, "conv1 dW"),
+    (288, 32, 392, true, false, "conv1 dcol=Wᵀ·dY"),
+    (64, 294, 288, false, true, "conv2 dW"),
+    (288, 64, 294, true, false, "conv2 dcol"),
+    (64, 68, 294, false, false, "film 1x1 fwd"),
+];
+
+fn small_products() {
+    let Some(rounds) = common::iters_from_env() else {
+        return;
+    };
+    use tensor::policy::{Kernels, Precision};
+    let fp32 = Kernels::current();
+    let bf16 = Kernels {
+        precision: Precision::bf16_for(&tensor::KernelPolicy::current().cpu),
+        ..fp32
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+    eprintln!("small products, fastest µs per call over {rounds} rounds of 200 (fp32 [{fp32}], bf16 [{bf16}]):");
+    for (m, k, n, ta, tb, what) in SMALL {
+        let a = Tensor::normal(&[m, k], 0.0, 1.0, &mut rng);
+        let b = Tensor::normal(&[k, n], 0.0, 1.0, &mut rng);
+        let mut out = vec![0.0f32; m * n];
+        let mut best = [f64::INFINITY; 2];
+        for _ in 0..rounds {
+            for (i, kern) in [fp32, bf16].into_iter().enumerate() {
+                let t = std::time::Instant::now();
+                for _ in 0..200 {
+                    tensor::matmul::gemm_in(
+                        kern,
+                        &mut out,
+                        Acc::Replace,
+                        a.data(),
+                        ta,
+                        b.data(),
+                        tb,
+                        m,
+                        k,
+                        n,
+                        1.0,
+                        tensor::par::faer_par(0),
+                    );
+                }
+                best[i] = best[i].min(t.elapsed().as_secs_f64() * 1e6 / 200.0);
+            }
+        }
+        eprintln!(
+            "  {what:22} [{m}, {k}]{}·[{k}, {n}]{}: fp32 {:7.1}  bf16 {:7.1}  fp32/bf16 {:.2}",
+            if ta { "ᵀ" } else { "" },
+            if tb { "ᵀ" } else { "" },
+            best[0],
+            best[1],
+            best[0] / best[1]
+        );
+    }
 }
 
 criterion_group!(benches, matmul);

@@ -777,17 +777,18 @@ unsafe fn pack_b_bf16(
                 // registers; the pairs past the last whole block of 32
                 // values go to the scalar loop below.
                 let qs = kc / 32 * 16;
-                while j0 + 16 <= w {
+                while j0 < w {
+                    let cols = (w - j0).min(16);
                     for q0 in (0..qs).step_by(16) {
                         pairs_transposed(
                             panel.as_mut_ptr().add(q0 * nr + j0),
                             nr,
                             base.add(j0 * b.cs + 2 * q0),
                             b.cs,
-                            16,
+                            cols,
                         );
                     }
-                    for j in j0..j0 + 16 {
+                    for j in j0..j0 + cols {
                         let col = base.add(j * b.cs);
                         for q in qs..kp {
                             let x1 = if 2 * q + 1 < kc {
@@ -798,7 +799,7 @@ unsafe fn pack_b_bf16(
                             *panel.get_unchecked_mut(q * nr + j) = pair(*col.add(2 * q), x1);
                         }
                     }
-                    j0 += 16;
+                    j0 += cols;
                 }
             }
             for j in j0..w {
@@ -855,6 +856,10 @@ unsafe fn pack_b_bf16(
 #[target_feature(enable = "avx512f")]
 unsafe fn pair_rows_avx512(d: &mut [u32], s0: &[f32], s1: &[f32]) {
     let n = d.len();
+    assert!(
+        s0.len() >= n && s1.len() >= n,
+        "pair_rows_avx512: short source"
+    );
     let mut j = 0;
     while j + 16 <= n {
         let x0 = _mm512_loadu_si512(s0.as_ptr().add(j).cast());
@@ -863,8 +868,13 @@ unsafe fn pair_rows_avx512(d: &mut [u32], s0: &[f32], s1: &[f32]) {
         _mm512_storeu_si512(d.as_mut_ptr().add(j).cast(), w);
         j += 16;
     }
-    for j in j..n {
-        d[j] = crate::bf16::pair(s0[j], s1[j]);
+    if j < n {
+        // The tail (a 12-row panel, a 12-column B panel): masked lanes.
+        let m = ((1u32 << (n - j)) - 1) as __mmask16;
+        let x0 = _mm512_maskz_loadu_epi32(m, s0.as_ptr().add(j).cast());
+        let x1 = _mm512_maskz_loadu_epi32(m, s1.as_ptr().add(j).cast());
+        let w = _mm512_or_si512(round16(x0), _mm512_slli_epi32::<16>(round16(x1)));
+        _mm512_mask_storeu_epi32(d.as_mut_ptr().add(j).cast(), m, w);
     }
 }
 
