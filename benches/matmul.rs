@@ -9,7 +9,9 @@
 //! times, one thread, the products of one R2D2 update that are small enough
 //! to go to faer in fp32 (conv weight and input gradients, the Winograd-domain
 //! products, FiLM's 1×1) under fp32 and bf16, alternated N times; it prints
-//! the fastest µs per call of each (the least disturbed by other processes).
+//! the fastest µs per call of each (the least disturbed by other processes);
+//! then the encoder's three 3×3/2 forwards (64 frames) under fp32 direct,
+//! bf16 direct and bf16 im2col.
 
 #[macro_use]
 mod common;
@@ -21,8 +23,9 @@ use tensor::matmul::{gemm, Acc};
 use tensor::Tensor;
 
 fn matmul(c: &mut Criterion) {
-    if common::iters_from_env().is_some() {
+    if let Some(rounds) = common::iters_from_env() {
         small_products();
+        encoder_forwards(rounds);
         return;
     }
     matmul_group(c, "matmul");
@@ -118,6 +121,56 @@ fn small_products() {
             best[1],
             best[0] / best[1]
         );
+    }
+}
+
+/// The encoder's three 3×3/2 forwards on 64 frames, `[n, c, h, w]` and
+/// `[o, c, 3, 3]`, under fp32 direct, bf16 direct and bf16 im2col,
+/// alternated; fastest ms per call.
+fn encoder_forwards(rounds: usize) {
+    use tensor::conv::{conv2d_forward, Conv2dGeom};
+    use tensor::policy::{Kernels, Precision};
+    let base = Kernels::current();
+    let bf16 = Precision::bf16_for(&tensor::KernelPolicy::current().cpu);
+    let kerns = [
+        ("fp32 direct", base),
+        ("bf16 direct", base.with_precision(bf16)),
+        (
+            "bf16 im2col",
+            Kernels {
+                direct: false,
+                ..base.with_precision(bf16)
+            },
+        ),
+    ];
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    eprintln!("encoder forwards, fastest ms per call over {rounds} rounds of 5:");
+    for (xs, ws) in [
+        ([64, 12, 56, 56], [32, 12, 3, 3]),
+        ([64, 32, 28, 28], [32, 32, 3, 3]),
+        ([64, 32, 14, 14], [64, 32, 3, 3]),
+    ] {
+        let x = Tensor::uniform(&xs, 0.0, 1.0, &mut rng);
+        let w = Tensor::normal(&ws, 0.0, 0.1, &mut rng);
+        let mut best = [f64::INFINITY; 3];
+        for _ in 0..rounds {
+            for (i, (_, k)) in kerns.iter().enumerate() {
+                let g = Conv2dGeom::new(&xs, &ws, 2, 1).with_kernels(*k);
+                let mut out = vec![0.0f32; g.n * g.o * g.hw_out()];
+                let mut scratch = vec![0.0f32; g.scratch_len()];
+                let t = std::time::Instant::now();
+                for _ in 0..5 {
+                    conv2d_forward(&mut out, x.data(), w.data(), None, &g, &mut scratch);
+                }
+                best[i] = best[i].min(t.elapsed().as_secs_f64() * 1e3 / 5.0);
+            }
+        }
+        let cells: Vec<String> = kerns
+            .iter()
+            .zip(best)
+            .map(|((name, _), b)| format!("{name} {b:6.2}"))
+            .collect();
+        eprintln!("  {xs:?} * {ws:?}: {}", cells.join("  "));
     }
 }
 

@@ -25,6 +25,17 @@
 //! Every output is summed over the taps in one fixed order, whatever the
 //! group, chunk or thread, so results are bit-identical across thread counts
 //! (they differ from im2col + GEMM in the last bits: another sum order).
+//!
+//! Under `precision=bf16` on the AVX512-BF16 kernel the tile multiplies
+//! bf16 pairs instead ([`Conv2dGeom::direct_bf16`]): consecutive taps
+//! `(2q, 2q + 1)` are rounded and interleaved once per group into one row
+//! of k-pair words over the flat positions (an im2col in bf16 on the padded
+//! grid, half the bytes of the f32 one), the weights into `[q, o]` pairs,
+//! and the tile runs one `vdpbf16ps` per 16 positions, channel and pair, in
+//! the bf16 GEMM's blocks of [`crate::sgemm::BF16_KC`]` / 2` pairs. So it
+//! gives the bits of im2col + the bf16 GEMM (the sums are the same, in the
+//! same order), which is what `precision=bf16-portable` runs (this path is
+//! off there: [`Conv2dGeom::direct`]).
 //! The kernel policy's `conv=im2col` or `conv=winograd` turns the path off
 //! (and `gemm=avx2` or `gemm=faer` under `conv=auto`), for A/B measurements.
 
@@ -49,7 +60,34 @@ impl Conv2dGeom {
             && self.o.is_multiple_of(OC)
             && self.o > 0
             && self.kernels.direct
+            && match self.kernels.precision {
+                crate::policy::Precision::Fp32 => true,
+                crate::policy::Precision::Bf16 => self.bf16_grid_pays(),
+                crate::policy::Precision::Bf16Portable => false,
+            }
             && crate::policy::cpu_runs(crate::policy::Gemm::Avx512)
+    }
+
+    /// Under bf16 the direct path runs only where its padded grid adds at
+    /// most a fifth to the tile work (`(ho + 1)(wo + 1) ≤ 1.2·ho·wo`: the
+    /// encoder's 28×28 and 14×14 outputs, not its 7×7), since its pair rows
+    /// cost as much as an im2col: on 64 frames, fastest of 12 rounds on a
+    /// busy 2-core Zen 5, ms (fp32 direct / bf16 direct / bf16 im2col):
+    /// 28×28 4.19 / 3.86 / 5.04, 14×14 3.02 / 2.64 / 2.84, 7×7 1.15 / 1.02
+    /// / 0.78 (`ETHER_BENCH_ITERS=12 cargo bench --bench matmul`).
+    fn bf16_grid_pays(&self) -> bool {
+        5 * (self.ho + 1) * (self.wo + 1) <= 6 * self.ho * self.wo
+    }
+
+    /// Whether the direct forward multiplies bf16 pairs (module doc): the
+    /// direct path under `precision=bf16` (the AVX512-BF16 kernel).
+    pub fn direct_bf16(&self) -> bool {
+        self.direct() && self.kernels.isa() == Some(crate::sgemm::Isa::Avx512Bf16)
+    }
+
+    /// k-pairs of the bf16 path: `⌈ck / 2⌉`.
+    fn dpairs(&self) -> usize {
+        self.ck().div_ceil(2)
     }
 
     /// Rows and columns of one padded phase plane, and its length.
@@ -82,7 +120,17 @@ impl Conv2dGeom {
     /// read past the last), the staged outputs and the transposed weights.
     pub(crate) fn direct_scratch(&self) -> usize {
         let (_, _, plane) = self.dgrid();
-        4 * self.c * self.dgroup() * plane + PX + self.o * self.dstage_row() + self.ck() * self.o
+        let f32_path = 4 * self.c * self.dgroup() * plane
+            + PX
+            + self.o * self.dstage_row()
+            + self.ck() * self.o;
+        if self.direct_bf16() {
+            // The pair rows and the weight pairs (32-bit words), and a zero
+            // row standing for the missing tap of an odd ck.
+            f32_path + self.dpairs() * (self.dstage_row() + self.o) + self.dstage_row()
+        } else {
+            f32_path
+        }
     }
 }
 
@@ -115,21 +163,18 @@ pub(crate) fn forward_chunk(
         g.direct_scratch()
     );
     let (c, o, ck, hw) = (g.c, g.o, g.ck(), g.hw_out());
-    let (_, wp, plane) = g.dgrid();
+    let (_, _, plane) = g.dgrid();
     let gr = g.dgroup();
     let blk = gr * plane;
     let ls = g.dstage_row();
     let (planes, rest) = scratch.split_at_mut(4 * c * blk + PX);
     let (staged, rest) = rest.split_at_mut(o * ls);
-    let wt = &mut rest[..ck * o];
+    let (wt, rest) = rest.split_at_mut(ck * o);
+    if g.direct_bf16() {
+        return forward_chunk_bf16(out, x, pre, w, bias, g, planes, staged, rest);
+    }
     crate::matmul::transpose(wt, w, o, ck);
-    let offs: Vec<isize> = (0..ck)
-        .map(|k| {
-            let (ci, i, j) = (k / 9, k / 3 % 3, k % 3);
-            let ((py, da), (px, db)) = (tap(i), tap(j));
-            ((ci * 4 + py * 2 + px) * blk) as isize + da * wp as isize + db
-        })
-        .collect();
+    let offs = tap_offsets(g, blk);
     // The slack read by the last tile of the last plane.
     planes[4 * c * blk..].fill(0.0);
     let (in_img, out_img) = (c * g.h * g.w, o * hw);
@@ -162,6 +207,186 @@ pub(crate) fn forward_chunk(
         }
         copy_out(ys, staged, bias, g, ls, f0);
     }
+}
+
+/// The tap offsets on the planes of a group of `blk` elements per
+/// `(channel, phase)` (module doc), in the im2col row order `k = (c·3 + i)·3 + j`.
+fn tap_offsets(g: &Conv2dGeom, blk: usize) -> Vec<isize> {
+    let (_, wp, _) = g.dgrid();
+    (0..g.ck())
+        .map(|k| {
+            let (ci, i, j) = (k / 9, k / 3 % 3, k % 3);
+            let ((py, da), (px, db)) = (tap(i), tap(j));
+            ((ci * 4 + py * 2 + px) * blk) as isize + da * wp as isize + db
+        })
+        .collect()
+}
+
+/// [`forward_chunk`] on the bf16 path ([`Conv2dGeom::direct_bf16`]):
+/// `planes` and `staged` as there, `rest` the pair rows `[kp, ls]`, the
+/// weight pairs `[kp, o]` and a zero row of `ls` (as 32-bit words).
+#[allow(clippy::too_many_arguments)]
+fn forward_chunk_bf16(
+    out: &mut [f32],
+    x: &[f32],
+    pre: Option<InputAffine<'_>>,
+    w: &[f32],
+    bias: Option<&[f32]>,
+    g: &Conv2dGeom,
+    planes: &mut [f32],
+    staged: &mut [f32],
+    rest: &mut [f32],
+) {
+    let (c, o, ck, hw, kp) = (g.c, g.o, g.ck(), g.hw_out(), g.dpairs());
+    let (_, _, plane) = g.dgrid();
+    let gr = g.dgroup();
+    let blk = gr * plane;
+    let ls = g.dstage_row();
+    let (rows, rest) = rest.split_at_mut(kp * ls);
+    let (wpairs, rest) = rest.split_at_mut(kp * o);
+    let zero = &mut rest[..ls];
+    zero.fill(0.0);
+    // SAFETY: f32 and u32 have the same size and alignment; the words are
+    // written before they are read.
+    let rows: &mut [u32] =
+        unsafe { std::slice::from_raw_parts_mut(rows.as_mut_ptr().cast(), rows.len()) };
+    let wpairs: &mut [u32] =
+        unsafe { std::slice::from_raw_parts_mut(wpairs.as_mut_ptr().cast(), wpairs.len()) };
+    for (q, dst) in wpairs.chunks_exact_mut(o).enumerate() {
+        for (oi, d) in dst.iter_mut().enumerate() {
+            let hi = if 2 * q + 1 < ck {
+                w[oi * ck + 2 * q + 1]
+            } else {
+                0.0
+            };
+            *d = crate::bf16::pair(w[oi * ck + 2 * q], hi);
+        }
+    }
+    let offs = tap_offsets(g, blk);
+    planes[4 * c * blk..].fill(0.0);
+    let (in_img, out_img) = (c * g.h * g.w, o * hw);
+    for (ys, xs) in out.chunks_mut(gr * out_img).zip(x.chunks(gr * in_img)) {
+        let n = xs.len() / in_img;
+        for (j, xi) in xs.chunks_exact(in_img).enumerate() {
+            fill_planes(planes, blk, j * plane, xi, pre, g);
+        }
+        let (f0, f1) = g.dspan(n);
+        let tiles = (f1 - f0).div_ceil(PX);
+        let len = tiles * PX;
+        // Pair row q: taps 2q and 2q + 1 over the flat positions f0.. (the
+        // reads stay inside the planes and their tile of slack, as the f32
+        // tile's do).
+        let src = |k: usize| -> &[f32] {
+            let at = (f0 as isize + offs[k]) as usize;
+            &planes[at..at + len]
+        };
+        for (q, row) in rows.chunks_exact_mut(ls).enumerate() {
+            let s1 = if 2 * q + 1 < ck {
+                src(2 * q + 1)
+            } else {
+                &zero[..len]
+            };
+            // SAFETY: AVX-512F (`g.direct()`); the lengths are checked inside.
+            #[cfg(target_arch = "x86_64")]
+            unsafe {
+                crate::sgemm::pair_rows_avx512(&mut row[..len], src(2 * q), s1)
+            };
+            #[cfg(not(target_arch = "x86_64"))]
+            let _ = (row, s1);
+        }
+        for b in 0..tiles {
+            for ob in (0..o).step_by(OC) {
+                // SAFETY: the tile reads `rows[q·ls + b·PX..+PX]` (`(b + 1)·PX
+                // ≤ len ≤ ls`) and `wpairs[q·o + ob..+OC]` for `q < kp`, and
+                // writes `staged[(ob + r)·ls + b·PX..+PX]`; AVX512-BF16
+                // (`g.direct_bf16()`).
+                unsafe {
+                    tile_bf16(
+                        rows.as_ptr().add(b * PX),
+                        ls,
+                        kp,
+                        wpairs.as_ptr().add(ob),
+                        o,
+                        staged.as_mut_ptr().add(ob * ls + b * PX),
+                        ls,
+                    );
+                }
+            }
+        }
+        copy_out(ys, staged, bias, g, ls, f0);
+    }
+}
+
+/// The bf16 register tile: `dst[r·lds + 0..PX] = Σ_q dot2(p[q·ls + 0..PX],
+/// wt[q·o + r])` for `r < OC`, the pairs in order, in blocks of
+/// `BF16_KC / 2` pairs each summed from zero and added to the total (the
+/// bf16 GEMM's order, [`crate::sgemm::BF16_KC`]).
+///
+/// # Safety
+/// The reads `p + q·ls + 0..PX` and `wt + q·o + 0..OC` for `q < kp`, and the
+/// writes `dst + r·lds + 0..PX`, are in bounds; the CPU has AVX512-BF16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn tile_bf16(
+    p: *const u32,
+    ls: usize,
+    kp: usize,
+    wt: *const u32,
+    o: usize,
+    dst: *mut f32,
+    lds: usize,
+) {
+    use std::arch::x86_64::*;
+    let mut tot = [[_mm512_setzero_ps(); 3]; OC];
+    for q0 in (0..kp).step_by(crate::sgemm::BF16_KC / 2) {
+        let mut acc = [[_mm512_setzero_ps(); 3]; OC];
+        for q in q0..kp.min(q0 + crate::sgemm::BF16_KC / 2) {
+            let s = p.add(q * ls);
+            // SAFETY (transmutes): __m512i and __m512bh are 64 bytes of lanes.
+            let a0: __m512bh = std::mem::transmute(_mm512_loadu_si512(s.cast()));
+            let a1: __m512bh = std::mem::transmute(_mm512_loadu_si512(s.add(16).cast()));
+            let a2: __m512bh = std::mem::transmute(_mm512_loadu_si512(s.add(32).cast()));
+            let wk = wt.add(q * o);
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let b: __m512bh = std::mem::transmute(_mm512_set1_epi32(*wk.add(r) as i32));
+                acc[0] = _mm512_dpbf16_ps(acc[0], b, a0);
+                acc[1] = _mm512_dpbf16_ps(acc[1], b, a1);
+                acc[2] = _mm512_dpbf16_ps(acc[2], b, a2);
+            }
+        }
+        for (t, a) in tot.iter_mut().zip(&acc) {
+            for v in 0..3 {
+                // The GEMM's first block is `1·acc` (exact), the next ones
+                // `acc·1 + C` in one FMA: the same as this add.
+                t[v] = if q0 == 0 {
+                    a[v]
+                } else {
+                    _mm512_add_ps(a[v], t[v])
+                };
+            }
+        }
+    }
+    for (r, acc) in tot.iter().enumerate() {
+        let d = dst.add(r * lds);
+        _mm512_storeu_ps(d, acc[0]);
+        _mm512_storeu_ps(d.add(16), acc[1]);
+        _mm512_storeu_ps(d.add(32), acc[2]);
+    }
+}
+
+/// Without x86-64 there is no AVX-512, so [`Conv2dGeom::direct_bf16`] is
+/// false and this is never reached.
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn tile_bf16(
+    _: *const u32,
+    _: usize,
+    _: usize,
+    _: *const u32,
+    _: usize,
+    _: *mut f32,
+    _: usize,
+) {
+    unreachable!("direct bf16 conv tile without x86-64");
 }
 
 /// The valid outputs of a group from the staged grid into NCHW `ys`
@@ -461,6 +686,98 @@ mod tests {
             let mut scratch = vec![f32::NAN; g.scratch_len()];
             conv2d_forward(&mut want, &xa, &w, None, &g, &mut scratch);
             assert_eq!(out, want, "case {k} {kern}: fused and composed differ");
+        }
+    }
+
+    /// Under `precision=bf16` the direct forward (bf16 pairs) gives the
+    /// bits of im2col + the bf16 GEMM, on the cases it runs (odd ck included), with
+    /// and without bias and input affine, and on a ck > 512 case (two of the
+    /// GEMM's k-blocks; no bias: im2col adds a bias before the second block
+    /// there, the direct path after); and under `bf16-portable` the path is
+    /// off. Skipped without AVX512-BF16.
+    #[test]
+    fn direct_bf16_forward_equals_the_bf16_im2col_forward() {
+        use crate::policy::{Kernels, Precision};
+        if !crate::bf16::cpu_has_avx512bf16() {
+            eprintln!("direct_bf16_forward: no AVX512-BF16, skipped");
+            return;
+        }
+        let base = Kernels::current();
+        let on = Kernels {
+            winograd: false,
+            direct: true,
+            precision: Precision::Bf16,
+            ..base
+        };
+        let off = Kernels {
+            direct: false,
+            ..on
+        };
+        // 7×7 and smaller outputs run im2col under bf16 (`bf16_grid_pays`).
+        for (k, (xs, ws)) in CASES.into_iter().enumerate().skip(2) {
+            let g = Conv2dGeom::new(&xs, &ws, 2, 1).with_kernels(on);
+            assert!(
+                !g.direct(),
+                "case {k}: a small grid on the bf16 direct path"
+            );
+        }
+        // The encoder's first two shapes, an odd ck (27), a ck > 512 (576).
+        let cases = [
+            CASES[0],
+            CASES[1],
+            ([2, 3, 28, 28], [8, 3, 3, 3]),
+            ([2, 64, 28, 28], [16, 64, 3, 3]),
+        ];
+        for (k, (xs, ws)) in cases.into_iter().enumerate() {
+            let g = Conv2dGeom::new(&xs, &ws, 2, 1).with_kernels(on);
+            let r = Conv2dGeom::new(&xs, &ws, 2, 1).with_kernels(off);
+            assert!(g.direct_bf16() && !r.direct(), "case {k}");
+            assert!(!g
+                .with_kernels(on.with_precision(Precision::Bf16Portable))
+                .direct());
+            let x = rnd(xs.iter().product(), 80 + k as u64);
+            let w = rnd(ws.iter().product(), 90 + k as u64);
+            let b = rnd(ws[0], 100 + k as u64);
+            let scale = rnd(g.c, 110 + k as u64);
+            let shift = rnd(g.c, 120 + k as u64);
+            let pre = InputAffine {
+                scale: &scale,
+                shift: &shift,
+            };
+            let biases = if g.ck() > 512 {
+                vec![None]
+            } else {
+                vec![None, Some(&b[..])]
+            };
+            for bias in biases {
+                for pre in [None, Some(pre)] {
+                    let run = |g: &Conv2dGeom| {
+                        let mut out = vec![f32::NAN; g.n * g.o * g.hw_out()];
+                        let mut scratch = vec![f32::NAN; g.scratch_len_pre()];
+                        conv2d_forward_pre(&mut out, &x, pre, &w, bias, g, &mut scratch);
+                        out
+                    };
+                    let (got, want) = (run(&g), run(&r));
+                    assert!(
+                        got.iter()
+                            .zip(&want)
+                            .all(|(a, e)| a.to_bits() == e.to_bits()),
+                        "case {k} bias={} pre={}: direct bf16 and im2col bf16 differ",
+                        bias.is_some(),
+                        pre.is_some()
+                    );
+                }
+            }
+            // bf16 really rounds: the f32 direct forward differs.
+            let g32 =
+                Conv2dGeom::new(&xs, &ws, 2, 1).with_kernels(on.with_precision(Precision::Fp32));
+            let mut y32 = vec![f32::NAN; g.n * g.o * g.hw_out()];
+            let mut scratch = vec![f32::NAN; g32.scratch_len()];
+            conv2d_forward(&mut y32, &x, &w, None, &g32, &mut scratch);
+            let mut y16 = vec![f32::NAN; y32.len()];
+            let mut scratch = vec![f32::NAN; g.scratch_len()];
+            conv2d_forward(&mut y16, &x, &w, None, &g, &mut scratch);
+            assert_ne!(y32, y16, "case {k}: bf16 and f32 agree to the bit");
         }
     }
 

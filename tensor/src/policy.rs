@@ -28,8 +28,10 @@
 //! [`crate::matmul::SGEMM_MIN`]; smaller ones stay f32 in faer), on the
 //! AVX512-BF16 kernel where the CPU has it and on the portable kernel (same
 //! numerics, slow) where it does not (the CLI warns). The direct 3×3/2
-//! forward, the small recurrent products, reductions, normalisation, losses
-//! and the optimiser stay f32. `gemm` still picks the f32 kernel; `gemm=faer` with
+//! forward multiplies bf16 pairs on the AVX512-BF16 kernel (the bits of the
+//! bf16 im2col forward, [`crate::direct`]) and is off on the portable one.
+//! The small recurrent products, reductions, normalisation, losses and the
+//! optimiser stay f32. `gemm` still picks the f32 kernel; `gemm=faer` with
 //! bf16 is refused (faer has no bf16 products).
 //!
 //! The process-wide policy is [`KernelPolicy::set`] once, before the first

@@ -99,11 +99,12 @@ impl Geom {
     /// block (KC/2 · NC words = 512 KiB) in L2.
     const BF16_AVX512: Geom = Geom {
         isa: Isa::Avx512Bf16,
+        kc: BF16_KC,
         ..Geom::AVX512
     };
     const BF16_PORTABLE: Geom = Geom {
         isa: Isa::Bf16Portable,
-        ..Geom::AVX512
+        ..Geom::BF16_AVX512
     };
 
     fn of(isa: Isa) -> Geom {
@@ -115,6 +116,12 @@ impl Geom {
         }
     }
 }
+
+/// The inner-dimension block of the bf16 kernels (both): every element of
+/// C is summed in blocks of `BF16_KC / 2` k-pairs, each block from zero and
+/// then added to C. The direct bf16 convolution ([`crate::direct`]) sums in
+/// the same blocks, so it gives the im2col GEMM's bits.
+pub(crate) const BF16_KC: usize = 512;
 
 /// How many k-steps ahead the micro-kernels prefetch packed B.
 #[cfg(target_arch = "x86_64")]
@@ -854,7 +861,7 @@ unsafe fn pack_b_bf16(
 /// denormals to a signed zero, as [`crate::bf16::round`].
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn pair_rows_avx512(d: &mut [u32], s0: &[f32], s1: &[f32]) {
+pub(crate) unsafe fn pair_rows_avx512(d: &mut [u32], s0: &[f32], s1: &[f32]) {
     let n = d.len();
     assert!(
         s0.len() >= n && s1.len() >= n,

@@ -68,7 +68,7 @@ fn conv(
 /// generous allowance (the largest observed ratio, printed, is under 1
 /// here against 0.3 for im2col). Every kernel gives
 /// the same bits as the first (hardware and portable agree); the direct
-/// 3×3/2 forward stays f32, bit-identical to the f32 run.
+/// 3×3/2 forward under bf16 gives the bf16 im2col forward's bits.
 #[test]
 fn bf16_convolutions_match_plain_loops_within_the_bf16_bound() {
     let cpu = &KernelPolicy::current().cpu;
@@ -152,16 +152,35 @@ fn bf16_convolutions_match_plain_loops_within_the_bf16_bound() {
         assert_ne!(first.unwrap().0, y32, "bf16 and f32 agree to the bit");
     }
     if cpu.avx512f {
-        // The direct 3×3/2 forward stays f32 under bf16.
+        // The direct 3×3/2 forward under bf16 multiplies bf16 pairs on the
+        // AVX512-BF16 kernel and is off on the portable one; either way it
+        // gives the bits of the bf16 im2col forward (hardware and portable
+        // agree), which differ from the f32 ones.
         let kern = Kernels {
             direct: true,
             ..base
         };
-        let (xs, ws) = ([5, 4, 10, 12], [8, 4, 3, 3]);
+        // 14×14 outputs: a grid the bf16 direct path takes.
+        let (xs, ws) = ([3, 4, 28, 28], [8, 4, 3, 3]);
         let (g, y32, _, _) = conv(kern, xs, ws, 2);
         assert!(g.direct());
-        let (_, y16, _, _) = conv(kern.with_precision(precs[0]), xs, ws, 2);
-        assert_eq!(y32, y16, "the direct forward is f32 under bf16");
+        let (_, want, _, _) = conv(
+            Kernels {
+                direct: false,
+                winograd: false,
+                ..base
+            }
+            .with_precision(precs[0]),
+            xs,
+            ws,
+            2,
+        );
+        for &p in &precs {
+            let (g16, y16, _, _) = conv(kern.with_precision(p), xs, ws, 2);
+            assert_eq!(g16.direct_bf16(), p == Precision::Bf16, "{p:?}");
+            assert_eq!(y16, want, "{p:?}: the direct bf16 forward is not im2col's");
+        }
+        assert_ne!(y32, want, "bf16 and f32 direct forwards agree to the bit");
     }
 }
 
