@@ -7,7 +7,8 @@
 //! `rg.candidates = "batch"` (the listener encodes the batch's 32 copies and
 //! scores every message against all 32: `Listener::forward_shared`).
 //!
-//! Run: `cargo bench --bench rg` (2 threads by default).
+//! Run: `cargo bench --bench rg` (2 threads by default). `ETHER_BENCH_ITERS=N`
+//! times N calls of each `rg_update*` id instead (`common::timed_iters`).
 
 #[macro_use]
 mod common;
@@ -134,53 +135,48 @@ fn rg_update(
     r: &mut ChaCha8Rng,
 ) {
     let mut mu = model(CoMode::Dual);
-    {
-        c.bench_function(id, |b| {
-            b.iter(|| {
-                let mut t = Tape::new();
-                let noise = Speaker::draw_noise(GAMES, &mut *r);
-                let xv = t.input(x.clone());
-                let out = mu.speaker.forward(
-                    &mut t,
-                    &mu.params,
-                    &mu.encoder,
-                    xv,
-                    Mode::Train,
-                    MessageMode::Stgs(&noise),
-                    None,
-                    &mut *r,
-                );
-                let (s, label) = if shared {
-                    let sv = t.input(copies.clone());
-                    let s = mu.listener.forward_shared(
-                        &mut t,
-                        &mu.params,
-                        None,
-                        out.message,
-                        sv,
-                        Mode::Train,
-                    );
-                    (s, own)
-                } else {
-                    let sv = t.input(stimuli.clone());
-                    let s = mu
-                        .listener
-                        .forward(&mut t, &mu.params, out.message, sv, Mode::Train);
-                    (s, target)
-                };
-                let h = losses::impatient_hinge(&mut t, s, label);
-                let lazy = losses::lazy_loss(&mut t, &out.probs);
-                let lazy = t.scale(lazy, 1e-5);
-                let (tg, mk) = losses::cooccurrence_targets(goals, CoMode::Dual, 0.2, &mut *r);
-                let co =
-                    losses::cooccurrence_loss(&mut t, out.cos.expect("prior on"), tg, mk, 100.0);
-                let a = t.add(h, lazy);
-                let loss = t.add(a, co);
-                let grads = t.backward(loss);
-                mu.adam.step(&mut mu.params, &grads);
-            })
-        });
+    let mut step = || {
+        let mut t = Tape::new();
+        let noise = Speaker::draw_noise(GAMES, &mut *r);
+        let xv = t.input(x.clone());
+        let out = mu.speaker.forward(
+            &mut t,
+            &mu.params,
+            &mu.encoder,
+            xv,
+            Mode::Train,
+            MessageMode::Stgs(&noise),
+            None,
+            &mut *r,
+        );
+        let (s, label) = if shared {
+            let sv = t.input(copies.clone());
+            let s =
+                mu.listener
+                    .forward_shared(&mut t, &mu.params, None, out.message, sv, Mode::Train);
+            (s, own)
+        } else {
+            let sv = t.input(stimuli.clone());
+            let s = mu
+                .listener
+                .forward(&mut t, &mu.params, out.message, sv, Mode::Train);
+            (s, target)
+        };
+        let h = losses::impatient_hinge(&mut t, s, label);
+        let lazy = losses::lazy_loss(&mut t, &out.probs);
+        let lazy = t.scale(lazy, 1e-5);
+        let (tg, mk) = losses::cooccurrence_targets(goals, CoMode::Dual, 0.2, &mut *r);
+        let co = losses::cooccurrence_loss(&mut t, out.cos.expect("prior on"), tg, mk, 100.0);
+        let a = t.add(h, lazy);
+        let loss = t.add(a, co);
+        let grads = t.backward(loss);
+        mu.adam.step(&mut mu.params, &grads);
+    };
+    if let Some(n) = common::iters_from_env() {
+        common::timed_iters(id, n, step);
+        return;
     }
+    c.bench_function(id, |b| b.iter(&mut step));
 }
 
 criterion_group! {
