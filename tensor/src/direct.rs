@@ -366,12 +366,7 @@ unsafe fn tile_bf16(
             }
         }
     }
-    for (r, acc) in tot.iter().enumerate() {
-        let d = dst.add(r * lds);
-        _mm512_storeu_ps(d, acc[0]);
-        _mm512_storeu_ps(d.add(16), acc[1]);
-        _mm512_storeu_ps(d.add(32), acc[2]);
-    }
+    store_tile(dst, lds, &tot);
 }
 
 /// Without x86-64 there is no AVX-512, so [`Conv2dGeom::direct_bf16`] is
@@ -584,11 +579,21 @@ unsafe fn tile(p: *const f32, offs: &[isize], wt: *const f32, o: usize, dst: *mu
         }
         wk = wk.add(o);
     }
-    for (r, acc) in acc.iter().enumerate() {
-        let d = dst.add(r * ls);
-        _mm512_storeu_ps(d, acc[0]);
-        _mm512_storeu_ps(d.add(16), acc[1]);
-        _mm512_storeu_ps(d.add(32), acc[2]);
+    store_tile(dst, ls, &acc);
+}
+
+/// Store a register tile of 48-position rows: row `r` of `acc` (three zmm)
+/// at `dst + r·ld`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn store_tile(dst: *mut f32, ld: usize, acc: &[[std::arch::x86_64::__m512; 3]]) {
+    use std::arch::x86_64::*;
+    for (r, a) in acc.iter().enumerate() {
+        let d = dst.add(r * ld);
+        _mm512_storeu_ps(d, a[0]);
+        _mm512_storeu_ps(d.add(16), a[1]);
+        _mm512_storeu_ps(d.add(32), a[2]);
     }
 }
 

@@ -84,7 +84,10 @@ fn wait_delivered(child: &Child, sig: u32) {
         })
     };
     while pending() {
-        assert!(t0.elapsed().as_secs() < 60, "signal {sig} still pending after 60 s");
+        assert!(
+            t0.elapsed().as_secs() < 60,
+            "signal {sig} still pending after 60 s"
+        );
         std::thread::sleep(Duration::from_millis(1));
     }
 }
