@@ -501,6 +501,40 @@ impl Hindsight {
         }
     }
 
+    /// Teacher-forced greedy token accuracy (§5.2) of the generator on
+    /// `items`, in eval mode (running BatchNorm statistics, as every
+    /// validation pass) or in training mode (the batch's statistics,
+    /// dropout drawn from a fixed seed); nothing is updated. A diagnostic:
+    /// `examples/sup_probe.rs` compares the two on both sides of D_sup.
+    pub fn token_accuracy(&self, items: &[SupItem], mode: Mode) -> f64 {
+        let (mut hit, mut n) = (0usize, 0usize);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        for chunk in items.chunks(256) {
+            let obs: Vec<&[u8]> = chunk.iter().map(|it| it.obs.as_slice()).collect();
+            let goals: Vec<u32> = chunk.iter().flat_map(|it| it.goal).collect();
+            let mut tape = Tape::no_grad();
+            let x = tape.input(self.batch_input(&obs));
+            let out = self.model.speaker.forward(
+                &mut tape,
+                &self.model.params,
+                &self.model.encoder,
+                x,
+                mode,
+                MessageMode::Greedy,
+                Some(&goals),
+                &mut rng,
+            );
+            let (h, k) = losses::token_hits(&greedy_rows(&tape, &out.logp, chunk.len()), &goals);
+            hit += h;
+            n += k;
+        }
+        if n == 0 {
+            0.0
+        } else {
+            hit as f64 / n as f64
+        }
+    }
+
     /// The validation side as encoder inputs (chunks of 256: stimuli
     /// `[B, C, S, S]` and their goals `[B·10]`), or None while it holds
     /// `sup_val_min` pairs or fewer. A training call builds them once: the

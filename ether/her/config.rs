@@ -414,6 +414,12 @@ pub fn preset_sets(agent: AgentKind, preset: Preset, n_neg: Option<usize>) -> Re
                     // the game and nothing else [P] (the original code adds a
                     // supervised call to every epoch, ETHER_use_supervised_training)
                     "her.rg_supervised_in_epoch=false",
+                    // Algorithm 2 updates the speaker "by sampling
+                    // minibatches from D_sup/train", with no guard; the
+                    // original code's keep-best guard [C] undoes every
+                    // update once an RG round has turned the speaker to its
+                    // own code (docs/experiments/campaign-2026-12-24.md) [P]
+                    "her.keep_best=false",
                 ]);
             }
             if agent == AgentKind::EtherPlus {

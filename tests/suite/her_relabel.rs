@@ -344,12 +344,14 @@ fn paper_preset_keys_of_issue_29_and_repro_unchanged() {
         assert!(!paper.rg.semantic_prior);
         assert_eq!(paper.rg.candidates, Candidates::Batch);
         assert!(!paper.her.rg_supervised_in_epoch);
+        assert!(!paper.her.keep_best);
         let repro = preset_cfg(agent, Preset::Repro, false, &[]);
         assert_eq!(repro.her.gate, Gate::Always);
         assert!(!repro.her.relabel_timeouts);
         assert!(repro.rg.semantic_prior);
         assert_eq!(repro.rg.candidates, Candidates::Sampled);
         assert!(repro.her.rg_supervised_in_epoch);
+        assert!(repro.her.keep_best);
         assert_eq!(
             paper.rg.cooccurrence != CoMode::Off,
             agent == AgentKind::EtherPlus
@@ -359,6 +361,7 @@ fn paper_preset_keys_of_issue_29_and_repro_unchanged() {
     let h = preset_cfg(AgentKind::Higher, Preset::Paper, false, &[]);
     assert_eq!((h.her.gate, h.her.gate_threshold), (Gate::SupValAcc, 0.2));
     assert!(!h.her.relabel_timeouts);
+    assert!(h.her.keep_best);
 }
 
 #[test]

@@ -99,3 +99,29 @@ fn keep_best_never_lowers_validation_accuracy() {
     assert!(a2 >= a1, "the guard let accuracy drop: {a1} -> {a2}");
     assert_eq!(a2, hs.state.sup_val_acc);
 }
+
+#[test]
+fn without_keep_best_every_update_stays() {
+    // `paper` ETHER / ETHER+ (Algorithm 2): plain supervised updates, so a
+    // wrecking step is kept and the call reports the last update's accuracy.
+    let mut hs = setup(&[
+        "her.keep_best=false",
+        "her.sup_val_min=2",
+        "her.sup_max_updates=10",
+        "her.sup_stop_acc=1.0",
+    ]);
+    fill(&mut hs, 40);
+    hs.sup_adam.set_lr(5.0);
+    let before = hs.model.params.clone();
+    assert!(hs.train_supervised());
+    assert_eq!(hs.state.sup_updates, 10);
+    assert_eq!(
+        hs.state.sup_restores, 0,
+        "an update was undone without the guard"
+    );
+    let moved = before
+        .ids()
+        .any(|id| before.get(id).data() != hs.model.params.get(id).data());
+    assert!(moved, "the updates left the generator as it was");
+    assert_eq!(hs.val_accuracy(), hs.state.sup_val_acc);
+}
