@@ -162,50 +162,19 @@ pub(crate) fn forward_chunk(
         scratch.len(),
         g.direct_scratch()
     );
-    let (c, o, ck, hw) = (g.c, g.o, g.ck(), g.hw_out());
-    let (_, _, plane) = g.dgrid();
-    let gr = g.dgroup();
-    let blk = gr * plane;
-    let ls = g.dstage_row();
+    let (c, o, ck) = (g.c, g.o, g.ck());
+    let blk = g.dgroup() * g.dgrid().2;
     let (planes, rest) = scratch.split_at_mut(4 * c * blk + PX);
-    let (staged, rest) = rest.split_at_mut(o * ls);
+    let (staged, rest) = rest.split_at_mut(o * g.dstage_row());
     let (wt, rest) = rest.split_at_mut(ck * o);
-    if g.direct_bf16() {
-        return forward_chunk_bf16(out, x, pre, w, bias, g, planes, staged, rest);
-    }
-    crate::matmul::transpose(wt, w, o, ck);
     let offs = tap_offsets(g, blk);
-    // The slack read by the last tile of the last plane.
-    planes[4 * c * blk..].fill(0.0);
-    let (in_img, out_img) = (c * g.h * g.w, o * hw);
-    for (ys, xs) in out.chunks_mut(gr * out_img).zip(x.chunks(gr * in_img)) {
-        let n = xs.len() / in_img;
-        for (j, xi) in xs.chunks_exact(in_img).enumerate() {
-            fill_planes(planes, blk, j * plane, xi, pre, g);
-        }
-        let (f0, f1) = g.dspan(n);
-        for b in 0..(f1 - f0).div_ceil(PX) {
-            for ob in (0..o).step_by(OC) {
-                // SAFETY: the tile reads `planes[f + off + 0..PX]` for every
-                // offset `off`; `f + off ≥ f0 − wp − 1 = 0`, and at most
-                // `(4c − 1)·blk + f1 − 1 + PX − 1 < planes.len()` (the planes
-                // of `n ≤ gr` images and a tile of slack). It reads
-                // `wt[k·o + ob..+OC]` (`ob + OC ≤ o`) and writes
-                // `staged[(ob + r)·ls + b·PX..+PX]`, inside row `ob + r`
-                // (`(b + 1)·PX ≤ ls`).
-                unsafe {
-                    tile(
-                        planes.as_ptr().add(f0 + b * PX),
-                        &offs,
-                        wt.as_ptr().add(ob),
-                        o,
-                        staged.as_mut_ptr().add(ob * ls + b * PX),
-                        ls,
-                    );
-                }
-            }
-        }
-        copy_out(ys, staged, bias, g, ls, f0);
+    if g.direct_bf16() {
+        let mut t = Bf16Tiles::new(w, g, offs, rest);
+        for_groups(out, x, pre, bias, g, planes, staged, &mut t);
+    } else {
+        crate::matmul::transpose(wt, w, o, ck);
+        let mut t = F32Tiles { offs, wt, o };
+        for_groups(out, x, pre, bias, g, planes, staged, &mut t);
     }
 }
 
@@ -222,69 +191,125 @@ fn tap_offsets(g: &Conv2dGeom, blk: usize) -> Vec<isize> {
         .collect()
 }
 
-/// [`forward_chunk`] on the bf16 path ([`Conv2dGeom::direct_bf16`]):
-/// `planes` and `staged` as there, `rest` the pair rows `[kp, ls]`, the
-/// weight pairs `[kp, o]` and a zero row of `ls` (as 32-bit words).
-#[allow(clippy::too_many_arguments)]
-fn forward_chunk_bf16(
-    out: &mut [f32],
-    x: &[f32],
-    pre: Option<InputAffine<'_>>,
-    w: &[f32],
-    bias: Option<&[f32]>,
-    g: &Conv2dGeom,
-    planes: &mut [f32],
-    staged: &mut [f32],
-    rest: &mut [f32],
-) {
-    let (c, o, ck, hw, kp) = (g.c, g.o, g.ck(), g.hw_out(), g.dpairs());
-    let (_, _, plane) = g.dgrid();
-    let gr = g.dgroup();
-    let blk = gr * plane;
-    let ls = g.dstage_row();
-    let (rows, rest) = rest.split_at_mut(kp * ls);
-    let (wpairs, rest) = rest.split_at_mut(kp * o);
-    let zero = &mut rest[..ls];
-    zero.fill(0.0);
-    // SAFETY: f32 and u32 have the same size and alignment; the words are
-    // written before they are read.
-    let rows: &mut [u32] =
-        unsafe { std::slice::from_raw_parts_mut(rows.as_mut_ptr().cast(), rows.len()) };
-    let wpairs: &mut [u32] =
-        unsafe { std::slice::from_raw_parts_mut(wpairs.as_mut_ptr().cast(), wpairs.len()) };
-    for (q, dst) in wpairs.chunks_exact_mut(o).enumerate() {
-        for (oi, d) in dst.iter_mut().enumerate() {
-            let hi = if 2 * q + 1 < ck {
-                w[oi * ck + 2 * q + 1]
-            } else {
-                0.0
-            };
-            *d = crate::bf16::pair(w[oi * ck + 2 * q], hi);
+/// The register tiles of one precision, for [`for_groups`].
+trait Tiles {
+    /// Once per group, after its planes are filled: whatever the tiles read
+    /// besides the planes, for the `len` flat positions from `f0`.
+    fn prepare(&mut self, planes: &[f32], f0: usize, len: usize);
+
+    /// The tile of the 48 flat positions `f0 + b·PX..` and output channels
+    /// `ob..ob + OC` into `dst + r·ls + 0..PX`.
+    ///
+    /// # Safety
+    /// `ob + OC ≤ o`, `(b + 1)·PX ≤` the `len` of [`Tiles::prepare`] `≤ ls`,
+    /// `dst` the staged row `ob` at column `b·PX` (rows `ls` apart), and the
+    /// CPU runs the tile (`Conv2dGeom::direct`, `direct_bf16`).
+    unsafe fn tile(&self, planes: &[f32], f0: usize, b: usize, ob: usize, dst: *mut f32, ls: usize);
+}
+
+/// The f32 tiles: the taps read in place from the planes.
+struct F32Tiles<'a> {
+    offs: Vec<isize>,
+    /// The weights transposed, `[ck, o]`.
+    wt: &'a [f32],
+    o: usize,
+}
+
+impl Tiles for F32Tiles<'_> {
+    fn prepare(&mut self, _: &[f32], _: usize, _: usize) {}
+
+    unsafe fn tile(
+        &self,
+        planes: &[f32],
+        f0: usize,
+        b: usize,
+        ob: usize,
+        dst: *mut f32,
+        ls: usize,
+    ) {
+        // SAFETY: the tile reads `planes[f + off + 0..PX]` for every offset
+        // `off` (`f = f0 + b·PX`); `f + off ≥ f0 − wp − 1 = 0`, and at most
+        // `(4c − 1)·blk + f1 − 1 + PX − 1 < planes.len()` (the planes of
+        // `n ≤ gr` images and a tile of slack). It reads `wt[k·o + ob..+OC]`
+        // (`ob + OC ≤ o`); the writes are the caller's.
+        tile(
+            planes.as_ptr().add(f0 + b * PX),
+            &self.offs,
+            self.wt.as_ptr().add(ob),
+            self.o,
+            dst,
+            ls,
+        );
+    }
+}
+
+/// The bf16 tiles ([`Conv2dGeom::direct_bf16`]): per group the taps
+/// `(2q, 2q + 1)` rounded and interleaved into pair rows `[kp, ls]`, the
+/// weights into pairs `[kp, o]` once per chunk.
+struct Bf16Tiles<'a> {
+    offs: Vec<isize>,
+    rows: &'a mut [u32],
+    wpairs: &'a [u32],
+    /// A zero row standing for the missing tap of an odd ck.
+    zero: &'a [f32],
+    ls: usize,
+    kp: usize,
+    ck: usize,
+    o: usize,
+}
+
+impl<'a> Bf16Tiles<'a> {
+    /// The weight pairs of `w` `[o, ck]` in `rest` (the scratch after the
+    /// f32 path's: pair rows, weight pairs, zero row).
+    fn new(w: &[f32], g: &Conv2dGeom, offs: Vec<isize>, rest: &'a mut [f32]) -> Self {
+        let (o, ck, kp, ls) = (g.o, g.ck(), g.dpairs(), g.dstage_row());
+        let (rows, rest) = rest.split_at_mut(kp * ls);
+        let (wpairs, rest) = rest.split_at_mut(kp * o);
+        let zero = &mut rest[..ls];
+        zero.fill(0.0);
+        // SAFETY: f32 and u32 have the same size and alignment; the words
+        // are written before they are read.
+        let rows: &mut [u32] =
+            unsafe { std::slice::from_raw_parts_mut(rows.as_mut_ptr().cast(), rows.len()) };
+        let wpairs: &mut [u32] =
+            unsafe { std::slice::from_raw_parts_mut(wpairs.as_mut_ptr().cast(), wpairs.len()) };
+        for (q, dst) in wpairs.chunks_exact_mut(o).enumerate() {
+            for (oi, d) in dst.iter_mut().enumerate() {
+                let hi = if 2 * q + 1 < ck {
+                    w[oi * ck + 2 * q + 1]
+                } else {
+                    0.0
+                };
+                *d = crate::bf16::pair(w[oi * ck + 2 * q], hi);
+            }
+        }
+        Self {
+            offs,
+            rows,
+            wpairs,
+            zero,
+            ls,
+            kp,
+            ck,
+            o,
         }
     }
-    let offs = tap_offsets(g, blk);
-    planes[4 * c * blk..].fill(0.0);
-    let (in_img, out_img) = (c * g.h * g.w, o * hw);
-    for (ys, xs) in out.chunks_mut(gr * out_img).zip(x.chunks(gr * in_img)) {
-        let n = xs.len() / in_img;
-        for (j, xi) in xs.chunks_exact(in_img).enumerate() {
-            fill_planes(planes, blk, j * plane, xi, pre, g);
-        }
-        let (f0, f1) = g.dspan(n);
-        let tiles = (f1 - f0).div_ceil(PX);
-        let len = tiles * PX;
+}
+
+impl Tiles for Bf16Tiles<'_> {
+    fn prepare(&mut self, planes: &[f32], f0: usize, len: usize) {
         // Pair row q: taps 2q and 2q + 1 over the flat positions f0.. (the
         // reads stay inside the planes and their tile of slack, as the f32
         // tile's do).
         let src = |k: usize| -> &[f32] {
-            let at = (f0 as isize + offs[k]) as usize;
+            let at = (f0 as isize + self.offs[k]) as usize;
             &planes[at..at + len]
         };
-        for (q, row) in rows.chunks_exact_mut(ls).enumerate() {
-            let s1 = if 2 * q + 1 < ck {
+        for (q, row) in self.rows.chunks_exact_mut(self.ls).enumerate() {
+            let s1 = if 2 * q + 1 < self.ck {
                 src(2 * q + 1)
             } else {
-                &zero[..len]
+                &self.zero[..len]
             };
             // SAFETY: AVX-512F (`g.direct()`); the lengths are checked inside.
             #[cfg(target_arch = "x86_64")]
@@ -294,19 +319,67 @@ fn forward_chunk_bf16(
             #[cfg(not(target_arch = "x86_64"))]
             let _ = (row, s1);
         }
-        for b in 0..tiles {
+    }
+
+    unsafe fn tile(&self, _: &[f32], _: usize, b: usize, ob: usize, dst: *mut f32, ls: usize) {
+        // SAFETY: the tile reads `rows[q·ls + b·PX..+PX]` (`(b + 1)·PX ≤
+        // len ≤ ls`) and `wpairs[q·o + ob..+OC]` for `q < kp`; the writes
+        // are the caller's.
+        tile_bf16(
+            self.rows.as_ptr().add(b * PX),
+            self.ls,
+            self.kp,
+            self.wpairs.as_ptr().add(ob),
+            self.o,
+            dst,
+            ls,
+        );
+    }
+}
+
+/// The chunk loop of [`forward_chunk`], whatever the tiles: per group of
+/// images their planes, the tiles over the group's flat positions and
+/// output channels into `staged`, and the valid outputs copied out.
+#[allow(clippy::too_many_arguments)]
+fn for_groups(
+    out: &mut [f32],
+    x: &[f32],
+    pre: Option<InputAffine<'_>>,
+    bias: Option<&[f32]>,
+    g: &Conv2dGeom,
+    planes: &mut [f32],
+    staged: &mut [f32],
+    tiles: &mut impl Tiles,
+) {
+    let (c, o, hw) = (g.c, g.o, g.hw_out());
+    let (_, _, plane) = g.dgrid();
+    let gr = g.dgroup();
+    let blk = gr * plane;
+    let ls = g.dstage_row();
+    // The slack read by the last tile of the last plane.
+    planes[4 * c * blk..].fill(0.0);
+    let (in_img, out_img) = (c * g.h * g.w, o * hw);
+    for (ys, xs) in out.chunks_mut(gr * out_img).zip(x.chunks(gr * in_img)) {
+        let n = xs.len() / in_img;
+        for (j, xi) in xs.chunks_exact(in_img).enumerate() {
+            fill_planes(planes, blk, j * plane, xi, pre, g);
+        }
+        let (f0, f1) = g.dspan(n);
+        let nt = (f1 - f0).div_ceil(PX);
+        tiles.prepare(planes, f0, nt * PX);
+        for b in 0..nt {
             for ob in (0..o).step_by(OC) {
-                // SAFETY: the tile reads `rows[q·ls + b·PX..+PX]` (`(b + 1)·PX
-                // ≤ len ≤ ls`) and `wpairs[q·o + ob..+OC]` for `q < kp`, and
-                // writes `staged[(ob + r)·ls + b·PX..+PX]`; AVX512-BF16
-                // (`g.direct_bf16()`).
+                // SAFETY: `ob + OC ≤ o` (`o` a multiple of OC), `(b + 1)·PX
+                // ≤ nt·PX ≤ ls` (`dstage_row` of the largest group), and
+                // the writes `staged[(ob + r)·ls + b·PX..+PX]` for `r < OC`
+                // stay inside row `ob + r`; the CPU runs the tiles
+                // (`forward_chunk`'s choice).
                 unsafe {
-                    tile_bf16(
-                        rows.as_ptr().add(b * PX),
-                        ls,
-                        kp,
-                        wpairs.as_ptr().add(ob),
-                        o,
+                    tiles.tile(
+                        planes,
+                        f0,
+                        b,
+                        ob,
                         staged.as_mut_ptr().add(ob * ls + b * PX),
                         ls,
                     );
