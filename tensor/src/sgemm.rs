@@ -565,6 +565,63 @@ pub unsafe fn sgemm_packed(
     });
 }
 
+/// Columns of a packed bf16 B panel (the register tile's width).
+pub(crate) const BF16_NR: usize = 32;
+
+/// Words of a bf16 `B` `[k, n]` packed ahead for [`sgemm_bf16_prepacked`]:
+/// `⌈n / 32⌉` panels of `⌈k / 2⌉ × 32` words.
+pub(crate) fn bf16_packed_b_len(k: usize, n: usize) -> usize {
+    k.div_ceil(2) * n.div_ceil(BF16_NR) * BF16_NR
+}
+
+/// Where word `(q, j)` (k-pair `q`, column `j`) of a bf16 `B` with `kp`
+/// k-pairs sits in its packed form (module doc of [`crate::bf16`]): panel
+/// `j / 32`, row `q`, lane `j mod 32`: what `pack_b_bf16` writes for one
+/// k-block and one column block.
+#[inline(always)]
+pub(crate) fn bf16_packed_b_at(kp: usize, q: usize, j: usize) -> usize {
+    (j / BF16_NR) * kp * BF16_NR + q * BF16_NR + j % BF16_NR
+}
+
+/// `C[m, n] = A · B` (overwritten, C row-major with row stride `ldc`) on
+/// one thread, with `A` packed for a bf16 kernel and `B` `[k, n]` already
+/// in the packed layout ([`bf16_packed_b_at`]; the padding columns of the
+/// last panel zero or finite) by its producer, so nothing is rounded or
+/// copied here. One k-block and one column block (`k ≤ BF16_KC`, `n ≤` the
+/// block width 512): the bits of [`sgemm_isa`] on the same operands.
+///
+/// # Safety
+/// `c` valid for `m` rows of `ldc ≥ n` floats, not overlapping `bp`.
+///
+/// # Panics
+/// If `pa` is not packed for a bf16 kernel, the block limits are exceeded,
+/// or `bp` is shorter than [`bf16_packed_b_len`].
+pub(crate) unsafe fn sgemm_bf16_prepacked(
+    pa: &PackedA,
+    bp: &[u32],
+    n: usize,
+    c: *mut f32,
+    ldc: usize,
+) {
+    let g = Geom::of(pa.isa.expect("sgemm_bf16_prepacked: A was never packed"));
+    let (m, k) = (pa.m, pa.k);
+    assert!(
+        g.isa.is_bf16()
+            && (1..=g.kc).contains(&k)
+            && n <= g.nc
+            && bp.len() >= bf16_packed_b_len(k, n),
+        "sgemm_bf16_prepacked: A [{m}, {k}] on {:?}, B of {} words for n = {n} (one block of 1 ≤ k ≤ {}, n ≤ {})",
+        g.isa,
+        bp.len(),
+        g.kc,
+        g.nc
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    block_bf16(g, pa.block16(0, 0, k), bp, m, n, k, 1.0, c, ldc, false);
+}
+
 /// One thread's share: rows `row0..row0 + rows` of C (`c` points at row
 /// `row0`; `row0` a multiple of the tile's MR), all `n` columns.
 #[allow(clippy::too_many_arguments)]

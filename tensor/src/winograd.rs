@@ -66,6 +66,14 @@ impl Conv2dGeom {
             && self.kernels.winograd
     }
 
+    /// Whether the forward runs [`forward_chunk_bf16`]: a bf16 precision
+    /// and products of one bf16 GEMM block (`C ≤ BF16_KC`, `T ≤ 512`).
+    pub(crate) fn wino_prepacked(&self) -> bool {
+        self.kernels.precision.is_bf16()
+            && self.c <= crate::sgemm::BF16_KC
+            && self.wino_cols() <= 512
+    }
+
     /// Tiles per image: `ceil(ho / 2) × ceil(wo / 2)`.
     fn tiles(&self) -> (usize, usize) {
         (self.ho.div_ceil(2), self.wo.div_ceil(2))
@@ -449,6 +457,23 @@ pub(crate) fn forward_chunk(
     g: &Conv2dGeom,
     scratch: &mut [f32],
 ) {
+    if g.wino_prepacked() {
+        forward_chunk_bf16(out, x, w, bias, g, scratch);
+    } else {
+        forward_chunk_composed(out, x, w, bias, g, scratch);
+    }
+}
+
+/// [`forward_chunk`] as f32 transforms and one [`gemm_in`] per position ξ
+/// (under bf16 the GEMM rounds `U_ξ` and `V_ξ` when it packs them).
+fn forward_chunk_composed(
+    out: &mut [f32],
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    g: &Conv2dGeom,
+    scratch: &mut [f32],
+) {
     let (in_img, out_img, t) = (g.c * g.h * g.w, g.o * g.hw_out(), g.wino_cols());
     let (u, v, m) = split(scratch, g);
     transform_kernel(u, w, g);
@@ -476,6 +501,106 @@ pub(crate) fn forward_chunk(
             );
         }
         transform_output(ys, m, n, bias, &mut plane, g);
+    }
+}
+
+/// [`forward_chunk`] under bf16 ([`Conv2dGeom::wino_prepacked`]): each
+/// `U_ξ` packed (rounded) once per chunk instead of once per group, and the
+/// input transform writing `V_ξ` rounded, straight into the bf16 GEMM's
+/// packed layout ([`transform_input_bf16`]), so the products neither read
+/// an f32 `V` nor round again. The same words reach the same kernel in the
+/// same order: the bits of [`forward_chunk_composed`] under bf16.
+fn forward_chunk_bf16(
+    out: &mut [f32],
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    g: &Conv2dGeom,
+    scratch: &mut [f32],
+) {
+    use crate::sgemm::{bf16_packed_b_len, sgemm_bf16_prepacked, PackedA};
+    let (in_img, out_img, t) = (g.c * g.h * g.w, g.o * g.hw_out(), g.wino_cols());
+    let isa = g.kernels.isa().expect("a bf16 precision has a kernel");
+    let (u, _, m) = split(scratch, g);
+    transform_kernel(u, w, g);
+    let oc = g.o * g.c;
+    let packs: Vec<PackedA> = u
+        .chunks_exact(oc)
+        .map(|ux| {
+            let mut pa = PackedA::for_isa(isa);
+            pa.repack(ux, g.o, g.c, true, 1);
+            pa
+        })
+        .collect();
+    let per_xi = bf16_packed_b_len(g.c, t);
+    // Zero once: the last panel's padding columns are never written.
+    let mut vp = vec![0u32; XI * per_xi];
+    let (mut plane, mut plane2) = (Plane::new(g), Plane::new(g));
+    for (ys, xs) in out
+        .chunks_mut(LANES * out_img)
+        .zip(x.chunks(LANES * in_img))
+    {
+        let n = xs.len() / in_img;
+        transform_input_bf16(&mut vp, xs, n, (&mut plane, &mut plane2), g);
+        for (xi, pa) in packs.iter().enumerate() {
+            let mx = &mut m[xi * g.o * t..][..g.o * t];
+            // SAFETY: `mx` holds the `[O, T]` product, a distinct slice.
+            unsafe {
+                sgemm_bf16_prepacked(pa, &vp[xi * per_xi..][..per_xi], t, mx.as_mut_ptr(), t)
+            };
+        }
+        transform_output(ys, m, n, bias, &mut plane, g);
+    }
+}
+
+/// [`transform_input`] rounded to bf16 into the packed `B` of each ξ
+/// (`vp` `[16, bf16_packed_b_len(C, T)]`, [`crate::sgemm::bf16_packed_b_at`]):
+/// channels in pairs `(2q, 2q + 1)`, one plane each, and each tile's
+/// transformed values of the pair stored as the eight words
+/// [`crate::bf16::pair`]`(V[ξ, 2q, ·], V[ξ, 2q + 1, ·])` (the second +0 past
+/// an odd C), the words the GEMM's packing makes of the f32 `V`.
+fn transform_input_bf16(
+    vp: &mut [u32],
+    xs: &[f32],
+    n: usize,
+    (p0, p1): (&mut Plane, &mut Plane),
+    g: &Conv2dGeom,
+) {
+    let (th, tw) = g.tiles();
+    let (hw, img, t_n, kp) = (g.h * g.w, g.c * g.h * g.w, g.wino_cols(), g.c.div_ceil(2));
+    let per_xi = crate::sgemm::bf16_packed_b_len(g.c, t_n);
+    p0.v.fill(0.0);
+    p1.v.fill(0.0);
+    let window = |p: &Plane, ti: usize, tj: usize| -> [f32x8; XI] {
+        let mut d = [f32x8::ZERO; 16];
+        for (k, dv) in d.iter_mut().enumerate() {
+            *dv = p.get(2 * ti + k / 4, 2 * tj + k % 4);
+        }
+        sep_2d::<f32x8, 4, 4>(&d, input_1d)
+    };
+    for q in 0..kp {
+        let odd = 2 * q + 1 < g.c;
+        p0.gather(&xs[2 * q * hw..], img, n, g.h, g.w);
+        if odd {
+            p1.gather(&xs[(2 * q + 1) * hw..], img, n, g.h, g.w);
+        }
+        for ti in 0..th {
+            for tj in 0..tw {
+                let lo = window(p0, ti, tj);
+                let hi = if odd {
+                    window(p1, ti, tj)
+                } else {
+                    [f32x8::ZERO; XI]
+                };
+                let at = crate::sgemm::bf16_packed_b_at(kp, q, (ti * tw + tj) * LANES);
+                for (xi, (l, h)) in lo.iter().zip(&hi).enumerate() {
+                    let (l, h) = (l.to_array(), h.to_array());
+                    let words: [u32; LANES] =
+                        std::array::from_fn(|i| crate::bf16::pair(l[i], h[i]));
+                    vp[xi * per_xi + at..][..LANES].copy_from_slice(&words);
+                }
+            }
+        }
     }
 }
 
@@ -565,4 +690,191 @@ pub(crate) fn finish_weight_grad(dw: &mut [f32], partials: &[f32], g: &Conv2dGeo
         }
     }
     kernel_adjoint_add(dw, &sum, g);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv::tests::rnd;
+    use crate::policy::{Kernels, Precision};
+
+    /// Winograd geometries of the bf16 forward: FiLM's 64 → 64 at 7×7
+    /// (T = 128, four whole panels) over two groups and a short third one,
+    /// and an odd C (17) at 5×6 (T = 72: a padded last panel) with 17
+    /// output channels and a short last group.
+    const CASES: [([usize; 4], [usize; 4]); 2] = [
+        ([19, 64, 7, 7], [64, 64, 3, 3]),
+        ([18, 17, 5, 6], [17, 17, 3, 3]),
+    ];
+
+    fn geom(xs: [usize; 4], ws: [usize; 4], p: Precision) -> Conv2dGeom {
+        let k = Kernels {
+            winograd: true,
+            direct: false,
+            ..Kernels::current()
+        };
+        Conv2dGeom::new(&xs, &ws, 1, 1).with_kernels(k.with_precision(p))
+    }
+
+    /// A chunk forward: [`forward_chunk`] or [`forward_chunk_composed`].
+    type ChunkFwd = fn(&mut [f32], &[f32], &[f32], Option<&[f32]>, &Conv2dGeom, &mut [f32]);
+
+    /// One forward of the whole batch as one chunk through `f`.
+    fn run(f: ChunkFwd, g: &Conv2dGeom, (x, w, b): (&[f32], &[f32], Option<&[f32]>)) -> Vec<f32> {
+        let mut out = vec![f32::NAN; g.n * g.o * g.hw_out()];
+        let mut scratch = vec![f32::NAN; g.wino_scratch()];
+        f(&mut out, x, w, b, g, &mut scratch);
+        out
+    }
+
+    fn bits(v: &[f32]) -> Vec<u32> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    /// Under each bf16 kernel the pre-rounded forward (U packed per chunk,
+    /// V written as packed words) gives the bits of the composed one (f32
+    /// V, one `gemm_in` per ξ that rounds when it packs), with and without
+    /// bias; and the AVX512-BF16 and portable kernels give the same bits.
+    #[test]
+    fn bf16_prepacked_forward_equals_the_composed_forward_on_every_bf16_kernel() {
+        let precs = Kernels::bf16_variants(&crate::KernelPolicy::current().cpu);
+        eprintln!("winograd bf16 forward: kernels {precs:?}");
+        for (k, (xs, ws)) in CASES.into_iter().enumerate() {
+            let x = rnd(xs.iter().product(), 200 + k as u64);
+            let w = rnd(ws.iter().product(), 210 + k as u64);
+            let b = rnd(ws[0], 220 + k as u64);
+            for bias in [None, Some(&b[..])] {
+                let mut first: Option<Vec<u32>> = None;
+                for &p in &precs {
+                    let g = geom(xs, ws, p);
+                    assert!(g.winograd() && g.wino_prepacked(), "case {k} {p:?}");
+                    let got = bits(&run(forward_chunk, &g, (&x, &w, bias)));
+                    let want = bits(&run(forward_chunk_composed, &g, (&x, &w, bias)));
+                    assert!(
+                        got == want,
+                        "case {k} {p:?} bias={}: pre-rounded and composed differ",
+                        bias.is_some()
+                    );
+                    match &first {
+                        None => first = Some(got),
+                        Some(f) => {
+                            assert!(*f == got, "case {k}: {p:?} differs from {:?}", precs[0])
+                        }
+                    }
+                }
+                let g32 = geom(xs, ws, Precision::Fp32);
+                assert!(!g32.wino_prepacked());
+                let y32 = bits(&run(forward_chunk, &g32, (&x, &w, bias)));
+                assert_ne!(
+                    first.unwrap(),
+                    y32,
+                    "case {k}: bf16 and f32 agree to the bit"
+                );
+            }
+        }
+    }
+
+    /// The bf16 forward against an f64 convolution: `|y − y_ref| ≤ c·u·S`
+    /// with `u = 2^-8` and `S = Σ_ξ |Aᵀ|ξ Σ_c |G||w||Gᵀ|ξ · |Bᵀ||d||B|ξ`
+    /// the magnitude of the transformed products (the two operand roundings
+    /// of each product, `2u + u²`, dominate; the f32 transforms and the
+    /// C-term f32 sums add below `(C + 16)·2^-24` relative, so `c = 2.02`).
+    #[test]
+    fn bf16_forward_is_within_the_transformed_bf16_bound_of_an_f64_reference() {
+        let p = Precision::bf16_for(&crate::KernelPolicy::current().cpu);
+        let u = crate::bf16::UNIT_ROUNDOFF;
+        for (k, (xs, ws)) in CASES.into_iter().enumerate() {
+            let g = geom(xs, ws, p);
+            let x = rnd(xs.iter().product(), 230 + k as u64);
+            let w = rnd(ws.iter().product(), 240 + k as u64);
+            let y = run(forward_chunk, &g, (&x, &w, None));
+            let (n, c, h, wd, o) = (g.n, g.c, g.h, g.w, g.o);
+            let xat = |j: usize, ci: usize, yy: isize, xx: isize| -> f64 {
+                if yy < 0 || xx < 0 || yy >= h as isize || xx >= wd as isize {
+                    0.0
+                } else {
+                    x[((j * c + ci) * h + yy as usize) * wd + xx as usize] as f64
+                }
+            };
+            // |G| |w| |Gᵀ| and |Bᵀ| |d| |B| through the absolute transforms.
+            let ag = [
+                [1.0, 0.0, 0.0],
+                [0.5, 0.5, 0.5],
+                [0.5, 0.5, 0.5],
+                [0.0, 0.0, 1.0],
+            ];
+            let ab = [
+                [1.0, 0.0, 1.0, 0.0],
+                [0.0, 1.0, 1.0, 0.0],
+                [0.0, 1.0, 1.0, 0.0],
+                [0.0, 1.0, 0.0, 1.0],
+            ];
+            let aa = [[1.0, 1.0, 1.0, 0.0], [0.0, 1.0, 1.0, 1.0]];
+            let mut worst = 0.0f64;
+            for j in 0..n {
+                for oi in 0..o {
+                    for oy in 0..g.ho {
+                        for ox in 0..g.wo {
+                            let (ti, tj) = (oy / 2, ox / 2);
+                            let (r, s) = (oy % 2, ox % 2);
+                            let mut exact = 0.0f64;
+                            let mut mag = 0.0f64;
+                            for ci in 0..c {
+                                let wk =
+                                    |a: usize, b: usize| w[((oi * c + ci) * 3 + a) * 3 + b] as f64;
+                                for a in 0..3 {
+                                    for b in 0..3 {
+                                        exact += wk(a, b)
+                                            * xat(
+                                                j,
+                                                ci,
+                                                (oy + a) as isize - 1,
+                                                (ox + b) as isize - 1,
+                                            );
+                                    }
+                                }
+                                for x1 in 0..4 {
+                                    for x2 in 0..4 {
+                                        let coef = aa[r][x1] * aa[s][x2];
+                                        if coef == 0.0 {
+                                            continue;
+                                        }
+                                        let mut um = 0.0;
+                                        for a in 0..3 {
+                                            for b in 0..3 {
+                                                um += ag[x1][a] * ag[x2][b] * wk(a, b).abs();
+                                            }
+                                        }
+                                        let mut vm = 0.0;
+                                        for a in 0..4 {
+                                            for b in 0..4 {
+                                                let (yy, xx) = (
+                                                    (2 * ti + a) as isize - 1,
+                                                    (2 * tj + b) as isize - 1,
+                                                );
+                                                vm += ab[x1][a]
+                                                    * ab[x2][b]
+                                                    * xat(j, ci, yy, xx).abs();
+                                            }
+                                        }
+                                        mag += coef * um * vm;
+                                    }
+                                }
+                            }
+                            let got = y[((j * o + oi) * g.ho + oy) * g.wo + ox] as f64;
+                            let err = (got - exact).abs();
+                            worst = worst.max(err / (u * mag));
+                            assert!(
+                                err <= 2.02 * u * mag,
+                                "case {k} y[{j}, {oi}, {oy}, {ox}] = {got} vs {exact} (S = {mag})"
+                            );
+                        }
+                    }
+                }
+            }
+            eprintln!(
+                "winograd bf16 case {k}: largest |y − y_ref| / (u·S) = {worst:.3} (bound 2.02)"
+            );
+        }
+    }
 }
