@@ -586,7 +586,8 @@ pub(crate) fn bf16_packed_b_at(kp: usize, q: usize, j: usize) -> usize {
 /// `C[m, n] = A · B` (overwritten, C row-major with row stride `ldc`) on
 /// one thread, with `A` packed for a bf16 kernel and `B` `[k, n]` already
 /// in the packed layout ([`bf16_packed_b_at`]; the padding columns of the
-/// last panel zero or finite) by its producer, so nothing is rounded or
+/// last panel may hold anything, NaN included: their lanes are never
+/// stored) by its producer, so nothing is rounded or
 /// copied here. One k-block and one column block (`k ≤ BF16_KC`, `n ≤` the
 /// block width 512): the bits of [`sgemm_isa`] on the same operands.
 ///

@@ -524,17 +524,22 @@ fn forward_chunk_bf16(
     let (u, _, m) = split(scratch, g);
     transform_kernel(u, w, g);
     let oc = g.o * g.c;
-    let packs: Vec<PackedA> = u
-        .chunks_exact(oc)
-        .map(|ux| {
-            let mut pa = PackedA::for_isa(isa);
-            pa.repack(ux, g.o, g.c, true, 1);
-            pa
-        })
-        .collect();
+    // This thread's U packs and packed V (a nested call on the thread, from
+    // a task rayon steals, finds none and makes its own).
+    let (mut packs, mut vp) = BF16_BUFS.with(|c| c.take());
+    packs.resize_with(XI, || PackedA::for_isa(isa));
+    for (pa, ux) in packs.iter_mut().zip(u.chunks_exact(oc)) {
+        if pa.isa().is_some_and(|i| i != isa) {
+            *pa = PackedA::for_isa(isa);
+        }
+        pa.repack(ux, g.o, g.c, true, 1);
+    }
     let per_xi = bf16_packed_b_len(g.c, t);
-    // Zero once: the last panel's padding columns are never written.
-    let mut vp = vec![0u32; XI * per_xi];
+    // The last panel's padding columns keep whatever they hold: lanes the
+    // GEMM never stores.
+    if vp.len() < XI * per_xi {
+        vp.resize(XI * per_xi, 0);
+    }
     let (mut plane, mut plane2) = (Plane::new(g), Plane::new(g));
     for (ys, xs) in out
         .chunks_mut(LANES * out_img)
@@ -551,6 +556,17 @@ fn forward_chunk_bf16(
         }
         transform_output(ys, m, n, bias, &mut plane, g);
     }
+    BF16_BUFS.with(|c| c.set((packs, vp)));
+}
+
+/// [`forward_chunk_bf16`]'s packed `U_ξ` and packed `V`.
+type Bf16Bufs = (Vec<crate::sgemm::PackedA>, Vec<u32>);
+
+thread_local! {
+    /// [`forward_chunk_bf16`]'s buffers, kept per thread (no allocation or
+    /// zero-fill per chunk).
+    static BF16_BUFS: std::cell::Cell<Bf16Bufs> =
+        const { std::cell::Cell::new((Vec::new(), Vec::new())) };
 }
 
 /// [`transform_input`] rounded to bf16 into the packed `B` of each ξ
