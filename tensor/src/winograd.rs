@@ -66,7 +66,7 @@ impl Conv2dGeom {
             && self.kernels.winograd
     }
 
-    /// Whether the forward runs [`forward_chunk_bf16`]: a bf16 precision
+    /// Whether the forward runs prepacked ([`forward_chunk_in`]): a bf16 precision
     /// and products of one bf16 GEMM block (`C ≤ BF16_KC`, `T ≤ 512`).
     pub(crate) fn wino_prepacked(&self) -> bool {
         self.kernels.precision.is_bf16()
@@ -457,78 +457,76 @@ pub(crate) fn forward_chunk(
     g: &Conv2dGeom,
     scratch: &mut [f32],
 ) {
-    if g.wino_prepacked() {
-        forward_chunk_bf16(out, x, w, bias, g, scratch);
-    } else {
-        forward_chunk_composed(out, x, w, bias, g, scratch);
-    }
+    forward_chunk_in(out, (x, w, bias), g, scratch, g.wino_prepacked());
 }
 
-/// [`forward_chunk`] as f32 transforms and one [`gemm_in`] per position ξ
-/// (under bf16 the GEMM rounds `U_ξ` and `V_ξ` when it packs them).
-fn forward_chunk_composed(
+/// One group's products in [`forward_chunk_in`]: `(images, n, M, plane)`,
+/// M `[16, O, T]` overwritten.
+type GroupProducts<'a> = dyn FnMut(&[f32], usize, &mut [f32], &mut Plane) + 'a;
+
+/// [`forward_chunk`], `prepacked` ([`Conv2dGeom::wino_prepacked`]) or
+/// composed: f32 transforms and one [`gemm_in`] per position ξ (under bf16
+/// the GEMM rounds `U_ξ` and `V_ξ` when it packs them, `U_ξ` once per
+/// group). Prepacked: each `U_ξ` packed (rounded) once per chunk, and the
+/// input transform writing `V_ξ` rounded, straight into the bf16 GEMM's
+/// packed layout ([`transform_input_bf16`]), so the products neither read
+/// an f32 `V` nor round again. The same words reach the same kernel in the
+/// same order: the bits of the composed forward under bf16.
+fn forward_chunk_in(
     out: &mut [f32],
-    x: &[f32],
-    w: &[f32],
-    bias: Option<&[f32]>,
+    (x, w, bias): (&[f32], &[f32], Option<&[f32]>),
     g: &Conv2dGeom,
     scratch: &mut [f32],
+    prepacked: bool,
 ) {
     let (in_img, out_img, t) = (g.c * g.h * g.w, g.o * g.hw_out(), g.wino_cols());
     let (u, v, m) = split(scratch, g);
     transform_kernel(u, w, g);
     let mut plane = Plane::new(g);
-    for (ys, xs) in out
-        .chunks_mut(LANES * out_img)
-        .zip(x.chunks(LANES * in_img))
-    {
-        let n = xs.len() / in_img;
-        transform_input(v, xs, n, &mut plane, g);
-        for xi in 0..XI {
-            gemm_in(
-                g.kernels,
-                &mut m[xi * g.o * t..][..g.o * t],
-                Acc::Replace,
-                &u[xi * g.o * g.c..][..g.o * g.c],
-                false,
-                &v[xi * g.c * t..][..g.c * t],
-                false,
-                g.o,
-                g.c,
-                t,
-                1.0,
-                faer::Par::Seq,
-            );
+    // Per group of images: `products` leaves M for `transform_output`.
+    let mut groups = |products: &mut GroupProducts<'_>| {
+        for (ys, xs) in out
+            .chunks_mut(LANES * out_img)
+            .zip(x.chunks(LANES * in_img))
+        {
+            let n = xs.len() / in_img;
+            products(xs, n, m, &mut plane);
+            transform_output(ys, m, n, bias, &mut plane, g);
         }
-        transform_output(ys, m, n, bias, &mut plane, g);
+    };
+    if !prepacked {
+        groups(&mut |xs, n, m, plane| {
+            transform_input(v, xs, n, plane, g);
+            for xi in 0..XI {
+                gemm_in(
+                    g.kernels,
+                    &mut m[xi * g.o * t..][..g.o * t],
+                    Acc::Replace,
+                    &u[xi * g.o * g.c..][..g.o * g.c],
+                    false,
+                    &v[xi * g.c * t..][..g.c * t],
+                    false,
+                    g.o,
+                    g.c,
+                    t,
+                    1.0,
+                    faer::Par::Seq,
+                );
+            }
+        });
+        return;
     }
-}
-
-/// [`forward_chunk`] under bf16 ([`Conv2dGeom::wino_prepacked`]): each
-/// `U_ξ` packed (rounded) once per chunk instead of once per group, and the
-/// input transform writing `V_ξ` rounded, straight into the bf16 GEMM's
-/// packed layout ([`transform_input_bf16`]), so the products neither read
-/// an f32 `V` nor round again. The same words reach the same kernel in the
-/// same order: the bits of [`forward_chunk_composed`] under bf16.
-fn forward_chunk_bf16(
-    out: &mut [f32],
-    x: &[f32],
-    w: &[f32],
-    bias: Option<&[f32]>,
-    g: &Conv2dGeom,
-    scratch: &mut [f32],
-) {
     use crate::sgemm::{bf16_packed_b_len, sgemm_bf16_prepacked, PackedA};
-    let (in_img, out_img, t) = (g.c * g.h * g.w, g.o * g.hw_out(), g.wino_cols());
     let isa = g.kernels.isa().expect("a bf16 precision has a kernel");
-    let (u, _, m) = split(scratch, g);
-    transform_kernel(u, w, g);
-    let oc = g.o * g.c;
+    assert!(
+        isa.is_bf16() && g.wino_prepacked(),
+        "winograd prepacked forward of {g:?}"
+    );
     // This thread's U packs and packed V (a nested call on the thread, from
     // a task rayon steals, finds none and makes its own).
     let (mut packs, mut vp) = BF16_BUFS.with(|c| c.take());
     packs.resize_with(XI, || PackedA::for_isa(isa));
-    for (pa, ux) in packs.iter_mut().zip(u.chunks_exact(oc)) {
+    for (pa, ux) in packs.iter_mut().zip(u.chunks_exact(g.o * g.c)) {
         if pa.isa().is_some_and(|i| i != isa) {
             *pa = PackedA::for_isa(isa);
         }
@@ -540,13 +538,9 @@ fn forward_chunk_bf16(
     if vp.len() < XI * per_xi {
         vp.resize(XI * per_xi, 0);
     }
-    let (mut plane, mut plane2) = (Plane::new(g), Plane::new(g));
-    for (ys, xs) in out
-        .chunks_mut(LANES * out_img)
-        .zip(x.chunks(LANES * in_img))
-    {
-        let n = xs.len() / in_img;
-        transform_input_bf16(&mut vp, xs, n, (&mut plane, &mut plane2), g);
+    let mut plane2 = Plane::new(g);
+    groups(&mut |xs, n, m, plane| {
+        transform_input_bf16(&mut vp, xs, n, (plane, &mut plane2), g);
         for (xi, pa) in packs.iter().enumerate() {
             let mx = &mut m[xi * g.o * t..][..g.o * t];
             // SAFETY: `mx` holds the `[O, T]` product, a distinct slice.
@@ -554,16 +548,15 @@ fn forward_chunk_bf16(
                 sgemm_bf16_prepacked(pa, &vp[xi * per_xi..][..per_xi], t, mx.as_mut_ptr(), t)
             };
         }
-        transform_output(ys, m, n, bias, &mut plane, g);
-    }
+    });
     BF16_BUFS.with(|c| c.set((packs, vp)));
 }
 
-/// [`forward_chunk_bf16`]'s packed `U_ξ` and packed `V`.
+/// The prepacked forward's packed `U_ξ` and packed `V` ([`forward_chunk_in`]).
 type Bf16Bufs = (Vec<crate::sgemm::PackedA>, Vec<u32>);
 
 thread_local! {
-    /// [`forward_chunk_bf16`]'s buffers, kept per thread (no allocation or
+    /// The prepacked forward's buffers, kept per thread (no allocation or
     /// zero-fill per chunk).
     static BF16_BUFS: std::cell::Cell<Bf16Bufs> =
         const { std::cell::Cell::new((Vec::new(), Vec::new())) };
@@ -732,14 +725,12 @@ mod tests {
         Conv2dGeom::new(&xs, &ws, 1, 1).with_kernels(k.with_precision(p))
     }
 
-    /// A chunk forward: [`forward_chunk`] or [`forward_chunk_composed`].
-    type ChunkFwd = fn(&mut [f32], &[f32], &[f32], Option<&[f32]>, &Conv2dGeom, &mut [f32]);
-
-    /// One forward of the whole batch as one chunk through `f`.
-    fn run(f: ChunkFwd, g: &Conv2dGeom, (x, w, b): (&[f32], &[f32], Option<&[f32]>)) -> Vec<f32> {
+    /// One forward of the whole batch as one chunk, prepacked or composed
+    /// ([`forward_chunk_in`]).
+    fn run(prepacked: bool, g: &Conv2dGeom, xwb: (&[f32], &[f32], Option<&[f32]>)) -> Vec<f32> {
         let mut out = vec![f32::NAN; g.n * g.o * g.hw_out()];
         let mut scratch = vec![f32::NAN; g.wino_scratch()];
-        f(&mut out, x, w, b, g, &mut scratch);
+        forward_chunk_in(&mut out, xwb, g, &mut scratch, prepacked);
         out
     }
 
@@ -764,8 +755,8 @@ mod tests {
                 for &p in &precs {
                     let g = geom(xs, ws, p);
                     assert!(g.winograd() && g.wino_prepacked(), "case {k} {p:?}");
-                    let got = bits(&run(forward_chunk, &g, (&x, &w, bias)));
-                    let want = bits(&run(forward_chunk_composed, &g, (&x, &w, bias)));
+                    let got = bits(&run(true, &g, (&x, &w, bias)));
+                    let want = bits(&run(false, &g, (&x, &w, bias)));
                     assert!(
                         got == want,
                         "case {k} {p:?} bias={}: pre-rounded and composed differ",
@@ -780,7 +771,7 @@ mod tests {
                 }
                 let g32 = geom(xs, ws, Precision::Fp32);
                 assert!(!g32.wino_prepacked());
-                let y32 = bits(&run(forward_chunk, &g32, (&x, &w, bias)));
+                let y32 = bits(&run(false, &g32, (&x, &w, bias)));
                 assert_ne!(
                     first.unwrap(),
                     y32,
@@ -803,7 +794,7 @@ mod tests {
             let g = geom(xs, ws, p);
             let x = rnd(xs.iter().product(), 230 + k as u64);
             let w = rnd(ws.iter().product(), 240 + k as u64);
-            let y = run(forward_chunk, &g, (&x, &w, None));
+            let y = run(true, &g, (&x, &w, None));
             let (n, c, h, wd, o) = (g.n, g.c, g.h, g.w, g.o);
             let xat = |j: usize, ci: usize, yy: isize, xx: isize| -> f64 {
                 if yy < 0 || xx < 0 || yy >= h as isize || xx >= wd as isize {
