@@ -175,44 +175,46 @@ fn encoder_forwards(rounds: usize) {
     }
 }
 
-/// FiLM's 3×3 convolution forward (Winograd) on one learner chunk of 160
-/// images `[160, 64, 7, 7]`, fp32 and bf16 alternated, one thread; fastest
-/// ms per call.
+/// FiLM's 3×3 convolution forward (Winograd) on 160 images `[160, 64, 7,
+/// 7]` (eight chunks of 20) and on acting's 32 (four chunks of one 8-image
+/// group), fp32 and bf16 alternated, one thread; fastest ms per call.
 fn film_forward(rounds: usize) {
     use tensor::conv::{conv2d_forward, Conv2dGeom};
     let base = tensor::policy::Kernels::current();
     let bf16 = tensor::policy::Precision::bf16_for(&tensor::KernelPolicy::current().cpu);
     let kerns = [("fp32", base), ("bf16", base.with_precision(bf16))];
-    let (xs, ws) = ([160, 64, 7, 7], [64, 64, 3, 3]);
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
-    let x = Tensor::uniform(&xs, 0.0, 1.0, &mut rng);
-    let w = Tensor::normal(&ws, 0.0, 0.1, &mut rng);
-    let mut best = [f64::INFINITY; 2];
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
         .build()
         .expect("one-thread pool");
-    for _ in 0..rounds {
-        for (i, (_, k)) in kerns.iter().enumerate() {
-            let g = Conv2dGeom::new(&xs, &ws, 1, 1).with_kernels(*k);
-            assert!(g.winograd(), "film_forward: not on the Winograd path");
-            let mut out = vec![0.0f32; g.n * g.o * g.hw_out()];
-            let mut scratch = vec![0.0f32; g.scratch_len()];
-            let t = std::time::Instant::now();
-            pool.install(|| {
-                for _ in 0..5 {
-                    conv2d_forward(&mut out, x.data(), w.data(), None, &g, &mut scratch);
-                }
-            });
-            best[i] = best[i].min(t.elapsed().as_secs_f64() * 1e3 / 5.0);
+    for n in [160, 32] {
+        let (xs, ws) = ([n, 64, 7, 7], [64, 64, 3, 3]);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let x = Tensor::uniform(&xs, 0.0, 1.0, &mut rng);
+        let w = Tensor::normal(&ws, 0.0, 0.1, &mut rng);
+        let mut best = [f64::INFINITY; 2];
+        for _ in 0..rounds {
+            for (i, (_, k)) in kerns.iter().enumerate() {
+                let g = Conv2dGeom::new(&xs, &ws, 1, 1).with_kernels(*k);
+                assert!(g.winograd(), "film_forward: not on the Winograd path");
+                let mut out = vec![0.0f32; g.n * g.o * g.hw_out()];
+                let mut scratch = vec![0.0f32; g.scratch_len()];
+                let t = std::time::Instant::now();
+                pool.install(|| {
+                    for _ in 0..5 {
+                        conv2d_forward(&mut out, x.data(), w.data(), None, &g, &mut scratch);
+                    }
+                });
+                best[i] = best[i].min(t.elapsed().as_secs_f64() * 1e3 / 5.0);
+            }
         }
+        eprintln!(
+            "film 3x3 forward {xs:?} (Winograd), one thread, fastest ms over {rounds} rounds of 5: fp32 {:6.2}  bf16 {:6.2}  fp32/bf16 {:.2}",
+            best[0],
+            best[1],
+            best[0] / best[1]
+        );
     }
-    eprintln!(
-        "film 3x3 forward {xs:?} (Winograd), one thread, fastest ms over {rounds} rounds of 5: fp32 {:6.2}  bf16 {:6.2}  fp32/bf16 {:.2}",
-        best[0],
-        best[1],
-        best[0] / best[1]
-    );
 }
 
 criterion_group!(benches, matmul);

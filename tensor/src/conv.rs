@@ -1015,6 +1015,8 @@ pub fn conv2d_forward_pre(
     }
     let (cl, in_img, out_img) = (g.chunk_len(), g.c * g.h * g.w, g.o * g.hw_out());
     let piece = g.col_len() + if pre.is_some() { g.stage_len() } else { 0 };
+    // The bf16 Winograd forward's packed U, once for every chunk.
+    let upacks = (g.winograd() && g.wino_prepacked()).then(|| crate::winograd::pack_u(w, g));
     out.par_chunks_mut(cl * out_img)
         .zip(x.par_chunks(cl * in_img))
         .zip(scratch.par_chunks_mut(piece))
@@ -1022,7 +1024,7 @@ pub fn conv2d_forward_pre(
             let (col, stage) = col.split_at_mut(g.col_len());
             if g.winograd() {
                 let x = staged(x, stage, pre, g);
-                crate::winograd::forward_chunk(out, x, w, bias, g, col);
+                crate::winograd::forward_chunk(out, x, w, bias, g, col, upacks.as_deref());
                 return;
             }
             if g.direct() {

@@ -456,15 +456,34 @@ pub(crate) fn forward_chunk(
     bias: Option<&[f32]>,
     g: &Conv2dGeom,
     scratch: &mut [f32],
+    packs: Option<&[crate::sgemm::PackedA]>,
 ) {
-    forward_chunk_in(out, (x, w, bias), g, scratch, g.wino_prepacked());
+    forward_chunk_in(out, (x, w, bias), g, scratch, (g.wino_prepacked(), packs));
+}
+
+/// The packed `U_ξ` of a prepacked forward ([`Conv2dGeom::wino_prepacked`]),
+/// once for all the chunks of one call (acting's 32 images are four chunks
+/// of one group each, so packing per chunk packed per group): what
+/// [`forward_chunk_in`] packs itself when given none.
+pub(crate) fn pack_u(w: &[f32], g: &Conv2dGeom) -> Vec<crate::sgemm::PackedA> {
+    let isa = g.kernels.isa().expect("a bf16 precision has a kernel");
+    let mut u = vec![0.0; XI * g.o * g.c];
+    transform_kernel(&mut u, w, g);
+    u.chunks_exact(g.o * g.c)
+        .map(|ux| {
+            let mut pa = crate::sgemm::PackedA::for_isa(isa);
+            pa.repack(ux, g.o, g.c, true, 1);
+            pa
+        })
+        .collect()
 }
 
 /// One group's products in [`forward_chunk_in`]: `(images, n, M, plane)`,
 /// M `[16, O, T]` overwritten.
 type GroupProducts<'a> = dyn FnMut(&[f32], usize, &mut [f32], &mut Plane) + 'a;
 
-/// [`forward_chunk`], `prepacked` ([`Conv2dGeom::wino_prepacked`]) or
+/// [`forward_chunk`], `prepacked` ([`Conv2dGeom::wino_prepacked`]; with the
+/// `U_ξ` packs of [`pack_u`] if given) or
 /// composed: f32 transforms and one [`gemm_in`] per position ξ (under bf16
 /// the GEMM rounds `U_ξ` and `V_ξ` when it packs them, `U_ξ` once per
 /// group). Prepacked: each `U_ξ` packed (rounded) once per chunk, and the
@@ -477,11 +496,13 @@ fn forward_chunk_in(
     (x, w, bias): (&[f32], &[f32], Option<&[f32]>),
     g: &Conv2dGeom,
     scratch: &mut [f32],
-    prepacked: bool,
+    (prepacked, given): (bool, Option<&[crate::sgemm::PackedA]>),
 ) {
     let (in_img, out_img, t) = (g.c * g.h * g.w, g.o * g.hw_out(), g.wino_cols());
     let (u, v, m) = split(scratch, g);
-    transform_kernel(u, w, g);
+    if !prepacked || given.is_none() {
+        transform_kernel(u, w, g);
+    }
     let mut plane = Plane::new(g);
     // Per group of images: `products` leaves M for `transform_output`.
     let mut groups = |products: &mut GroupProducts<'_>| {
@@ -524,14 +545,28 @@ fn forward_chunk_in(
     );
     // This thread's U packs and packed V (a nested call on the thread, from
     // a task rayon steals, finds none and makes its own).
-    let (mut packs, mut vp) = BF16_BUFS.with(|c| c.take());
-    packs.resize_with(XI, || PackedA::for_isa(isa));
-    for (pa, ux) in packs.iter_mut().zip(u.chunks_exact(g.o * g.c)) {
-        if pa.isa().is_some_and(|i| i != isa) {
-            *pa = PackedA::for_isa(isa);
+    let (mut own, mut vp) = BF16_BUFS.with(|c| c.take());
+    let packs = match given {
+        Some(p) => {
+            assert!(
+                p.len() == XI
+                    && p.iter()
+                        .all(|pa| pa.shape() == (g.o, g.c) && pa.isa() == Some(isa)),
+                "winograd forward: U packs for {g:?} are not pack_u's"
+            );
+            p
         }
-        pa.repack(ux, g.o, g.c, true, 1);
-    }
+        None => {
+            own.resize_with(XI, || PackedA::for_isa(isa));
+            for (pa, ux) in own.iter_mut().zip(u.chunks_exact(g.o * g.c)) {
+                if pa.isa().is_some_and(|i| i != isa) {
+                    *pa = PackedA::for_isa(isa);
+                }
+                pa.repack(ux, g.o, g.c, true, 1);
+            }
+            &own[..]
+        }
+    };
     let per_xi = bf16_packed_b_len(g.c, t);
     // The last panel's padding columns keep whatever they hold: lanes the
     // GEMM never stores.
@@ -549,7 +584,7 @@ fn forward_chunk_in(
             };
         }
     });
-    BF16_BUFS.with(|c| c.set((packs, vp)));
+    BF16_BUFS.with(|c| c.set((own, vp)));
 }
 
 /// The prepacked forward's packed `U_ξ` and packed `V` ([`forward_chunk_in`]).
@@ -730,7 +765,7 @@ mod tests {
     fn run(prepacked: bool, g: &Conv2dGeom, xwb: (&[f32], &[f32], Option<&[f32]>)) -> Vec<f32> {
         let mut out = vec![f32::NAN; g.n * g.o * g.hw_out()];
         let mut scratch = vec![f32::NAN; g.wino_scratch()];
-        forward_chunk_in(&mut out, xwb, g, &mut scratch, prepacked);
+        forward_chunk_in(&mut out, xwb, g, &mut scratch, (prepacked, None));
         out
     }
 
@@ -738,10 +773,11 @@ mod tests {
         v.iter().map(|x| x.to_bits()).collect()
     }
 
-    /// Under each bf16 kernel the pre-rounded forward (U packed per chunk,
-    /// V written as packed words) gives the bits of the composed one (f32
-    /// V, one `gemm_in` per ξ that rounds when it packs), with and without
-    /// bias; and the AVX512-BF16 and portable kernels give the same bits.
+    /// Under each bf16 kernel the pre-rounded forward (U packed per chunk or
+    /// once per call by `pack_u`, V written as packed words) gives the bits
+    /// of the composed one (f32 V, one `gemm_in` per ξ that rounds when it
+    /// packs), with and without bias; and the AVX512-BF16 and portable
+    /// kernels give the same bits.
     #[test]
     fn bf16_prepacked_forward_equals_the_composed_forward_on_every_bf16_kernel() {
         let precs = Kernels::bf16_variants(&crate::KernelPolicy::current().cpu);
@@ -757,6 +793,15 @@ mod tests {
                     assert!(g.winograd() && g.wino_prepacked(), "case {k} {p:?}");
                     let got = bits(&run(true, &g, (&x, &w, bias)));
                     let want = bits(&run(false, &g, (&x, &w, bias)));
+                    // With the U packs of `pack_u` (one call's chunks share them).
+                    let mut given = vec![f32::NAN; g.n * g.o * g.hw_out()];
+                    let mut scratch = vec![f32::NAN; g.wino_scratch()];
+                    let packs = pack_u(&w, &g);
+                    forward_chunk(&mut given, &x, &w, bias, &g, &mut scratch, Some(&packs));
+                    assert!(
+                        bits(&given) == got,
+                        "case {k} {p:?}: pack_u's U packs differ"
+                    );
                     assert!(
                         got == want,
                         "case {k} {p:?} bias={}: pre-rounded and composed differ",
