@@ -129,7 +129,6 @@ fn small_products() {
 /// `[o, c, 3, 3]`, under fp32 direct, bf16 direct and bf16 im2col,
 /// alternated; fastest ms per call.
 fn encoder_forwards(rounds: usize) {
-    use tensor::conv::{conv2d_forward, Conv2dGeom};
     use tensor::policy::{Kernels, Precision};
     let base = Kernels::current();
     let bf16 = Precision::bf16_for(&tensor::KernelPolicy::current().cpu);
@@ -151,21 +150,8 @@ fn encoder_forwards(rounds: usize) {
         ([64, 32, 28, 28], [32, 32, 3, 3]),
         ([64, 32, 14, 14], [64, 32, 3, 3]),
     ] {
-        let x = Tensor::uniform(&xs, 0.0, 1.0, &mut rng);
-        let w = Tensor::normal(&ws, 0.0, 0.1, &mut rng);
-        let mut best = [f64::INFINITY; 3];
-        for _ in 0..rounds {
-            for (i, (_, k)) in kerns.iter().enumerate() {
-                let g = Conv2dGeom::new(&xs, &ws, 2, 1).with_kernels(*k);
-                let mut out = vec![0.0f32; g.n * g.o * g.hw_out()];
-                let mut scratch = vec![0.0f32; g.scratch_len()];
-                let t = std::time::Instant::now();
-                for _ in 0..5 {
-                    conv2d_forward(&mut out, x.data(), w.data(), None, &g, &mut scratch);
-                }
-                best[i] = best[i].min(t.elapsed().as_secs_f64() * 1e3 / 5.0);
-            }
-        }
+        let k: Vec<Kernels> = kerns.iter().map(|(_, k)| *k).collect();
+        let best = fastest_forward_ms(rounds, (xs, ws, 2), &k, None, &mut rng);
         let cells: Vec<String> = kerns
             .iter()
             .zip(best)
@@ -179,35 +165,24 @@ fn encoder_forwards(rounds: usize) {
 /// 7]` (eight chunks of 20) and on acting's 32 (four chunks of one 8-image
 /// group), fp32 and bf16 alternated, one thread; fastest ms per call.
 fn film_forward(rounds: usize) {
-    use tensor::conv::{conv2d_forward, Conv2dGeom};
+    use tensor::conv::Conv2dGeom;
     let base = tensor::policy::Kernels::current();
     let bf16 = tensor::policy::Precision::bf16_for(&tensor::KernelPolicy::current().cpu);
-    let kerns = [("fp32", base), ("bf16", base.with_precision(bf16))];
+    let kerns = [base, base.with_precision(bf16)];
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(1)
         .build()
         .expect("one-thread pool");
     for n in [160, 32] {
         let (xs, ws) = ([n, 64, 7, 7], [64, 64, 3, 3]);
+        assert!(
+            Conv2dGeom::new(&xs, &ws, 1, 1)
+                .with_kernels(base)
+                .winograd(),
+            "film_forward: not on the Winograd path"
+        );
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
-        let x = Tensor::uniform(&xs, 0.0, 1.0, &mut rng);
-        let w = Tensor::normal(&ws, 0.0, 0.1, &mut rng);
-        let mut best = [f64::INFINITY; 2];
-        for _ in 0..rounds {
-            for (i, (_, k)) in kerns.iter().enumerate() {
-                let g = Conv2dGeom::new(&xs, &ws, 1, 1).with_kernels(*k);
-                assert!(g.winograd(), "film_forward: not on the Winograd path");
-                let mut out = vec![0.0f32; g.n * g.o * g.hw_out()];
-                let mut scratch = vec![0.0f32; g.scratch_len()];
-                let t = std::time::Instant::now();
-                pool.install(|| {
-                    for _ in 0..5 {
-                        conv2d_forward(&mut out, x.data(), w.data(), None, &g, &mut scratch);
-                    }
-                });
-                best[i] = best[i].min(t.elapsed().as_secs_f64() * 1e3 / 5.0);
-            }
-        }
+        let best = fastest_forward_ms(rounds, (xs, ws, 1), &kerns, Some(&pool), &mut rng);
         eprintln!(
             "film 3x3 forward {xs:?} (Winograd), one thread, fastest ms over {rounds} rounds of 5: fp32 {:6.2}  bf16 {:6.2}  fp32/bf16 {:.2}",
             best[0],
@@ -215,6 +190,41 @@ fn film_forward(rounds: usize) {
             best[0] / best[1]
         );
     }
+}
+
+/// The fastest ms per call of `conv2d_forward` (`[n, c, h, w]` input,
+/// `[o, c, k, k]` weight, pad 1) under each of `kerns`, alternated over
+/// `rounds` rounds of 5 calls, on `pool` if given; inputs drawn from `rng`.
+fn fastest_forward_ms(
+    rounds: usize,
+    (xs, ws, stride): ([usize; 4], [usize; 4], usize),
+    kerns: &[tensor::policy::Kernels],
+    pool: Option<&rayon::ThreadPool>,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> Vec<f64> {
+    use tensor::conv::{conv2d_forward, Conv2dGeom};
+    let x = Tensor::uniform(&xs, 0.0, 1.0, rng);
+    let w = Tensor::normal(&ws, 0.0, 0.1, rng);
+    let mut best = vec![f64::INFINITY; kerns.len()];
+    for _ in 0..rounds {
+        for (b, k) in best.iter_mut().zip(kerns) {
+            let g = Conv2dGeom::new(&xs, &ws, stride, 1).with_kernels(*k);
+            let mut out = vec![0.0f32; g.n * g.o * g.hw_out()];
+            let mut scratch = vec![0.0f32; g.scratch_len()];
+            let t = std::time::Instant::now();
+            let mut work = || {
+                for _ in 0..5 {
+                    conv2d_forward(&mut out, x.data(), w.data(), None, &g, &mut scratch);
+                }
+            };
+            match pool {
+                Some(p) => p.install(work),
+                None => work(),
+            }
+            *b = b.min(t.elapsed().as_secs_f64() * 1e3 / 5.0);
+        }
+    }
+    best
 }
 
 criterion_group!(benches, matmul);
