@@ -325,24 +325,31 @@ impl Hindsight {
         Tensor::from_vec(&[obs.len(), c, s, s], data)
     }
 
-    /// The speaker in eval mode on stimuli `input`, greedy (or teacher-forced
-    /// on `teacher`), on a fresh no-grad tape.
-    fn speak_eval(&self, input: Tensor, teacher: Option<&[u32]>) -> (Tape, SpeakerOutput) {
+    /// The speaker on stimuli `input`, greedy (or teacher-forced on
+    /// `teacher`), on a fresh no-grad tape, in eval mode or with the batch's
+    /// BatchNorm statistics (`Mode::Train`: dropout drawn from a fixed
+    /// seed; the statistics it records are dropped with the tape).
+    fn speak(&self, input: Tensor, teacher: Option<&[u32]>, mode: Mode) -> (Tape, SpeakerOutput) {
         let mut tape = Tape::no_grad();
         let x = tape.input(input);
         // Eval mode never draws from it (no dropout).
-        let mut unused = ChaCha8Rng::seed_from_u64(0);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
         let out = self.model.speaker.forward(
             &mut tape,
             &self.model.params,
             &self.model.encoder,
             x,
-            Mode::Eval,
+            mode,
             MessageMode::Greedy,
             teacher,
-            &mut unused,
+            &mut rng,
         );
         (tape, out)
+    }
+
+    /// [`Self::speak`] in eval mode.
+    fn speak_eval(&self, input: Tensor, teacher: Option<&[u32]>) -> (Tape, SpeakerOutput) {
+        self.speak(input, teacher, Mode::Eval)
     }
 
     /// Greedy descriptions (eval mode) of byte observations.
@@ -507,62 +514,42 @@ impl Hindsight {
     /// dropout drawn from a fixed seed); nothing is updated. A diagnostic:
     /// `examples/sup_probe.rs` compares the two on both sides of D_sup.
     pub fn token_accuracy(&self, items: &[SupItem], mode: Mode) -> f64 {
-        let (mut hit, mut n) = (0usize, 0usize);
-        let mut rng = ChaCha8Rng::seed_from_u64(0);
-        for chunk in items.chunks(256) {
-            let obs: Vec<&[u8]> = chunk.iter().map(|it| it.obs.as_slice()).collect();
-            let goals: Vec<u32> = chunk.iter().flat_map(|it| it.goal).collect();
-            let mut tape = Tape::no_grad();
-            let x = tape.input(self.batch_input(&obs));
-            let out = self.model.speaker.forward(
-                &mut tape,
-                &self.model.params,
-                &self.model.encoder,
-                x,
-                mode,
-                MessageMode::Greedy,
-                Some(&goals),
-                &mut rng,
-            );
-            let (h, k) = losses::token_hits(&greedy_rows(&tape, &out.logp, chunk.len()), &goals);
-            hit += h;
-            n += k;
-        }
-        if n == 0 {
-            0.0
-        } else {
-            hit as f64 / n as f64
-        }
+        self.accuracy_on(&self.inputs_of(items), mode)
     }
 
-    /// The validation side as encoder inputs (chunks of 256: stimuli
-    /// `[B, C, S, S]` and their goals `[B·10]`), or None while it holds
-    /// `sup_val_min` pairs or fewer. A training call builds them once: the
-    /// side cannot change during the call.
+    /// Pairs as encoder inputs, chunks of 256: stimuli `[B, C, S, S]` and
+    /// their goals `[B·10]`.
+    fn inputs_of(&self, items: &[SupItem]) -> Vec<(Tensor, Vec<u32>)> {
+        items
+            .chunks(256)
+            .map(|chunk| {
+                let obs: Vec<&[u8]> = chunk.iter().map(|it| it.obs.as_slice()).collect();
+                let goals: Vec<u32> = chunk.iter().flat_map(|it| it.goal).collect();
+                (self.batch_input(&obs), goals)
+            })
+            .collect()
+    }
+
+    /// The validation side as encoder inputs ([`Self::inputs_of`]), or None
+    /// while it holds `sup_val_min` pairs or fewer. A training call builds
+    /// them once: the side cannot change during the call.
     fn val_inputs(&self) -> Option<Vec<(Tensor, Vec<u32>)>> {
         let val = self.dsup.val();
-        if val.len() <= self.cfg.sup_val_min {
-            return None;
-        }
-        Some(
-            val.chunks(256)
-                .map(|chunk| {
-                    let obs: Vec<&[u8]> = chunk.iter().map(|it| it.obs.as_slice()).collect();
-                    let goals: Vec<u32> = chunk.iter().flat_map(|it| it.goal).collect();
-                    (self.batch_input(&obs), goals)
-                })
-                .collect(),
-        )
+        (val.len() > self.cfg.sup_val_min).then(|| self.inputs_of(val))
     }
 
     /// [`Self::val_accuracy`] on inputs from [`Self::val_inputs`].
     fn val_accuracy_on(&self, val: &[(Tensor, Vec<u32>)]) -> f64 {
+        self.accuracy_on(val, Mode::Eval)
+    }
+
+    /// Teacher-forced greedy token accuracy on encoder inputs.
+    fn accuracy_on(&self, inputs: &[(Tensor, Vec<u32>)], mode: Mode) -> f64 {
         let (mut hit, mut n) = (0usize, 0usize);
-        for (input, goals) in val {
+        for (input, goals) in inputs {
             let b = input.shape()[0];
-            let (tape, out) = self.speak_eval(input.clone(), Some(goals));
-            let ids = greedy_rows(&tape, &out.logp, b);
-            let (h, k) = losses::token_hits(&ids, goals);
+            let (tape, out) = self.speak(input.clone(), Some(goals), mode);
+            let (h, k) = losses::token_hits(&greedy_rows(&tape, &out.logp, b), goals);
             hit += h;
             n += k;
         }

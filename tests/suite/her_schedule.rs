@@ -25,6 +25,18 @@ fn setup(sets: &[&str]) -> Hindsight {
     Hindsight::new(&cfg, &online, 12, 1).unwrap()
 }
 
+/// Calls of 40 updates that never stop early, validation valid from 3 pairs.
+fn forty_updates(extra: &[&str]) -> Hindsight {
+    let mut sets = vec![
+        "her.sup_val_min=2",
+        "her.sup_max_updates=40",
+        "her.sup_stop_acc=1.0",
+        "her.sup_learning_rate=3e-3",
+    ];
+    sets.extend_from_slice(extra);
+    setup(&sets)
+}
+
 fn fill(hs: &mut Hindsight, n: usize) {
     let tok = Tokenizer::default();
     let missions = [
@@ -63,12 +75,7 @@ fn training_waits_for_min_pairs_and_stops_at_the_target_accuracy() {
 
 #[test]
 fn keep_best_never_lowers_validation_accuracy() {
-    let mut hs = setup(&[
-        "her.sup_val_min=2",
-        "her.sup_max_updates=40",
-        "her.sup_stop_acc=1.0",
-        "her.sup_learning_rate=3e-3",
-    ]);
+    let mut hs = forty_updates(&[]);
     fill(&mut hs, 40);
     assert!(hs.train_supervised());
     let a1 = hs.val_accuracy();
@@ -104,17 +111,12 @@ fn keep_best_never_lowers_validation_accuracy() {
 fn without_keep_best_every_update_stays() {
     // `paper` ETHER / ETHER+ (Algorithm 2): plain supervised updates, so a
     // wrecking step is kept and the call reports the last update's accuracy.
-    let mut hs = setup(&[
-        "her.keep_best=false",
-        "her.sup_val_min=2",
-        "her.sup_max_updates=10",
-        "her.sup_stop_acc=1.0",
-    ]);
+    let mut hs = forty_updates(&["her.keep_best=false"]);
     fill(&mut hs, 40);
     hs.sup_adam.set_lr(5.0);
     let before = hs.model.params.clone();
     assert!(hs.train_supervised());
-    assert_eq!(hs.state.sup_updates, 10);
+    assert_eq!(hs.state.sup_updates, 40);
     assert_eq!(
         hs.state.sup_restores, 0,
         "an update was undone without the guard"
