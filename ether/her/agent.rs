@@ -332,7 +332,7 @@ impl Hindsight {
     fn speak(&self, input: Tensor, teacher: Option<&[u32]>, mode: Mode) -> (Tape, SpeakerOutput) {
         let mut tape = Tape::no_grad();
         let x = tape.input(input);
-        // Eval mode never draws from it (no dropout).
+        // Dropout draws from it in training mode only; eval mode has none.
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let out = self.model.speaker.forward(
             &mut tape,
